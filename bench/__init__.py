@@ -1,0 +1,1 @@
+"""Benchmarks behind `swarm bench ...`: each prints its figures, and one JSON object last with --json."""

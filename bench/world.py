@@ -1,0 +1,90 @@
+"""World speed: camera frames and steps per second of a scenario under random actions, one process.
+
+`frames_per_s` counts frames of whole world steps (motion, collisions, reward and rendering). The
+baseline renders the same city from the same camera poses with PyBullet's camera call at its defaults
+(shadows and segmentation mask on), in the same run; `render_only_frames_per_s` renders those poses
+with the world's own camera call. Figures are medians over repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="s1", help="scenario to step (default: s1, 3 UAVs)")
+    parser.add_argument("--steps", type=int, default=500, help="world steps per repeat")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> dict:
+    import numpy as np
+    import pybullet as pb
+
+    from world import make_env
+    from world.scene import CAMERA_AHEAD_M
+
+    env = make_env(args.scenario)
+    rng = np.random.default_rng(args.seed)
+    env.reset(seed=args.seed)
+    frames_per_s, steps_per_s, baseline, render_only = [], [], [], []
+    try:
+        for _ in range(args.repeats):
+            poses = []
+            frames = 0
+            start = time.perf_counter()
+            for _ in range(args.steps):
+                if not env.agents:
+                    observations, _ = env.reset()
+                    frames += len(observations)
+                observations, *_ = env.step({a: int(rng.integers(7)) for a in env.agents})
+                frames += len(observations)
+                poses.extend(env.positions[int(a.split("_")[1])].copy() for a in observations)
+            elapsed = time.perf_counter() - start
+            frames_per_s.append(frames / elapsed)
+            steps_per_s.append(args.steps / elapsed)
+
+            scene = env._scene
+            views = [
+                pb.computeViewMatrix(
+                    [p[0] + CAMERA_AHEAD_M, p[1], p[2]],
+                    [p[0] + CAMERA_AHEAD_M + 1, p[1], p[2]],
+                    [0, 0, 1],
+                    physicsClientId=scene.client,
+                )
+                for p in poses
+            ]
+            start = time.perf_counter()
+            for view in views:
+                scene.render(view, fast=False)
+            baseline.append(len(views) / (time.perf_counter() - start))
+            start = time.perf_counter()
+            for view in views:
+                scene.render(view)
+            render_only.append(len(views) / (time.perf_counter() - start))
+            print(
+                f"repeat: {frames_per_s[-1]:.0f} frames/s, {steps_per_s[-1]:.0f} steps/s, "
+                f"baseline {baseline[-1]:.0f} frames/s",
+                flush=True,
+            )
+    finally:
+        env.close()
+    fps = statistics.median(frames_per_s)
+    base = statistics.median(baseline)
+    return {
+        "scenario": args.scenario,
+        "uavs": env.config.n_uavs,
+        "buildings": env.city.n_buildings,
+        "image_size": env.config.image_size,
+        "frames_per_s": round(fps, 1),
+        "steps_per_s": round(statistics.median(steps_per_s), 1),
+        "render_only_frames_per_s": round(statistics.median(render_only), 1),
+        "baseline_frames_per_s": round(base, 1),
+        "ratio_to_baseline": round(fps / base, 2),
+        "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "goal_frames_per_s": 250,
+    }

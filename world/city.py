@@ -1,0 +1,159 @@
+"""City generation: blocks of tall buildings, thin walls and villas between roads, from one seed.
+
+The city is data (axis-aligned boxes with colours); `world.scene` turns it into PyBullet bodies and
+`world.motion` checks UAV paths against it. Coordinates: x east (the cameras' forward), y north, z up.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from dataclasses import dataclass
+
+import numpy as np
+
+from world.config import WorldConfig
+
+KINDS = ("tall", "wall", "villa")
+
+
+@dataclass(frozen=True)
+class City:
+    """Axis-aligned buildings of one city plus the ground truth the world needs around them."""
+
+    box_min: np.ndarray
+    """(M, 3) lower corners of the buildings."""
+    box_max: np.ndarray
+    """(M, 3) upper corners of the buildings."""
+    colours: np.ndarray
+    """(M, 3) RGB colours in 0..1, distinct per building so that a view tells where it was taken."""
+    kinds: tuple[str, ...]
+    """Kind of each building: 'tall' (above the ceiling), 'wall' (thin and tall) or 'villa' (low)."""
+    size_m: tuple[float, float]
+    """City extent along x and y."""
+    ceiling_m: float
+    """Highest altitude a UAV's centre may reach."""
+    target_zone: tuple[float, float, float, float]
+    """Green zone (x_min, y_min, x_max, y_max) in which the target moves."""
+
+    @property
+    def n_buildings(self) -> int:
+        return len(self.kinds)
+
+    @staticmethod
+    def from_boxes(
+        boxes: list[tuple[tuple[float, float, float], tuple[float, float, float]]],
+        config: WorldConfig,
+        kinds: list[str] | None = None,
+    ) -> City:
+        """A city made of the given (min corner, max corner) boxes, for tests and hand-made maps."""
+        lo = np.array([b[0] for b in boxes], dtype=np.float64).reshape(-1, 3)
+        hi = np.array([b[1] for b in boxes], dtype=np.float64).reshape(-1, 3)
+        if np.any(hi <= lo):
+            raise ValueError("every box needs max corner > min corner on all three axes")
+        kinds = kinds or ["tall" if h > config.ceiling_m else "villa" for h in hi[:, 2]]
+        rng = np.random.default_rng(config.city_seed)
+        return City(
+            box_min=lo,
+            box_max=hi,
+            colours=_distinct_colours(len(lo), rng),
+            kinds=tuple(kinds),
+            size_m=(float(config.city_size_m[0]), float(config.city_size_m[1])),
+            ceiling_m=float(config.ceiling_m),
+            target_zone=tuple(float(v) for v in config.target_zone),
+        )
+
+
+def generate_city(config: WorldConfig) -> City:
+    """The city of a config: the same `city_seed` always gives the same buildings and colours."""
+    rng = np.random.default_rng(config.city_seed)
+    sx, sy = (float(v) for v in config.city_size_m)
+    pitch = config.block_m + config.road_m
+    boxes: list[tuple[list[float], list[float], str]] = []
+    x0 = config.blocks_x_m[0]
+    while x0 + config.block_m <= config.blocks_x_m[1] + 1e-9:
+        y0 = config.road_m
+        while y0 + config.block_m <= sy - config.road_m + 1e-9:
+            if rng.random() < config.tall_fraction:
+                boxes.extend(_tall_block(x0, y0, config, rng))
+            else:
+                boxes.extend(_villa_block(x0, y0, config, rng))
+            y0 += pitch
+        x0 += pitch
+    lo = np.array([b[0] for b in boxes], dtype=np.float64).reshape(-1, 3)
+    hi = np.array([b[1] for b in boxes], dtype=np.float64).reshape(-1, 3)
+    return City(
+        box_min=lo,
+        box_max=hi,
+        colours=_distinct_colours(len(boxes), rng),
+        kinds=tuple(b[2] for b in boxes),
+        size_m=(sx, sy),
+        ceiling_m=float(config.ceiling_m),
+        target_zone=tuple(float(v) for v in config.target_zone),
+    )
+
+
+def _tall_block(x0: float, y0: float, cfg: WorldConfig, rng: np.random.Generator) -> list:
+    """A block of tall buildings: one, two or three split by narrow gaps, or a building beside a thin wall."""
+    b = cfg.block_m
+    layout = rng.choice(["single", "split2", "split3", "wall"], p=[0.15, 0.4, 0.25, 0.2])
+    along_x = bool(rng.random() < 0.5)
+
+    def height() -> float:
+        return float(rng.uniform(*cfg.tall_height_m))
+
+    def box(a0: float, a1: float, kind: str = "tall") -> tuple[list[float], list[float], str]:
+        # a0..a1 is the extent along the split axis; the other axis spans the whole block.
+        if along_x:
+            return [x0 + a0, y0, 0.0], [x0 + a1, y0 + b, height()], kind
+        return [x0, y0 + a0, 0.0], [x0 + b, y0 + a1, height()], kind
+
+    if layout == "single":
+        return [box(0.0, b)]
+    if layout == "split2":
+        gap = float(rng.uniform(*cfg.gap_m))
+        cut = float(rng.uniform(0.35, 0.65)) * (b - gap)
+        return [box(0.0, cut), box(cut + gap, b)]
+    if layout == "split3":
+        gaps = rng.uniform(*cfg.gap_m, size=2)
+        width = (b - gaps.sum()) / 3.0
+        first_end = width
+        second_start = first_end + gaps[0]
+        second_end = second_start + width
+        return [box(0.0, first_end), box(second_start, second_end), box(second_end + gaps[1], b)]
+    lane = float(rng.uniform(6.0, 9.0))  # wide enough to fly between the building and its wall
+    wall_at = b - cfg.thin_wall_m
+    return [box(0.0, wall_at - lane), box(wall_at, b, "wall")]
+
+
+def _villa_block(x0: float, y0: float, cfg: WorldConfig, rng: np.random.Generator) -> list:
+    """A block of four low villas in its quadrants, each with a garden around it."""
+    half = cfg.block_m / 2.0
+    out = []
+    for qx in (0, 1):
+        for qy in (0, 1):
+            w, d = rng.uniform(0.5, 0.8, size=2) * half
+            ox = x0 + qx * half + rng.uniform(0.5, half - w - 0.5)
+            oy = y0 + qy * half + rng.uniform(0.5, half - d - 0.5)
+            h = float(rng.uniform(*cfg.villa_height_m))
+            out.append(([ox, oy, 0.0], [ox + w, oy + d, h], "villa"))
+    return out
+
+
+def _distinct_colours(n: int, rng: np.random.Generator) -> np.ndarray:
+    """n colours with evenly spread hues (in shuffled order), avoiding the target zone's green and the beacon's red."""
+    if n == 0:
+        return np.zeros((0, 3))
+    allowed = [(0.06, 0.20), (0.47, 0.93)]
+    span = sum(hi - lo for lo, hi in allowed)
+    hues = []
+    for u in (np.arange(n) + rng.uniform(0, 1)) / n:
+        pos = u * span
+        for lo, hi in allowed:
+            if pos <= hi - lo:
+                hues.append(lo + pos)
+                break
+            pos -= hi - lo
+    hues = np.array(hues)[rng.permutation(n)]
+    sats = rng.uniform(0.35, 0.9, size=n)
+    vals = rng.uniform(0.5, 0.95, size=n)
+    return np.array([colorsys.hsv_to_rgb(h, s, v) for h, s, v in zip(hues, sats, vals, strict=True)])

@@ -1,0 +1,205 @@
+"""World configuration: one frozen dataclass, loaded from a scenario TOML file, validated on construction."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+RENDERERS = ("tiny", "egl")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a world: the city, the UAVs, the target, the camera and the reward."""
+
+    scenario: str = "s1"
+    """Scenario name, for logs and file names."""
+    description: str = ""
+    """One line saying what the scenario asks of the swarm."""
+    city_seed: int = 7
+    """Seed of the city layout: the same seed gives the same city, whatever the episode seed."""
+    city_size_m: tuple[float, float] = (200.0, 200.0)
+    """City extent along x (east, the cameras' forward) and y (north); leaving it ends a UAV."""
+    block_m: float = 25.0
+    """Side of a city block, the space between two roads."""
+    road_m: float = 10.0
+    """Width of the roads between blocks."""
+    blocks_x_m: tuple[float, float] = (25.0, 160.0)
+    """Range along x that holds city blocks; west of it is the take-off area, east of it the target zone."""
+    tall_fraction: float = 0.7
+    """Share of blocks holding tall buildings (the rest hold low villas)."""
+    tall_height_m: tuple[float, float] = (38.0, 70.0)
+    """Height range of tall buildings; their roofs are above the ceiling, so they cannot be overflown."""
+    villa_height_m: tuple[float, float] = (4.0, 9.0)
+    """Height range of villas; below the ceiling, so a UAV can climb over them."""
+    gap_m: tuple[float, float] = (3.0, 5.0)
+    """Width range of the narrow gaps that split a tall block into buildings."""
+    thin_wall_m: float = 1.0
+    """Thickness of the thin buildings (walls) that some tall blocks hold."""
+    ceiling_m: float = 30.0
+    """Highest altitude a UAV's centre may reach; flying above it ends the UAV."""
+    starts: tuple[tuple[float, float, float], ...] = ((8.0, 40.0, 10.0), (8.0, 110.0, 10.0), (8.0, 180.0, 10.0))
+    """Start position (x, y, z) of each UAV; one entry per UAV."""
+    start_jitter_m: float = 1.0
+    """Uniform jitter added to each start position along x and y at every reset."""
+    target_zone: tuple[float, float, float, float] = (172.0, 85.0, 188.0, 135.0)
+    """Green target zone (x_min, y_min, x_max, y_max); the target moves inside it."""
+    target_speed_mps: float = 0.8
+    """Speed of the target as it moves back and forth along the zone's long side."""
+    target_height_m: float = 45.0
+    """Height of the target's beacon pillar, seen from afar above the villas."""
+    arrival_radius_m: float = 6.0
+    """A UAV arrives when its path passes within this horizontal distance of the target."""
+    uav_radius_m: float = 0.7
+    """Radius of the sphere a UAV occupies, for collisions with buildings, the ground and other UAVs."""
+    step_horizontal_m: float = 4.0
+    """Distance of one front, back, left or right move."""
+    step_vertical_m: float = 1.6
+    """Distance of one up or down move."""
+    step_duration_s: float = 1.0
+    """Simulated time of one step."""
+    max_steps: int = 1000
+    """Steps before the episode is truncated (time limit)."""
+    reward_arrival: float = 20.0
+    """Reward on arrival."""
+    reward_collision: float = -20.0
+    """Reward on collision or on leaving the city."""
+    image_size: int = 84
+    """Side of the square RGB camera frame, in pixels."""
+    fov_deg: float = 90.0
+    """Vertical field of view of the first-person camera."""
+    renderer: str = "tiny"
+    """'tiny' (PyBullet's TinyRenderer, CPU) or 'egl' (PyBullet's EGL plugin, worth it on a real GPU only)."""
+
+    def __post_init__(self) -> None:
+        _check_positive("block_m", self.block_m)
+        _check_positive("road_m", self.road_m)
+        _check_positive("thin_wall_m", self.thin_wall_m)
+        _check_positive("ceiling_m", self.ceiling_m)
+        _check_positive("target_height_m", self.target_height_m)
+        _check_positive("arrival_radius_m", self.arrival_radius_m)
+        _check_positive("uav_radius_m", self.uav_radius_m)
+        _check_positive("step_horizontal_m", self.step_horizontal_m)
+        _check_positive("step_vertical_m", self.step_vertical_m)
+        _check_positive("step_duration_s", self.step_duration_s)
+        _check_range("target_speed_mps", self.target_speed_mps, 0.0, 50.0)
+        _check_range("start_jitter_m", self.start_jitter_m, 0.0, 10.0)
+        _check_range("tall_fraction", self.tall_fraction, 0.0, 1.0)
+        _check_range("fov_deg", self.fov_deg, 10.0, 170.0)
+        if not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"max_steps={self.max_steps!r} is out of range: an integer >= 1 is allowed")
+        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
+            raise ValueError(f"image_size={self.image_size!r} is out of range: an integer in 16..1024 is allowed")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer={self.renderer!r} is unknown: one of {', '.join(RENDERERS)} is allowed")
+        sx, sy = _pair("city_size_m", self.city_size_m)
+        if sx <= 0 or sy <= 0:
+            raise ValueError(f"city_size_m={self.city_size_m!r} is out of range: two positive sizes are allowed")
+        for name in ("tall_height_m", "villa_height_m", "gap_m", "blocks_x_m"):
+            lo, hi = _pair(name, getattr(self, name))
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name}={getattr(self, name)!r} is out of range: 0 <= low <= high is allowed")
+        if self.tall_height_m[0] <= self.ceiling_m:
+            raise ValueError(
+                f"tall_height_m={self.tall_height_m!r} is out of range: tall roofs must be above "
+                f"ceiling_m={self.ceiling_m}"
+            )
+        if self.villa_height_m[1] >= self.ceiling_m:
+            raise ValueError(
+                f"villa_height_m={self.villa_height_m!r} is out of range: villas must be below "
+                f"ceiling_m={self.ceiling_m}"
+            )
+        if len(self.starts) < 1:
+            raise ValueError("starts=() is out of range: at least one UAV start position is allowed")
+        for i, start in enumerate(self.starts):
+            if len(start) != 3:
+                raise ValueError(f"starts[{i}]={start!r} is malformed: (x, y, z) is allowed")
+            x, y, z = start
+            if not (0 < x < sx and 0 < y < sy and self.uav_radius_m < z <= self.ceiling_m):
+                raise ValueError(
+                    f"starts[{i}]={start!r} is out of range: inside the city (0..{sx}, 0..{sy}) "
+                    f"and between the ground and ceiling_m={self.ceiling_m} is allowed"
+                )
+        if len(self.target_zone) != 4:
+            raise ValueError(f"target_zone={self.target_zone!r} is malformed: (x_min, y_min, x_max, y_max) is allowed")
+        x0, y0, x1, y1 = self.target_zone
+        if not (0 <= x0 < x1 <= sx and 0 <= y0 < y1 <= sy):
+            raise ValueError(
+                f"target_zone={self.target_zone!r} is out of range: a non-empty rectangle inside the city is allowed"
+            )
+
+    @property
+    def n_uavs(self) -> int:
+        return len(self.starts)
+
+    def replace(self, **changes: Any) -> WorldConfig:
+        """A copy with some fields changed (validated again); unknown field names raise ValueError."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f"unknown world config field(s) {unknown}: allowed are {sorted(known)}")
+        return dataclasses.replace(self, **_normalise(changes))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name}={value!r} is out of range: a finite number > 0 is allowed")
+
+
+def _check_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not isinstance(value, int | float) or not lo <= value <= hi:
+        raise ValueError(f"{name}={value!r} is out of range: a number in {lo}..{hi} is allowed")
+
+
+def _pair(name: str, value: Any) -> tuple[float, float]:
+    if len(value) != 2:
+        raise ValueError(f"{name}={value!r} is malformed: two numbers are allowed")
+    return float(value[0]), float(value[1])
+
+
+def _normalise(values: dict[str, Any]) -> dict[str, Any]:
+    """TOML gives lists; the frozen config holds tuples (hashable, immutable)."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, list):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        out[key] = value
+    return out
+
+
+SCENARIO_DIR = "scenarios"
+
+
+def list_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    folder = resources.files("world").joinpath(SCENARIO_DIR)
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str, **overrides: Any) -> WorldConfig:
+    """A scenario's config, by shipped name (``s1``) or path to a TOML file, with optional overrides."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.exists():
+        text = path.read_text()
+    else:
+        names = list_scenarios()
+        if name_or_path not in names:
+            raise ValueError(f"unknown scenario {name_or_path!r}: one of {', '.join(names)} or a .toml path is allowed")
+        text = resources.files("world").joinpath(SCENARIO_DIR, f"{name_or_path}.toml").read_text()
+    data = tomllib.loads(text)
+    known = {f.name for f in dataclasses.fields(WorldConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"scenario {name_or_path!r} has unknown field(s) {unknown}")
+    return WorldConfig(**_normalise(data)).replace(**overrides) if overrides else WorldConfig(**_normalise(data))
+
+
+__all__ = ["WorldConfig", "list_scenarios", "load_scenario", "RENDERERS"]

@@ -1,0 +1,243 @@
+"""The city world as a PettingZoo ParallelEnv: N UAVs, first-person RGB cameras, a moving target."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from world.city import City, generate_city
+from world.config import WorldConfig, load_scenario
+from world.motion import ACTION_NAMES, HOVER, N_ACTIONS, action_deltas, resolve_moves, segment_point_distance_xy
+from world.scene import Scene
+from world.target import MovingTarget
+
+OUTCOMES = ("arrived", "collision", "out_of_bounds", "time_limit")
+
+
+class UavCityEnv(ParallelEnv):
+    """UAVs fly a PyBullet city to a moving target, each seeing only its own forward camera.
+
+    Actions are ``Discrete(7)``: up, down, front, back, left, right, hover. Reward: +20 on arrival,
+    -20 on collision (building, ground, ceiling, another UAV) or on leaving the city, otherwise the
+    decrease of the horizontal distance to the target. Arrival and collision terminate a UAV; the time
+    limit truncates. A UAV that ended leaves ``agents`` and its body leaves the city.
+    """
+
+    metadata = {"name": "uav_city_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
+
+    def __init__(self, config: WorldConfig, city: City | None = None, render_mode: str | None = None) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r} is unknown: None or 'rgb_array' is allowed")
+        self.config = config
+        self.render_mode = render_mode
+        self.city = city if city is not None else generate_city(config)
+        self.possible_agents = [f"uav_{i}" for i in range(config.n_uavs)]
+        self.agents: list[str] = []
+        self._index = {name: i for i, name in enumerate(self.possible_agents)}
+        self._deltas = action_deltas(config)
+        self._check_starts()
+        self._scene = Scene(config, self.city)
+        self._target = MovingTarget(config.target_zone, config.target_speed_mps, config.step_duration_s)
+        self._rng: np.random.Generator | None = None
+        self.positions = np.array(config.starts, dtype=np.float64)
+        self.distances = np.zeros(config.n_uavs)
+        self.path_lengths = np.zeros(config.n_uavs)
+        self.step_count = 0
+        self.episode = -1
+
+    @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo requires
+    def observation_space(self, agent: str) -> spaces.Box:
+        size = self.config.image_size
+        return spaces.Box(0, 255, (size, size, 3), np.uint8)
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Discrete:
+        return spaces.Discrete(N_ACTIONS)
+
+    # --- episode -------------------------------------------------------------------------------------
+
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        """Start an episode. A seed restarts the world's one Generator; without one, it carries on."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        elif self._rng is None:
+            self._rng = np.random.default_rng(0)
+        jitter = self._rng.uniform(-1.0, 1.0, size=(self.config.n_uavs, 2)) * self.config.start_jitter_m
+        self.positions = np.array(self.config.starts, dtype=np.float64)
+        self.positions[:, :2] += jitter
+        self._target.reset(self._rng)
+        self.agents = list(self.possible_agents)
+        self.step_count = 0
+        self.episode += 1
+        self.path_lengths[:] = 0.0
+        self.distances = self._distances()
+        self._scene.place_target(self._target.position_xy)
+        for i in range(self.config.n_uavs):
+            self._scene.place_uav(i, self.positions[i])
+        observations = {agent: self.observe(agent) for agent in self.agents}
+        infos = {agent: self._info(agent) for agent in self.agents}
+        return observations, infos
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Move every live UAV at once, then render the camera of each UAV that acted."""
+        acted, rewards, terminations, truncations, infos = self.advance(actions)
+        observations = {agent: self.observe(agent) for agent in acted}
+        return observations, rewards, terminations, truncations, infos
+
+    def advance(self, actions: dict[str, Any]) -> tuple[list[str], dict, dict, dict, dict]:
+        """The step without the rendering: for callers that render and ship each camera in turn.
+
+        Returns the agents that acted (whose observations `observe` then gives), rewards,
+        terminations, truncations and infos.
+        """
+        live = list(self.agents)
+        if not live:
+            raise ValueError("the episode is over (no live UAVs): call reset() first")
+        chosen = self._check_actions(actions, live)
+        idx = [self._index[a] for a in live]
+        starts = self.positions[idx]
+        deltas = self._deltas[[chosen[a] for a in live]]
+        ends, contacts, travelled = resolve_moves(starts, deltas, live, self.city, self.config.uav_radius_m)
+        self._target.advance()
+        target_xy = self._target.position_xy
+        self.step_count += 1
+        before = self.distances.copy()
+        self.positions[idx] = ends
+        self.path_lengths[idx] += travelled * np.linalg.norm(deltas, axis=1)
+        self.distances = self._distances()
+
+        rewards, terminations, truncations, infos = {}, {}, {}, {}
+        for k, agent in enumerate(live):
+            i = idx[k]
+            contact = contacts[k]
+            outcome, detail = None, None
+            if contact is not None:
+                outcome = "out_of_bounds" if contact.what == "out_of_bounds" else "collision"
+                detail = contact
+                reward = self.config.reward_collision
+            elif segment_point_distance_xy(starts[k], ends[k], target_xy) <= self.config.arrival_radius_m:
+                outcome = "arrived"
+                reward = self.config.reward_arrival
+            else:
+                reward = float(before[i] - self.distances[i])
+            terminated = outcome is not None
+            truncated = not terminated and self.step_count >= self.config.max_steps
+            if truncated:
+                outcome = "time_limit"
+            rewards[agent] = float(reward)
+            terminations[agent] = terminated
+            truncations[agent] = truncated
+            info = self._info(agent)
+            info["action"] = ACTION_NAMES[chosen[agent]]
+            if outcome is not None:
+                info["outcome"] = outcome
+                if detail is not None:
+                    info["collided_with"] = detail.what
+                    info["collided_detail"] = detail.detail
+            infos[agent] = info
+        self.agents = [a for a in live if not (terminations[a] or truncations[a])]
+        for agent in live:
+            if agent not in self.agents:
+                self._scene.hide_uav(self._index[agent])
+            else:
+                self._scene.place_uav(self._index[agent], self.positions[self._index[agent]])
+        self._scene.place_target(target_xy)
+        return live, rewards, terminations, truncations, infos
+
+    def observe(self, agent: str) -> np.ndarray:
+        """The forward camera frame of one UAV at its current position."""
+        if agent not in self._index:
+            raise ValueError(f"unknown agent {agent!r}: one of {self.possible_agents} is allowed")
+        return self._scene.render_first_person(self.positions[self._index[agent]])
+
+    def render(self) -> np.ndarray | None:
+        """With render_mode 'rgb_array': the cameras of all UAVs side by side."""
+        if self.render_mode is None:
+            return None
+        return np.concatenate([self.observe(a) for a in self.possible_agents], axis=1)
+
+    def close(self) -> None:
+        self._scene.close()
+
+    # --- ground truth for servers, recorders and tests ----------------------------------------------
+
+    @property
+    def target_xy(self) -> np.ndarray:
+        return self._target.position_xy
+
+    def _distances(self) -> np.ndarray:
+        return np.linalg.norm(self.positions[:, :2] - self._target.position_xy[None, :], axis=1)
+
+    def _info(self, agent: str) -> dict[str, Any]:
+        i = self._index[agent]
+        return {
+            "position": tuple(float(v) for v in self.positions[i]),
+            "distance_m": float(self.distances[i]),
+            "path_length_m": float(self.path_lengths[i]),
+            "step": self.step_count,
+        }
+
+    def _check_actions(self, actions: dict[str, Any], live: list[str]) -> dict[str, int]:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict of agent name -> action, not {type(actions).__name__}")
+        chosen: dict[str, int] = {}
+        for agent, action in actions.items():
+            if agent not in self._index:
+                raise ValueError(f"action for unknown agent {agent!r}: agents are {self.possible_agents}")
+            if agent not in live:
+                raise ValueError(f"action for {agent!r}, which has finished its episode: live agents are {live}")
+            chosen[agent] = check_action(action, agent)
+        missing = [a for a in live if a not in chosen]
+        if missing:
+            raise ValueError(f"no action for live agent(s) {missing}: every live agent needs one (6 = hover)")
+        return chosen
+
+    def _check_starts(self) -> None:
+        from world.motion import first_static_contact
+
+        r = self.config.uav_radius_m
+        starts = np.array(self.config.starts, dtype=np.float64)
+        slack = np.sqrt(2.0) * self.config.start_jitter_m
+        for i, start in enumerate(starts):
+            for dx, dy in itertools.product((-slack, slack), repeat=2):
+                p = start + np.array([dx, dy, 0.0])
+                if first_static_contact(p, np.zeros(3), self.city, r) is not None or not (
+                    0 < p[0] < self.city.size_m[0] and 0 < p[1] < self.city.size_m[1]
+                ):
+                    raise ValueError(f"starts[{i}]={tuple(start)} touches a building or the city's edge")
+        for i, j in itertools.combinations(range(len(starts)), 2):
+            if np.linalg.norm(starts[i] - starts[j]) - 2.0 * slack < 2.0 * r:
+                raise ValueError(
+                    f"starts[{i}] and starts[{j}] are too close for start_jitter_m={self.config.start_jitter_m}: "
+                    f"UAVs need {2 * r:g} m between them"
+                )
+
+
+def check_action(action: Any, agent: str = "agent") -> int:
+    """An action as an int in 0..6, or a ValueError naming the value and what is allowed."""
+    if isinstance(action, np.ndarray) and action.shape == ():
+        action = action.item()
+    if isinstance(action, bool | np.bool_) or not isinstance(action, int | np.integer):
+        raise ValueError(
+            f"action {action!r} for {agent!r} has type {type(action).__name__}: an integer 0..{N_ACTIONS - 1} "
+            f"({', '.join(f'{i}={n}' for i, n in enumerate(ACTION_NAMES))}) is allowed"
+        )
+    value = int(action)
+    if not 0 <= value < N_ACTIONS:
+        raise ValueError(f"action {value} for {agent!r} is out of range: 0..{N_ACTIONS - 1} is allowed")
+    return value
+
+
+def make_env(scenario: str = "s1", render_mode: str | None = None, **overrides: Any) -> UavCityEnv:
+    """The world of a shipped scenario (or a scenario TOML path), with config overrides."""
+    return UavCityEnv(load_scenario(scenario, **overrides), render_mode=render_mode)
+
+
+__all__ = ["UavCityEnv", "make_env", "check_action", "OUTCOMES", "HOVER"]

@@ -1,0 +1,148 @@
+"""UAV kinematics: discrete moves, checked along their whole segment against the city and each other.
+
+A move is a straight segment travelled during one step. A UAV is a sphere of radius r. It stops at the
+first contact with an inflated building box, the ground, the ceiling, the city's edge or another UAV
+(both moving at once), so nothing can be passed through, however thin, whatever the step length.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from world.city import City
+from world.config import WorldConfig
+
+ACTION_NAMES = ("up", "down", "front", "back", "left", "right", "hover")
+HOVER = ACTION_NAMES.index("hover")
+N_ACTIONS = len(ACTION_NAMES)
+
+
+def action_deltas(config: WorldConfig) -> np.ndarray:
+    """(7, 3) displacement of each action in one step; front is +x, left is +y, up is +z."""
+    h, v = config.step_horizontal_m, config.step_vertical_m
+    return np.array([[0, 0, v], [0, 0, -v], [h, 0, 0], [-h, 0, 0], [0, h, 0], [0, -h, 0], [0, 0, 0]], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Contact:
+    """Where along its segment a UAV stopped, and against what."""
+
+    t: float
+    """Fraction of the segment travelled before contact, in 0..1."""
+    what: str
+    """'building', 'ground', 'ceiling', 'uav' or 'out_of_bounds'."""
+    detail: str
+    """Which one: a building index and kind, or a UAV name."""
+
+
+def first_static_contact(p0: np.ndarray, d: np.ndarray, city: City, radius: float) -> Contact | None:
+    """Earliest contact of the sphere moving from p0 by d with buildings, ground, ceiling or the city's edge."""
+    best: Contact | None = None
+    t_building, index = _first_box_hit(p0, d, city.box_min - radius, city.box_max + radius)
+    if t_building is not None:
+        best = Contact(t_building, "building", f"{index}:{city.kinds[index]}")
+    candidates = []
+    if d[2] < 0:
+        candidates.append(((radius - p0[2]) / d[2], "ground", "ground"))
+    if d[2] > 0 and p0[2] + d[2] > city.ceiling_m + 1e-9:
+        candidates.append(((city.ceiling_m - p0[2]) / d[2], "ceiling", "ceiling"))
+    for axis, size in ((0, city.size_m[0]), (1, city.size_m[1])):
+        if d[axis] < 0 and p0[axis] + d[axis] < 0:
+            candidates.append(((0.0 - p0[axis]) / d[axis], "out_of_bounds", "xy"[axis] + "<0"))
+        if d[axis] > 0 and p0[axis] + d[axis] > size:
+            candidates.append(((size - p0[axis]) / d[axis], "out_of_bounds", "xy"[axis] + f">{size:g}"))
+    for t, what, detail in candidates:
+        if t <= 1.0 and (best is None or max(t, 0.0) < best.t):
+            best = Contact(max(float(t), 0.0), what, detail)
+    return best
+
+
+def _first_box_hit(p0: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float | None, int]:
+    """Slab test of one segment against M boxes at once: the earliest entry time in 0..1 and its box."""
+    if len(lo) == 0:
+        return None, -1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - p0) / d
+        t2 = (hi - p0) / d
+    t_near = np.minimum(t1, t2)
+    t_far = np.maximum(t1, t2)
+    still = d == 0
+    inside = (p0 >= lo) & (p0 <= hi)
+    # An axis the segment does not move along either always overlaps (inside the slab) or never does.
+    t_near = np.where(still, np.where(inside, -np.inf, np.inf), t_near)
+    t_far = np.where(still, np.where(inside, np.inf, -np.inf), t_far)
+    enter = t_near.max(axis=1)
+    leave = t_far.min(axis=1)
+    hit = (enter <= leave) & (leave >= 0.0) & (enter <= 1.0)
+    if not hit.any():
+        return None, -1
+    enter = np.where(hit, np.maximum(enter, 0.0), np.inf)
+    index = int(np.argmin(enter))
+    return float(enter[index]), index
+
+
+def _earliest_pair_contact(
+    pi: np.ndarray, di: np.ndarray, si: float, pj: np.ndarray, dj: np.ndarray, sj: float, dist: float
+) -> float | None:
+    """First time in 0..1 at which two UAVs, each stopping at its own stop time, come closer than dist."""
+    marks = sorted({0.0, si, sj, 1.0})
+    for a, b in itertools.pairwise(marks):
+        qi = pi + min(a, si) * di
+        qj = pj + min(a, sj) * dj
+        vi = di if a < si else np.zeros(3)
+        vj = dj if a < sj else np.zeros(3)
+        rel, vel = qi - qj, vi - vj
+        c = float(rel @ rel) - dist * dist
+        if c < 0:
+            return a
+        aa = float(vel @ vel)
+        if aa == 0.0:
+            continue
+        bb = 2.0 * float(rel @ vel)
+        disc = bb * bb - 4.0 * aa * c
+        if disc < 0:
+            continue
+        tau = (-bb - np.sqrt(disc)) / (2.0 * aa)
+        if 0.0 <= tau <= b - a:
+            return a + float(tau)
+    return None
+
+
+def resolve_moves(
+    positions: np.ndarray, deltas: np.ndarray, names: list[str], city: City, radius: float
+) -> tuple[np.ndarray, list[Contact | None], np.ndarray]:
+    """Move every UAV along its segment at once.
+
+    Returns the end positions, each UAV's contact (None if it flew the whole segment freely) and the
+    fraction of its segment each one travelled.
+    """
+    n = len(positions)
+    contacts: list[Contact | None] = [first_static_contact(positions[i], deltas[i], city, radius) for i in range(n)]
+    stop = np.array([c.t if c is not None else 1.0 for c in contacts])
+    for _ in range(4 * n * n + 1):
+        earliest: tuple[float, int, int] | None = None
+        for i, j in itertools.combinations(range(n), 2):
+            t = _earliest_pair_contact(positions[i], deltas[i], stop[i], positions[j], deltas[j], stop[j], 2.0 * radius)
+            if t is not None and (t < stop[i] or t < stop[j]) and (earliest is None or t < earliest[0]):
+                earliest = (t, i, j)
+        if earliest is None:
+            break
+        t, i, j = earliest
+        for me, other in ((i, j), (j, i)):
+            if t < stop[me] or contacts[me] is None:
+                stop[me] = min(stop[me], t)
+                contacts[me] = Contact(t, "uav", names[other])
+    ends = positions + stop[:, None] * deltas
+    return ends, contacts, stop
+
+
+def segment_point_distance_xy(p0: np.ndarray, p1: np.ndarray, q: np.ndarray) -> float:
+    """Horizontal distance from point q to the segment p0..p1."""
+    a, b, c = p0[:2], p1[:2], q[:2]
+    ab = b - a
+    denom = float(ab @ ab)
+    t = 0.0 if denom == 0.0 else float(np.clip((c - a) @ ab / denom, 0.0, 1.0))
+    return float(np.linalg.norm(a + t * ab - c))
