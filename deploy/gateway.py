@@ -1,0 +1,703 @@
+"""The MAVLink gateway: one UAV's discrete actions flown by PX4 as offboard position setpoints.
+
+The action side is transport-agnostic: whoever carries the agent's actions (the Zenoh layer, a test) calls
+``Gateway.on_action(step, action)``, and telemetry leaves through the ``on_telemetry`` callback.
+
+Axes. The world is x east (the cameras' forward), y north, z up; PX4's local frame is north, east, down (NED).
+So NED north = world y, NED east = world x, NED down = -world z, and each action moves the target by:
+
+    action   world (x, y, z)     local NED (north, east, down)
+    up       (0, 0, +1.6)        (0, 0, -1.6)
+    down     (0, 0, -1.6)        (0, 0, +1.6)
+    front    (+4, 0, 0)          (0, +4, 0)
+    back     (-4, 0, 0)          (0, -4, 0)
+    left     (0, +4, 0)          (+4, 0, 0)
+    right    (0, -4, 0)          (-4, 0, 0)
+    hover    (0, 0, 0)           (0, 0, 0)
+
+The yaw stays fixed at 90 degrees (facing east, the world's forward), so the onboard camera looks where the
+world's camera looks; with ``hold_yaw=False`` the setpoints carry position only and PX4 keeps its own yaw.
+
+Start-up: wait for the autopilot's HEARTBEAT (the gateway's own, 1 Hz as an onboard controller, goes out from the
+start, so an autopilot that listens, ``udpin:``, learns where to answer); wait for LOCAL_POSITION_NED; stream
+the current position for ``prestream_s`` (PX4 wants more than 1 s of setpoints first); DO_SET_MODE OFFBOARD; arm;
+climb ``mission_altitude_m``; then follow actions. Every target is absolute (``MAV_FRAME_LOCAL_NED``: PX4 drops the
+offset frames), clamped into the geofence, and re-sent at ``setpoint_hz`` whatever the agent does.
+
+Failsafes: no action for ``action_timeout_s``: hold (the last target keeps streaming); for ``land_after_s``:
+NAV_LAND; autopilot HEARTBEAT silent for ``link_lost_s``: stop sending anything and report ``link_lost``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from pymavlink import mavutil
+
+from deploy import px4
+from deploy.config import check_int, check_non_negative, check_positive, check_vector, config_from_toml
+from deploy.px4 import MAV, OFFBOARD
+
+log = logging.getLogger(__name__)
+
+ACTION_NAMES = ("up", "down", "front", "back", "left", "right", "hover")
+"""The world's discrete actions, in the world's order."""
+HOLD_YAW_RAD = math.pi / 2
+"""Yaw held in flight: east, the world's forward (+x)."""
+READ_POLL_S = 0.1
+"""Longest the reader blocks before it looks at the stop flag again."""
+STOP_POLL_S = 0.2
+"""Longest ``run()`` waits before it looks at its stop event again."""
+
+STATUSES = ("starting", "flying", "hold", "landing", "landed", "link_lost", "failed", "stopped")
+FINAL_STATUSES = frozenset({"landed", "link_lost", "failed", "stopped"})
+COUNTERS = (
+    "actions_applied",
+    "actions_bad",
+    "actions_not_flying",
+    "geofence_clamped",
+    "setpoints_sent",
+    "holds",
+    "landings_commanded",
+    "command_retries",
+    "ack_timeouts",
+    "link_losses",
+    "positions_invalid",
+    "telemetry_callback_errors",
+)
+
+Vector = tuple[float, float, float]
+
+
+def world_to_ned(v: Vector) -> Vector:
+    """A world vector (x east, y north, z up) in local NED (north, east, down)."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def ned_to_world(v: Vector) -> Vector:
+    """A local NED vector (north, east, down) in world axes (x east, y north, z up)."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def action_deltas_world(step_horizontal_m: float, step_vertical_m: float) -> tuple[Vector, ...]:
+    """Displacement of each action in world axes, as the world moves its UAVs: front +x, left +y, up +z."""
+    h, v = step_horizontal_m, step_vertical_m
+    return ((0, 0, v), (0, 0, -v), (h, 0, 0), (-h, 0, 0), (0, h, 0), (0, -h, 0), (0, 0, 0))
+
+
+class GatewayError(RuntimeError):
+    """The gateway cannot go on; the message says why."""
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    """One UAV's gateway: its MAVLink link and ids, the action geometry, the rates and the failsafes."""
+
+    uav: int = 0
+    """Index of the UAV this gateway flies (its keys are ``uav/<uav>/...``)."""
+    mavlink_url: str = "udpin:0.0.0.0:14540"
+    """pymavlink connection string: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or a serial device."""
+    baud: int = 57600
+    """Serial baud rate, for a serial device only (a Pixhawk TELEM port; USB ignores it)."""
+    sysid: int = 255
+    """The gateway's own MAVLink system id; never the autopilot's."""
+    compid: int = 191
+    """The gateway's own MAVLink component id (191 is MAV_COMP_ID_ONBOARD_COMPUTER)."""
+    autopilot_sysid: int = 0
+    """The autopilot's system id; 0 takes the first autopilot heard."""
+    autopilot_compid: int = 1
+    """The autopilot's component id (PX4's autopilot is 1)."""
+    step_horizontal_m: float = 4.0
+    """Distance of one front, back, left or right action."""
+    step_vertical_m: float = 1.6
+    """Distance of one up or down action."""
+    mission_altitude_m: float = 10.0
+    """Height above the start-up position climbed to before the first action."""
+    hold_yaw: bool = True
+    """Send yaw 90 degrees (east, the world's forward) with each setpoint (type mask 2552); False sends position
+    only (type mask 3576) and leaves yaw to PX4."""
+    geofence_min_ned_m: Vector = (-100.0, -100.0, -40.0)
+    """Lowest north, east and down a target may have, in metres from the start-up position."""
+    geofence_max_ned_m: Vector = (100.0, 100.0, 0.0)
+    """Highest north, east and down a target may have, in metres from the start-up position (down 0: never
+    below the start-up height)."""
+    setpoint_hz: float = 10.0
+    """Rate of the setpoint stream; PX4 needs more than 2 Hz."""
+    heartbeat_hz: float = 1.0
+    """Rate of the gateway's own HEARTBEAT."""
+    telemetry_hz: float = 10.0
+    """Rate of the telemetry callback and of the failsafe checks."""
+    prestream_s: float = 1.5
+    """Seconds of setpoints at the current position before asking for OFFBOARD (PX4 needs more than 1 s)."""
+    connect_timeout_s: float = 10.0
+    """Longest wait for the autopilot's first HEARTBEAT and first LOCAL_POSITION_NED."""
+    ack_timeout_s: float = 1.0
+    """Longest wait for the COMMAND_ACK of one command."""
+    command_retries: int = 3
+    """Times a command is sent again after an ack timeout or TEMPORARILY_REJECTED."""
+    retry_delay_s: float = 0.5
+    """Wait before sending again a command the autopilot TEMPORARILY_REJECTED."""
+    climb_timeout_s: float = 30.0
+    """Longest wait to reach the mission altitude."""
+    arrival_tolerance_m: float = 0.3
+    """Distance from the climb target that counts as arrived."""
+    action_timeout_s: float = 2.0
+    """Seconds without an action after which the UAV holds (the last target keeps streaming)."""
+    land_after_s: float = 30.0
+    """Seconds without an action after which the gateway commands a landing."""
+    link_lost_s: float = 3.0
+    """Seconds without an autopilot HEARTBEAT after which the gateway stops sending and reports the link lost."""
+
+    def __post_init__(self) -> None:
+        check_int("uav", self.uav, 0, 9999)
+        if not isinstance(self.mavlink_url, str) or not self.mavlink_url:
+            raise ValueError(f"mavlink_url={self.mavlink_url!r} is malformed: a pymavlink connection string is allowed")
+        check_int("baud", self.baud, 1, 20_000_000)
+        check_int("sysid", self.sysid, 1, 255)
+        check_int("compid", self.compid, 1, 255)
+        check_int("autopilot_sysid", self.autopilot_sysid, 0, 255)
+        check_int("autopilot_compid", self.autopilot_compid, 1, 255)
+        if (self.sysid, self.compid) == (self.autopilot_sysid or 1, self.autopilot_compid):
+            raise ValueError(
+                f"sysid/compid={self.sysid}/{self.compid} are the autopilot's: PX4 ignores commands from its own ids"
+            )
+        check_int("command_retries", self.command_retries, 0, 100)
+        check_non_negative("retry_delay_s", self.retry_delay_s)
+        if not isinstance(self.hold_yaw, bool):
+            raise ValueError(f"hold_yaw={self.hold_yaw!r} is malformed: true or false is allowed")
+        for name in (
+            "step_horizontal_m",
+            "step_vertical_m",
+            "mission_altitude_m",
+            "heartbeat_hz",
+            "telemetry_hz",
+            "prestream_s",
+            "connect_timeout_s",
+            "ack_timeout_s",
+            "climb_timeout_s",
+            "arrival_tolerance_m",
+            "action_timeout_s",
+            "land_after_s",
+            "link_lost_s",
+        ):
+            check_positive(name, getattr(self, name))
+        check_positive("setpoint_hz", self.setpoint_hz)
+        if self.setpoint_hz <= 2.0:
+            raise ValueError(f"setpoint_hz={self.setpoint_hz!r} is out of range: PX4 needs more than 2 Hz")
+        if self.land_after_s <= self.action_timeout_s:
+            raise ValueError(
+                f"land_after_s={self.land_after_s!r} is out of range: more than action_timeout_s="
+                f"{self.action_timeout_s} is allowed (hold first, then land)"
+            )
+        lo = check_vector("geofence_min_ned_m", self.geofence_min_ned_m)
+        hi = check_vector("geofence_max_ned_m", self.geofence_max_ned_m)
+        object.__setattr__(self, "geofence_min_ned_m", lo)
+        object.__setattr__(self, "geofence_max_ned_m", hi)
+        if not all(a <= 0.0 <= b and a < b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError(
+                f"geofence {lo}..{hi} is out of range: a box around the start-up position (min <= 0 <= max) is allowed"
+            )
+        if -self.mission_altitude_m < lo[2]:
+            raise ValueError(
+                f"mission_altitude_m={self.mission_altitude_m!r} is out of range: the geofence allows "
+                f"{-lo[2]} m above the start-up position"
+            )
+
+    @property
+    def type_mask(self) -> int:
+        """SET_POSITION_TARGET_LOCAL_NED type mask: position and yaw (2552) or position only (3576)."""
+        return px4.TYPE_MASK_POSITION_YAW if self.hold_yaw else px4.TYPE_MASK_POSITION
+
+    @property
+    def action_deltas_ned(self) -> tuple[Vector, ...]:
+        """Displacement of each action in local NED."""
+        return tuple(world_to_ned(d) for d in action_deltas_world(self.step_horizontal_m, self.step_vertical_m))
+
+    @classmethod
+    def from_toml(cls, path: str | Path, **overrides: Any) -> GatewayConfig:
+        return config_from_toml(cls, path, **overrides)
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What the gateway knows of its UAV at one moment; the Zenoh layer publishes it on ``uav/<I>/telemetry``."""
+
+    uav: int
+    status: str
+    """One of STATUSES."""
+    armed: bool
+    mode: str
+    """The autopilot's mode as pymavlink names it ('OFFBOARD', 'LOITER', 'LAND', ...); '' before a HEARTBEAT."""
+    position_ned_m: Vector | None
+    """Last LOCAL_POSITION_NED."""
+    target_ned_m: Vector | None
+    """Target being streamed (or last streamed)."""
+    offset_world_m: Vector | None
+    """Position minus the start-up position, in world axes (x east, y north, z up)."""
+    last_step: int | None
+    """Step of the last applied action."""
+    counters: dict[str, int]
+    error: str | None
+    """Why the gateway stopped or what last went wrong."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class Gateway:
+    """MAVLink side of one UAV's gateway; ``start()`` flies it to the mission altitude, then ``on_action`` steers."""
+
+    def __init__(self, config: GatewayConfig, on_telemetry: Callable[[Telemetry], None] | None = None) -> None:
+        self.config = config
+        self._on_telemetry = on_telemetry
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._send_lock = threading.Lock()
+        self._command_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._acks: queue.Queue[tuple[int, int]] = queue.Queue()
+        self._conn: Any = None
+        self._boot = time.monotonic()
+        self._status = "starting"
+        self._error: str | None = None
+        self._autopilot: tuple[int, int] | None = None
+        self._autopilot_kind = 0
+        self._armed = False
+        self._mode = ""
+        self._last_heartbeat_at: float | None = None
+        self._position: Vector | None = None
+        self._home: Vector | None = None
+        self._target: Vector | None = None
+        self._streaming = False
+        self._sending = True
+        self._quiet_since = 0.0
+        self._last_step: int | None = None
+        self._counters = dict.fromkeys(COUNTERS, 0)
+        self._callback_failed_once = False
+
+    # ----------------------------------------------------------------- life cycle
+
+    def start(self) -> None:
+        """Open the link and run the start-up sequence up to the mission altitude; GatewayError if it cannot."""
+        if self._conn is not None:
+            raise RuntimeError("the gateway is already started")
+        cfg = self.config
+        try:
+            self._conn = mavutil.mavlink_connection(
+                cfg.mavlink_url, baud=cfg.baud, source_system=cfg.sysid, source_component=cfg.compid
+            )
+        except (OSError, ValueError) as exc:
+            raise GatewayError(f"cannot open the MAVLink link {cfg.mavlink_url!r}: {exc}") from exc
+        for name, target in (("read", self._read_loop), ("stream", self._stream_loop), ("watch", self._watch_loop)):
+            thread = threading.Thread(target=target, name=f"gateway-{cfg.uav}-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        try:
+            self._start_up()
+        except GatewayError as exc:
+            with self._changed:
+                if self._status not in FINAL_STATUSES:
+                    self._status, self._error = "failed", str(exc)
+            log.error("gateway %d: %s", cfg.uav, exc)
+            self._shut_down()
+            raise
+
+    def run(self, stop: threading.Event) -> Telemetry:
+        """``start()``, then fly until landed, link lost or failed, or until ``stop`` is set; then ``stop()``.
+        The last telemetry; GatewayError if the start-up fails."""
+        try:
+            self.start()
+            while self.wait_until_done(timeout=STOP_POLL_S) not in FINAL_STATUSES and not stop.is_set():
+                continue
+        finally:
+            self.stop()
+        return self.telemetry()
+
+    def stop(self) -> None:
+        """Stop the threads and close the link, without landing (PX4 then holds after COM_OF_LOSS_T); idempotent."""
+        with self._changed:
+            if self._status not in FINAL_STATUSES:
+                self._status = "stopped"
+            self._changed.notify_all()
+        self._shut_down()
+
+    def __enter__(self) -> Gateway:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def wait_until_done(self, timeout: float | None = None) -> str:
+        """Block until the gateway has landed, lost its link, failed or been stopped; the status (or the current one
+        when ``timeout`` runs out)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._changed:
+            while self._status not in FINAL_STATUSES:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    break
+                self._changed.wait(remaining)
+            return self._status
+
+    # ----------------------------------------------------------------- the action side
+
+    def on_action(self, step: object, action: object) -> bool:
+        """Move the target by one discrete action (0 up .. 6 hover) for ``step``; False if dropped (and counted)."""
+        if not (_is_int(action) and 0 <= action < len(ACTION_NAMES) and _is_int(step) and step >= 0):
+            with self._lock:
+                self._counters["actions_bad"] += 1
+            log.debug("gateway %d: dropped bad action %r for step %r", self.config.uav, action, step)
+            return False
+        with self._changed:
+            if self._status not in ("flying", "hold") or self._target is None:
+                self._counters["actions_not_flying"] += 1
+                return False
+            delta = self.config.action_deltas_ned[int(action)]
+            self._set_target(tuple(t + d for t, d in zip(self._target, delta, strict=True)))
+            if self._status == "hold":
+                log.info("gateway %d: actions again, leaving hold", self.config.uav)
+            self._status = "flying"
+            self._quiet_since = time.monotonic()
+            self._last_step = int(step)
+            self._counters["actions_applied"] += 1
+            self._changed.notify_all()
+        return True
+
+    def land(self) -> None:
+        """Command NAV_LAND now and stop streaming once PX4 accepts; GatewayError if it does not."""
+        with self._lock:
+            if self._status not in ("flying", "hold"):
+                raise GatewayError(f"cannot land while {self._status}")
+        self._command(MAV.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, 0, 0, 0, what="NAV_LAND")
+        with self._changed:
+            self._counters["landings_commanded"] += 1
+            self._streaming = False
+            if self._status in ("flying", "hold"):
+                self._status = "landing"
+            self._changed.notify_all()
+
+    def telemetry(self) -> Telemetry:
+        with self._lock:
+            offset = None
+            if self._position is not None and self._home is not None:
+                offset = ned_to_world(tuple(p - h for p, h in zip(self._position, self._home, strict=True)))
+            return Telemetry(
+                uav=self.config.uav,
+                status=self._status,
+                armed=self._armed,
+                mode=self._mode,
+                position_ned_m=self._position,
+                target_ned_m=self._target,
+                offset_world_m=offset,
+                last_step=self._last_step,
+                counters=dict(self._counters),
+                error=self._error,
+            )
+
+    # ----------------------------------------------------------------- start-up
+
+    def _start_up(self) -> None:
+        cfg = self.config
+        self._wait(
+            lambda: self._autopilot is not None,
+            cfg.connect_timeout_s,
+            f"no autopilot HEARTBEAT on {cfg.mavlink_url} within {cfg.connect_timeout_s:g} s",
+        )
+        with self._lock:
+            autopilot, kind = self._autopilot, self._autopilot_kind
+        if kind != MAV.MAV_AUTOPILOT_PX4:
+            name = MAV.enums["MAV_AUTOPILOT"][kind].name if kind in MAV.enums["MAV_AUTOPILOT"] else str(kind)
+            raise GatewayError(f"the autopilot {autopilot[0]}/{autopilot[1]} is {name}, not PX4: only PX4 is supported")
+        if autopilot == (cfg.sysid, cfg.compid):
+            raise GatewayError(f"the autopilot uses the gateway's own ids {cfg.sysid}/{cfg.compid}: change --sysid")
+        log.info("gateway %d: autopilot %d/%d heard", cfg.uav, *autopilot)
+        self._wait(
+            lambda: self._position is not None,
+            cfg.connect_timeout_s,
+            f"no LOCAL_POSITION_NED from the autopilot within {cfg.connect_timeout_s:g} s (no position estimate?)",
+        )
+        with self._changed:
+            self._home = self._position
+            self._set_target(self._home)
+            self._streaming = True
+        self._wait(lambda: False, cfg.prestream_s)
+        # Only the custom-mode flag in param1: PX4 reads no other bit now, and older releases also took its armed
+        # and HIL bits as requests, which must not change here.
+        self._command(
+            MAV.MAV_CMD_DO_SET_MODE,
+            MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            OFFBOARD.main,
+            OFFBOARD.sub,
+            what="DO_SET_MODE OFFBOARD",
+        )
+        self._command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arm (COMPONENT_ARM_DISARM 1)")
+        with self._changed:
+            climb = world_to_ned((0.0, 0.0, cfg.mission_altitude_m))
+            self._set_target(tuple(h + c for h, c in zip(self._home, climb, strict=True)))
+        self._wait(
+            lambda: math.dist(self._position, self._target) <= cfg.arrival_tolerance_m,
+            cfg.climb_timeout_s,
+            f"did not reach the mission altitude ({cfg.mission_altitude_m:g} m) within {cfg.climb_timeout_s:g} s",
+        )
+        with self._changed:
+            self._status = "flying"
+            self._quiet_since = time.monotonic()
+            self._changed.notify_all()
+        log.info("gateway %d: at %g m in OFFBOARD, following actions", cfg.uav, cfg.mission_altitude_m)
+
+    def _wait(self, predicate: Callable[[], bool], timeout: float, failure: str | None = None) -> None:
+        """Wait, holding the lock between checks, until ``predicate()``; on timeout raise ``failure`` (or return if
+        None); raise at once if the link is lost or the gateway stopped."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while not predicate():
+                if self._status in FINAL_STATUSES:
+                    raise GatewayError(self._error or f"gateway {self._status}")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    if failure is None:
+                        return
+                    raise GatewayError(failure)
+                self._changed.wait(remaining)
+
+    # ----------------------------------------------------------------- commands
+
+    def _command(self, command: int, *params: float, what: str) -> None:
+        """Send COMMAND_LONG and wait for its ACK, resending on timeout or TEMPORARILY_REJECTED up to
+        ``command_retries`` times; GatewayError on any other result or when the tries run out."""
+        cfg = self.config
+        params7 = (tuple(float(p) for p in params) + (0.0,) * 7)[:7]
+        tries = 1 + cfg.command_retries
+        with self._command_lock:
+            last = ""
+            for attempt in range(tries):
+                with self._lock:
+                    if self._status in FINAL_STATUSES:
+                        raise GatewayError(f"{what}: {self._error or 'gateway ' + self._status}")
+                    target = self._autopilot
+                _drain(self._acks)
+                with self._send_lock:
+                    # The confirmation field counts resends, as the MAVLink command protocol asks.
+                    self._conn.mav.command_long_send(target[0], target[1], command, min(attempt, 255), *params7)
+                result = self._await_ack(command)
+                if result == MAV.MAV_RESULT_ACCEPTED:
+                    log.info("gateway %d: %s accepted", cfg.uav, what)
+                    return
+                if result is None:
+                    with self._lock:
+                        self._counters["ack_timeouts"] += 1
+                    last = f"no COMMAND_ACK within {cfg.ack_timeout_s:g} s"
+                elif result == MAV.MAV_RESULT_TEMPORARILY_REJECTED:
+                    last = px4.result_name(result)
+                else:
+                    raise GatewayError(f"{what} refused by the autopilot: {px4.result_name(result)}")
+                if attempt + 1 < tries:
+                    with self._lock:
+                        self._counters["command_retries"] += 1
+                    log.warning("gateway %d: %s: %s, trying again (%d/%d)", cfg.uav, what, last, attempt + 2, tries)
+                    if result is not None:
+                        self._wait(lambda: False, cfg.retry_delay_s)
+            raise GatewayError(f"{what} failed after {tries} tries: {last}")
+
+    def _await_ack(self, command: int) -> int | None:
+        deadline = time.monotonic() + self.config.ack_timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                acked, result = self._acks.get(timeout=remaining)
+            except queue.Empty:
+                return None
+            if acked != command:
+                continue
+            if result == MAV.MAV_RESULT_IN_PROGRESS:
+                deadline = time.monotonic() + self.config.ack_timeout_s
+                continue
+            return result
+        return None
+
+    # ----------------------------------------------------------------- targets
+
+    def _set_target(self, ned: Vector) -> None:
+        """Make ``ned`` the streamed target, clamped into the geofence (caller holds the lock)."""
+        lo = tuple(h + m for h, m in zip(self._home, self.config.geofence_min_ned_m, strict=True))
+        hi = tuple(h + m for h, m in zip(self._home, self.config.geofence_max_ned_m, strict=True))
+        clamped = tuple(min(max(v, a), b) for v, a, b in zip(ned, lo, hi, strict=True))
+        if clamped != tuple(ned):
+            self._counters["geofence_clamped"] += 1
+            log.warning("gateway %d: target %s is outside the geofence: clamped to %s", self.config.uav, ned, clamped)
+        self._target = clamped
+
+    # ----------------------------------------------------------------- threads
+
+    def _read_loop(self) -> None:
+        conn = self._conn
+        kinds = ["HEARTBEAT", "LOCAL_POSITION_NED", "COMMAND_ACK"]
+        while not self._stop.is_set():
+            try:
+                msg = conn.recv_match(type=kinds, blocking=True, timeout=READ_POLL_S)
+            except OSError as exc:
+                self._lose_link(f"MAVLink link error: {exc}")
+                return
+            if msg is not None:
+                self._on_message(msg, conn)
+
+    def _on_message(self, msg: Any, conn: Any) -> None:
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        kind = msg.get_type()
+        with self._changed:
+            if kind == "HEARTBEAT":
+                if self._autopilot is None and self._is_autopilot(msg, source, conn):
+                    self._autopilot = source
+                if source != self._autopilot:
+                    return
+                self._autopilot_kind = msg.autopilot
+                self._armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+                self._mode = px4.mode_name(msg.base_mode, msg.custom_mode)
+                self._last_heartbeat_at = time.monotonic()
+            elif source != self._autopilot:
+                return
+            elif kind == "LOCAL_POSITION_NED":
+                position = (msg.x, msg.y, msg.z)
+                if all(math.isfinite(v) for v in position):
+                    self._position = position
+                else:
+                    # No estimate yet: a NaN home or target would make every setpoint invalid to PX4.
+                    self._counters["positions_invalid"] += 1
+            elif getattr(msg, "target_system", 0) in (0, self.config.sysid):
+                # A MAVLink 2 ack names its requester: one meant for another component on the link is not ours.
+                self._acks.put((msg.command, msg.result))
+            self._changed.notify_all()
+
+    def _is_autopilot(self, msg: Any, source: tuple[int, int], conn: Any) -> bool:
+        cfg = self.config
+        wanted_system = cfg.autopilot_sysid in (0, source[0])
+        return conn.probably_vehicle_heartbeat(msg) and wanted_system and source[1] == cfg.autopilot_compid
+
+    def _stream_loop(self) -> None:
+        cfg = self.config
+        period_setpoint, period_heartbeat = 1.0 / cfg.setpoint_hz, 1.0 / cfg.heartbeat_hz
+        next_setpoint = next_heartbeat = time.monotonic()
+        while not self._stop.wait(max(0.0, min(next_setpoint, next_heartbeat) - time.monotonic())):
+            now = time.monotonic()
+            with self._lock:
+                sending, autopilot = self._sending, self._autopilot
+                target = self._target if self._streaming else None
+            if now >= next_heartbeat:
+                if sending:
+                    self._send_heartbeat()
+                next_heartbeat = px4.next_tick(next_heartbeat, period_heartbeat, now)
+            if now >= next_setpoint:
+                if sending and target is not None and autopilot is not None:
+                    self._send_setpoint(autopilot, target, now)
+                next_setpoint = px4.next_tick(next_setpoint, period_setpoint, now)
+
+    def _send_heartbeat(self) -> None:
+        with self._send_lock:
+            self._conn.mav.heartbeat_send(
+                MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE
+            )
+
+    def _send_setpoint(self, autopilot: tuple[int, int], target: Vector, now: float) -> None:
+        yaw = HOLD_YAW_RAD if self.config.hold_yaw else 0.0
+        boot_ms = px4.time_boot_ms(self._boot, now)
+        unused = (0.0, 0.0, 0.0)  # velocity and acceleration: the type mask tells PX4 to ignore them
+        with self._send_lock:
+            self._conn.mav.set_position_target_local_ned_send(
+                boot_ms, *autopilot, MAV.MAV_FRAME_LOCAL_NED, self.config.type_mask, *target, *unused, *unused, yaw, 0.0
+            )
+        with self._lock:
+            self._counters["setpoints_sent"] += 1
+
+    def _watch_loop(self) -> None:
+        cfg = self.config
+        while not self._stop.wait(1.0 / cfg.telemetry_hz):
+            now = time.monotonic()
+            land_reason = None
+            with self._changed:
+                heard = self._last_heartbeat_at
+                if self._status not in FINAL_STATUSES and heard is not None and now - heard > cfg.link_lost_s:
+                    self._lose_link_locked(f"autopilot HEARTBEAT lost for {now - heard:.1f} s: stopped sending")
+                elif self._status in ("flying", "hold"):
+                    quiet = now - self._quiet_since
+                    if quiet > cfg.land_after_s:
+                        land_reason = f"no action for {quiet:.1f} s"
+                    elif self._status == "flying" and quiet > cfg.action_timeout_s:
+                        self._status = "hold"
+                        self._counters["holds"] += 1
+                        log.warning("gateway %d: no action for %.1f s: holding", cfg.uav, quiet)
+                        self._changed.notify_all()
+                elif self._status == "landing" and not self._armed:
+                    self._status = "landed"
+                    log.info("gateway %d: landed and disarmed", cfg.uav)
+                    self._changed.notify_all()
+            if land_reason is not None:
+                self._failsafe_land(land_reason)
+            self._publish()
+
+    def _failsafe_land(self, reason: str) -> None:
+        log.warning("gateway %d: %s: landing", self.config.uav, reason)
+        try:
+            self.land()
+        except GatewayError as exc:
+            with self._changed:
+                self._error = str(exc)
+                # Keep holding, and try again after another land_after_s.
+                self._quiet_since = time.monotonic()
+            log.error("gateway %d: %s", self.config.uav, exc)
+
+    def _publish(self) -> None:
+        if self._on_telemetry is None:
+            return
+        try:
+            self._on_telemetry(self.telemetry())
+        except Exception:
+            with self._lock:
+                self._counters["telemetry_callback_errors"] += 1
+            # The failsafes must outlive a broken publisher; its traceback once is enough.
+            if not self._callback_failed_once:
+                self._callback_failed_once = True
+                log.exception("gateway %d: telemetry callback failed", self.config.uav)
+
+    def _lose_link(self, why: str) -> None:
+        with self._changed:
+            self._lose_link_locked(why)
+
+    def _lose_link_locked(self, why: str) -> None:
+        if self._status in FINAL_STATUSES:
+            return
+        self._status, self._error, self._sending = "link_lost", why, False
+        self._counters["link_losses"] += 1
+        log.error("gateway %d: %s", self.config.uav, why)
+        self._changed.notify_all()
+
+    def _shut_down(self) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            if thread is not threading.current_thread():
+                thread.join(timeout=5.0)
+        self._threads.clear()
+        if self._conn is not None:
+            self._conn.close()
+
+
+def _is_int(value: object) -> bool:
+    """An integer (numpy's included) and not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _drain(acks: queue.Queue) -> None:
+    """Forget acks that came after their command's wait ended."""
+    while True:
+        try:
+            acks.get_nowait()
+        except queue.Empty:
+            return

@@ -1,0 +1,63 @@
+"""The gateway's Zenoh side: UAV i's actions in from ``swarm/<run>/uav/<i>/action``, its telemetry out on
+``swarm/<run>/uav/<i>/telemetry``, as the router identity ``gateway<i>`` (which may do nothing else).
+
+Actions are decoded by the project's codec (``swarm.codec.action_intake``): malformed and stale messages are
+dropped and counted there, out-of-range ones by the Gateway. Telemetry is a JSON message of kind ``telemetry``
+whose body is ``Telemetry.to_dict()`` plus the intake's counts under ``action_intake``.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from deploy.gateway import Gateway, GatewayConfig, Telemetry
+from swarm.acl import gateway_role
+from swarm.codec import Action, Intake, action_intake, encode_json_message
+from swarm.fabric import open_session
+from swarm.keyspace import action_key, telemetry_key
+
+TELEMETRY_KIND = "telemetry"
+
+
+def run_gateway(
+    config: GatewayConfig, *, run: str, connect: Sequence[str], creds_dir: Path, stop: threading.Event
+) -> Telemetry:
+    """Fly UAV ``config.uav`` from its agent's actions until it lands, loses its link or ``stop`` is set.
+
+    Raises GatewayError when the start-up fails, ConnectionError when no router accepts the session,
+    FileNotFoundError or ValueError for missing or bad credentials. Returns the last telemetry.
+    """
+    uav = config.uav
+    intake = action_intake(run)
+    with (
+        open_session(gateway_role(uav), run, connect, creds_dir) as session,
+        session.declare_publisher(telemetry_key(run, uav)) as publisher,
+    ):
+
+        def publish(telemetry: Telemetry) -> None:
+            publisher.put(encode_json_message(run, TELEMETRY_KIND, telemetry_body(telemetry, intake)))
+
+        gateway = Gateway(config, on_telemetry=publish)
+
+        def steer(action: Action) -> None:
+            gateway.on_action(action.step, action.action)
+
+        with session.declare_subscriber(action_key(run, uav), intake.callback(steer)):
+            return gateway.run(stop)
+
+
+def telemetry_body(telemetry: Telemetry, intake: Intake[Action]) -> dict[str, Any]:
+    """The JSON body published on the telemetry key."""
+    counts = intake.counts
+    return {
+        **telemetry.to_dict(),
+        "action_intake": {
+            "accepted": counts.accepted,
+            "stale": counts.stale,
+            "malformed": dict(counts.malformed),
+            "restarts": counts.restarts,
+        },
+    }

@@ -1,0 +1,166 @@
+"""`swarm gateway` and `swarm px4-emulator`: one UAV flown by PX4 over MAVLink, and a PX4 stand-in for tests."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from swarm.fabric import DEFAULT_ENDPOINT
+
+if TYPE_CHECKING:
+    from deploy.gateway import GatewayConfig, Telemetry
+
+URL_HELP = (
+    "pymavlink connection string: udpin:0.0.0.0:14540 (listen), udpout:HOST:PORT (send first), tcp:HOST:PORT, "
+    "or a serial device such as /dev/ttyACM0"
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    gateway = subparsers.add_parser(
+        "gateway",
+        help="fly one UAV's actions with PX4 over MAVLink (offboard position setpoints)",
+        description=(
+            "The MAVLink gateway of one UAV: waits for the autopilot, streams setpoints, switches PX4 to OFFBOARD, "
+            "arms, climbs to the mission altitude, then turns each action of uav/<I>/action into an absolute local "
+            "NED target (4 m front/back/left/right, 1.6 m up/down; world x east, y north, z up). Holds when "
+            "actions stop, lands after --land-after seconds, stops sending if the autopilot falls silent. With "
+            "--run it joins the run's Zenoh router as gateway<I>; without, it flies the MAVLink side only (take "
+            "off, hold, land). Exit status 0 once landed or stopped by a signal, 1 on failure or a lost link."
+        ),
+    )
+    gateway.add_argument("--uav", type=int, required=True, help="index of the UAV this gateway flies")
+    gateway.add_argument("--mavlink", required=True, metavar="URL", help=URL_HELP)
+    gateway.add_argument("--baud", type=int, help="serial baud rate, for a serial device (default 57600)")
+    gateway.add_argument("--sysid", type=int, help="the gateway's own MAVLink system id (default 255)")
+    gateway.add_argument("--compid", type=int, help="the gateway's own MAVLink component id (default 191)")
+    gateway.add_argument("--autopilot-sysid", type=int, help="the autopilot's system id (default 0: first heard)")
+    gateway.add_argument("--altitude", type=float, help="mission altitude above the start, metres (default 10)")
+    gateway.add_argument("--action-timeout", type=float, help="seconds without an action before holding (default 2)")
+    gateway.add_argument("--land-after", type=float, help="seconds without an action before landing (default 30)")
+    gateway.add_argument("--config", type=Path, help="TOML file of GatewayConfig fields; flags override it")
+    gateway.add_argument("--run", help="run name: join its Zenoh router as gateway<I> (MAVLink side only without)")
+    gateway.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help=f"router endpoint, repeatable ({DEFAULT_ENDPOINT})"
+    )
+    gateway.add_argument("--creds-dir", type=Path, help="credentials folder of the run (default runs/RUN/creds)")
+    gateway.set_defaults(handler=_gateway)
+
+    emulator = subparsers.add_parser(
+        "px4-emulator",
+        help="a MAVLink vehicle that behaves as PX4 does (offboard rules, modes, acks), for tests and demos",
+        description=(
+            "Runs one emulated PX4 vehicle: heartbeats with PX4 custom modes, LOCAL_POSITION_NED at 50 Hz, a "
+            "COMMAND_ACK for every command, OFFBOARD only after more than 1 s of setpoints, LOCAL_NED and "
+            "BODY_NED frames only, Hold after 1 s without setpoints, AUTO.LAND. Stops on SIGINT or SIGTERM."
+        ),
+    )
+    emulator.add_argument("--mavlink", required=True, metavar="URL", help=URL_HELP)
+    emulator.add_argument("--sysid", type=int, help="its MAVLink system id (default 1)")
+    emulator.add_argument("--compid", type=int, help="its MAVLink component id (default 1)")
+    emulator.add_argument("--speed", type=float, help="largest horizontal speed, m/s (default 5)")
+    emulator.add_argument("--climb", type=float, help="largest vertical speed, m/s (default 3)")
+    emulator.add_argument("--land-speed", type=float, help="descent speed in AUTO.LAND, m/s (default 0.7)")
+    emulator.add_argument("--start", type=float, nargs=3, metavar=("N", "E", "D"), help="start position, local NED m")
+    emulator.add_argument("--reject-commands", type=int, metavar="K", help="answer the first K commands rejected")
+    emulator.add_argument("--config", type=Path, help="TOML file of EmulatorConfig fields; flags override it")
+    emulator.set_defaults(handler=_emulator)
+
+
+def _gateway(args: argparse.Namespace) -> int:
+    from deploy.gateway import GatewayConfig, GatewayError
+
+    if args.run is None and (args.connect or args.creds_dir):
+        raise ValueError("--connect and --creds-dir need --run")
+    overrides = _given(
+        uav=args.uav,
+        mavlink_url=args.mavlink,
+        baud=args.baud,
+        sysid=args.sysid,
+        compid=args.compid,
+        autopilot_sysid=args.autopilot_sysid,
+        mission_altitude_m=args.altitude,
+        action_timeout_s=args.action_timeout,
+        land_after_s=args.land_after,
+    )
+    config = GatewayConfig.from_toml(args.config, **overrides) if args.config else GatewayConfig(**overrides)
+    _log_to_stderr()
+    stop = threading.Event()
+    try:
+        with _on_signals(lambda *_: stop.set()):
+            final = _fly(config, args, stop)
+    except (GatewayError, ConnectionError) as exc:
+        print(f"swarm gateway: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"gateway {config.uav}: {final.status}" + (f" ({final.error})" if final.error else ""), flush=True)
+    return 0 if final.status in ("landed", "stopped") else 1
+
+
+def _fly(config: GatewayConfig, args: argparse.Namespace, stop: threading.Event) -> Telemetry:
+    if args.run is None:
+        from deploy.gateway import Gateway
+
+        print(f"gateway {config.uav}: MAVLink side only: no action source, it will hold and land", flush=True)
+        return Gateway(config).run(stop)
+    from deploy.gateway_zenoh import run_gateway
+
+    return run_gateway(
+        config,
+        run=args.run,
+        connect=args.connect or [DEFAULT_ENDPOINT],
+        creds_dir=args.creds_dir or Path("runs") / args.run / "creds",
+        stop=stop,
+    )
+
+
+def _emulator(args: argparse.Namespace) -> int:
+    from deploy.px4_emulator import EmulatorConfig, Px4Emulator
+
+    overrides = _given(
+        mavlink_url=args.mavlink,
+        sysid=args.sysid,
+        compid=args.compid,
+        speed_mps=args.speed,
+        climb_mps=args.climb,
+        land_mps=args.land_speed,
+        start_ned_m=tuple(args.start) if args.start else None,
+        reject_commands=args.reject_commands,
+    )
+    config = EmulatorConfig.from_toml(args.config, **overrides) if args.config else EmulatorConfig(**overrides)
+    _log_to_stderr()
+    vehicle = Px4Emulator(config)
+    try:
+        with _on_signals(lambda *_: vehicle.stop()):
+            print(f"px4-emulator {config.sysid}/{config.compid} on {config.mavlink_url}", flush=True)
+            vehicle.run()
+    except OSError as exc:
+        print(f"swarm px4-emulator: error: cannot open {config.mavlink_url!r}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _given(**values: Any) -> dict[str, Any]:
+    """The flags the user gave (argparse leaves the others None), so the config's defaults stay in one place."""
+    return {name: value for name, value in values.items() if value is not None}
+
+
+def _log_to_stderr() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+@contextlib.contextmanager
+def _on_signals(handler: Callable[..., None]) -> Iterator[None]:
+    """SIGINT and SIGTERM call ``handler`` (a clean stop) inside the block; the previous handlers come back after."""
+    previous = {signum: signal.signal(signum, handler) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)
