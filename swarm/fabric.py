@@ -1,0 +1,85 @@
+"""Zenoh configurations of the router and of its clients, and opening a session as a role.
+
+Every process other than the router is a Zenoh client of one router: it never listens and never
+meets another process directly, so all its traffic passes the router's access control.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from swarm.credentials import Credentials, load_credentials
+
+if TYPE_CHECKING:
+    import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where the router listens and clients connect unless told otherwise (loopback: a single host)."""
+
+
+def _endpoints(endpoints: Sequence[str]) -> list[str]:
+    if isinstance(endpoints, str) or not endpoints:
+        raise ValueError(f"expected a non-empty list of endpoints, got {endpoints!r}")
+    for endpoint in endpoints:
+        protocol, _, address = endpoint.partition("/")
+        if not protocol or not address:
+            raise ValueError(f"endpoint {endpoint!r} is not of the form PROTOCOL/ADDRESS, e.g. {DEFAULT_ENDPOINT}")
+    return list(endpoints)
+
+
+def router_config(*, listen: Sequence[str], dictionary_file: Path, access_control: Mapping[str, Any]) -> dict[str, Any]:
+    """Settings of the router: listens, authenticates every client by user/password, applies the ACL."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": _endpoints(listen)},
+        "connect": {"endpoints": []},
+        # No multicast discovery and no gossip: the router never introduces two sessions to each other,
+        # so no pair of processes can open a link that bypasses the access control.
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(Path(dictionary_file).resolve())}}},
+        "access_control": dict(access_control),
+    }
+
+
+def client_config(*, connect: Sequence[str], credentials: Credentials) -> dict[str, Any]:
+    """Settings of a process that joins the router as ``credentials.role``."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": _endpoints(connect)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": credentials.user, "password": credentials.password}}},
+    }
+
+
+def zenoh_config(settings: Mapping[str, Any]) -> zenoh.Config:
+    """A zenoh.Config from settings; raises ValueError where Zenoh refuses them."""
+    import zenoh  # here, not at the top, so that the command line can build settings without loading Zenoh
+
+    try:
+        return zenoh.Config.from_json5(json.dumps(settings))
+    except zenoh.ZError as exc:
+        raise ValueError(f"invalid Zenoh configuration: {exc}") from None
+
+
+def open_client(settings: Mapping[str, Any]) -> zenoh.Session:
+    """Open a client session; raises ConnectionError if no router accepts it (unreachable or refused)."""
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as exc:
+        endpoints = ", ".join(settings["connect"]["endpoints"])
+        raise ConnectionError(f"no router at {endpoints} accepted the session: {exc}") from None
+
+
+def open_session(role: str, run: str, connect: Sequence[str], creds_dir: Path) -> zenoh.Session:
+    """Open a Zenoh client session for ``role`` of ``run`` with its credentials from ``creds_dir``.
+
+    Raises FileNotFoundError or ValueError for missing or bad credentials, ConnectionError when the
+    router is unreachable or refuses them. Close the session (``with`` or ``close()``) when done.
+    """
+    credentials = load_credentials(creds_dir, role, run)
+    return open_client(client_config(connect=connect, credentials=credentials))
