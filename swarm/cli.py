@@ -17,6 +17,12 @@ from swarm import __version__
 COMMAND_MODULES = (
     "swarm.commands.world_cmd",
     "swarm.commands.bench_cmd",
+    "swarm.commands.training_cmd",
+    "swarm.commands.router_cmd",
+    "swarm.commands.deploy_cmd",
+    "swarm.commands.agent_cmd",
+    "swarm.commands.launch_cmd",
+    "swarm.commands.record_cmd",
 )
 
 

@@ -5,7 +5,8 @@ Binary messages (observations, actions), all little-endian::
     envelope  magic "SWRM" (4s) | version (B) | message type (B) | body length (I)     10 bytes
     crc32     CRC-32 of the envelope and the body (I)                                   4 bytes
     body      observation: stream (I) episode (I) step (I) sequence (Q) reward (d) flags (B)
-                           height (H) width (H) channels (B) run length (B) | run | frame (uint8, HWC)
+                           height (H) width (H) channels (B) run length (B) run step (Q)
+                           | run | frame (uint8, HWC)
               action:      stream (I) episode (I) step (I) sequence (Q) action (B) run length (B) | run
 
 ``stream`` is picked at random by a sender when it starts, so a receiver can tell a restarted sender,
@@ -43,7 +44,7 @@ OBSERVATION_SHAPE = (84, 84, 3)
 _ENVELOPE = struct.Struct("<4sBBI")
 _CRC = struct.Struct("<I")
 _HEADER_SIZE = _ENVELOPE.size + _CRC.size
-_OBSERVATION = struct.Struct("<IIIQdBHHBB")
+_OBSERVATION = struct.Struct("<IIIQdBHHBBQ")
 _ACTION = struct.Struct("<IIIQBB")
 _TERMINATED = 0x01
 _TRUNCATED = 0x02
@@ -95,6 +96,8 @@ class Observation:
     truncated: bool
     frame: np.ndarray
     """uint8 array, height x width x channels; a decoded frame is a view of the message's buffer (no copy)."""
+    run_step: int = 0
+    """World steps taken in the run before this observation: the clock of the learners' schedules."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,8 +158,9 @@ def encode_observation(msg: Observation) -> bytes:
     if height >= 2**16 or width >= 2**16 or channels >= 2**8:
         raise ValueError(f"frame shape {frame.shape} is too large for the format")
     flags = (_TERMINATED if msg.terminated else 0) | (_TRUNCATED if msg.truncated else 0)
+    _check_uint("run_step", msg.run_step, _U64)
     fixed = _OBSERVATION.pack(
-        msg.stream, msg.episode, msg.step, msg.seq, msg.reward, flags, height, width, channels, len(run)
+        msg.stream, msg.episode, msg.step, msg.seq, msg.reward, flags, height, width, channels, len(run), msg.run_step
     )
     # A contiguous frame is handed to the join as a buffer, so its pixels are copied exactly once.
     pixels = memoryview(np.ascontiguousarray(frame)).cast("B")
@@ -214,7 +218,9 @@ def decode_observation(
     body = _open(data, MessageType.OBSERVATION)
     if len(body) < _OBSERVATION.size:
         raise DecodeError(Fault.LENGTH, f"observation body of {len(body)} bytes is too short")
-    stream, episode, step, seq, reward, flags, height, width, channels, run_length = _OBSERVATION.unpack_from(body)
+    stream, episode, step, seq, reward, flags, height, width, channels, run_length, run_step = (
+        _OBSERVATION.unpack_from(body)
+    )
     pixels = height * width * channels
     if len(body) != _OBSERVATION.size + run_length + pixels:
         raise DecodeError(Fault.LENGTH, f"body of {len(body)} bytes does not hold a {height}x{width}x{channels} frame")
@@ -238,6 +244,7 @@ def decode_observation(
         terminated=bool(flags & _TERMINATED),
         truncated=bool(flags & _TRUNCATED),
         frame=frame.reshape(height, width, channels),
+        run_step=run_step,
     )
 
 

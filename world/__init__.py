@@ -9,7 +9,7 @@ Nothing under `world/` imports torch. Start here::
 
 from world.city import City, generate_city
 from world.config import WorldConfig, list_scenarios, load_scenario
-from world.env import OUTCOMES, UavCityEnv, check_action, make_env
+from world.env import OUTCOMES, UavCityEnv, check_action, episode_seed, make_env
 from world.motion import ACTION_NAMES, HOVER, N_ACTIONS
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "UavCityEnv",
     "WorldConfig",
     "check_action",
+    "episode_seed",
     "generate_city",
     "list_scenarios",
     "load_scenario",

@@ -235,9 +235,18 @@ def check_action(action: Any, agent: str = "agent") -> int:
     return value
 
 
+def episode_seed(run_seed: int, episode: int) -> int:
+    """The world seed of episode ``episode`` of a run, independent of every other episode's.
+
+    Every runner (the in-process trainer, the world server) seeds episode k with this, so a run can
+    resume at any episode and a distributed run replays the in-process one exactly.
+    """
+    return int(np.random.SeedSequence([run_seed, episode]).generate_state(1)[0])
+
+
 def make_env(scenario: str = "s1", render_mode: str | None = None, **overrides: Any) -> UavCityEnv:
     """The world of a shipped scenario (or a scenario TOML path), with config overrides."""
     return UavCityEnv(load_scenario(scenario, **overrides), render_mode=render_mode)
 
 
-__all__ = ["UavCityEnv", "make_env", "check_action", "OUTCOMES", "HOVER"]
+__all__ = ["UavCityEnv", "make_env", "check_action", "episode_seed", "OUTCOMES", "HOVER"]

@@ -31,6 +31,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     show.add_argument("--renderer", choices=("tiny", "egl"), default="tiny", help="camera renderer")
     show.set_defaults(handler=_show)
 
+    serve = verbs.add_parser(
+        "serve",
+        help="run the world server: publish each UAV's camera on its own key, step on the agents' actions",
+        description=(
+            "Run the world server on a Zenoh router as role 'world'. Lockstep (default): publish step t to "
+            "every live UAV, wait for each present agent's action for step t (up to --lockstep-timeout-s; a "
+            "UAV without one hovers). Real time: --rate HZ steps at a fixed rate with the latest actions."
+        ),
+    )
+    serve.add_argument("--run", default="default", help="run name (second chunk of every key)")
+    serve.add_argument("--scenario", default="s1", help="scenario name or .toml path")
+    serve.add_argument("--seed", type=int, default=0, help="run seed: episode k is reset with episode_seed(seed, k)")
+    serve.add_argument("--steps", type=int, default=None, help="stop after this many world steps")
+    serve.add_argument("--episodes", type=int, default=None, help="stop after this many episodes")
+    serve.add_argument("--lockstep-timeout-s", type=float, default=5.0, help="longest wait for an action")
+    serve.add_argument("--rate", type=float, default=None, metavar="HZ", help="real time at HZ instead of lockstep")
+    serve.add_argument("--wait-agents-s", type=float, default=30.0, help="longest wait at start for the agents")
+    serve.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="router endpoint (repeatable), default tcp/127.0.0.1:7447",
+    )
+    serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
+    serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
+    serve.set_defaults(handler=_serve)
+
 
 def _list(args: argparse.Namespace) -> int:
     from world import list_scenarios, load_scenario
@@ -53,4 +81,32 @@ def _show(args: argparse.Namespace) -> int:
         env.close()
     for path in paths:
         print(path)
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from swarm.processes import install_stop_handlers
+    from world.server import ServerConfig, WorldServer
+
+    cfg = ServerConfig(
+        run=args.run,
+        scenario=args.scenario,
+        seed=args.seed,
+        steps=args.steps,
+        episodes=args.episodes,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        rate_hz=args.rate,
+        wait_agents_s=args.wait_agents_s,
+        connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
+        creds_dir=args.creds_dir,
+        trace=args.trace,
+    )
+    server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
+    install_stop_handlers(server.stop)
+    stats = server.run()
+    print(
+        f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
+        f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages",
+        flush=True,
+    )
     return 0

@@ -21,7 +21,8 @@ def frame(seed: int = 0, shape=codec.OBSERVATION_SHAPE) -> np.ndarray:
 
 def observation(**changes) -> Observation:
     fields = dict(
-        run=RUN, stream=7, episode=3, step=41, seq=1000, reward=-0.25, terminated=False, truncated=True, frame=frame()
+        run=RUN, stream=7, episode=3, step=41, seq=1000, reward=-0.25, terminated=False, truncated=True, frame=frame(),
+        run_step=123_456,
     )
     return Observation(**{**fields, **changes})
 
@@ -40,9 +41,9 @@ def reseal(data: bytes | bytearray) -> bytes:
 def test_observation_round_trip():
     msg = observation()
     data = codec.encode_observation(msg)
-    assert len(data) == 14 + 35 + len(RUN) + 84 * 84 * 3
+    assert len(data) == 14 + 43 + len(RUN) + 84 * 84 * 3
     back = codec.decode_observation(data, run=RUN, frame_shape=(84, 84, 3))
-    for name in ("run", "stream", "episode", "step", "seq", "reward", "terminated", "truncated"):
+    for name in ("run", "stream", "episode", "step", "seq", "reward", "terminated", "truncated", "run_step"):
         assert getattr(back, name) == getattr(msg, name)
     assert back.frame.dtype == np.uint8 and back.frame.shape == (84, 84, 3)
     np.testing.assert_array_equal(back.frame, msg.frame)
@@ -158,10 +159,10 @@ def test_body_checks_behind_a_valid_crc():
     height[14 + 29 : 14 + 31] = struct.pack("<H", 83)
     assert fault_of(codec.decode_observation, reseal(height)) is Fault.LENGTH
     run = bytearray(data)
-    run[14 + 35] = 0xFF  # not UTF-8
+    run[14 + 43] = 0xFF  # not UTF-8
     assert fault_of(codec.decode_observation, reseal(run)) is Fault.RUN
     slash = bytearray(data)
-    slash[14 + 35] = ord("/")
+    slash[14 + 43] = ord("/")
     assert fault_of(codec.decode_observation, reseal(slash)) is Fault.RUN
 
 

@@ -1,0 +1,302 @@
+"""The agent process: one UAV's learner (train mode) or greedy policy (fly mode) over Zenoh.
+
+It connects as role ``uav<I>``, whose router grant is its own observation and action keys and nothing
+else, so it has no way to reach another UAV. In train mode it runs the same `UavStream.step` as the
+in-process trainer, in the same order, so a lockstep run over Zenoh gives the same actions.
+
+The shared-policy baseline (``central``) is the one exception: one process, role ``central``, reads
+every UAV's observations and answers for each of them with one learner, in UAV order per step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODES = ("train", "fly")
+EXIT_WORLD_SILENT = 3
+"""Exit status when no observation came from the world for ``world_timeout_s``."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """One agent process: which UAV, what it runs, where it keeps its checkpoints, how it reaches the router."""
+
+    run: str = "default"
+    """Run name: the second chunk of every key."""
+    uav: int = 0
+    """Index of the UAV this agent flies; ignored by the central agent."""
+    mode: str = "train"
+    """'train': learn from its own transitions; 'fly': greedy actions of a trained policy."""
+    train_config: Path | None = None
+    """TOML of the learner (training.TrainConfig); required in train mode."""
+    checkpoint_dir: Path = Path("runs/default/agents")
+    """Where this agent keeps its checkpoint (uav<I>/ under it); read back when it restarts."""
+    policy: Path | None = None
+    """Fly mode: a learner checkpoint (.pt from training) or an exported TorchScript policy."""
+    checkpoint_every: int = 5000
+    """Train mode: transitions between checkpoints."""
+    world_timeout_s: float = 60.0
+    """Exit with a clear message after this long without an observation from the world."""
+    central: bool = False
+    """Act for every UAV with one learner (the shared-policy baseline), as role 'central'."""
+    num_uavs: int = 1
+    """Central agent: how many UAVs it answers for."""
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Router endpoints."""
+    creds_dir: Path = Path("runs/default/creds")
+    """Folder of the run's credentials."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is unknown: one of {', '.join(MODES)} is allowed")
+        if isinstance(self.uav, bool) or not isinstance(self.uav, int) or self.uav < 0:
+            raise ValueError(f"uav={self.uav!r} is out of range: an integer >= 0 is allowed")
+        if self.mode == "train" and self.train_config is None:
+            raise ValueError("train mode needs train_config (a learner TOML)")
+        if self.mode == "fly" and self.policy is None:
+            raise ValueError("fly mode needs policy (a checkpoint or an exported policy file)")
+        if self.world_timeout_s <= 0:
+            raise ValueError(f"world_timeout_s={self.world_timeout_s!r} is out of range: > 0 is allowed")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every={self.checkpoint_every!r} is out of range: >= 1 is allowed")
+
+    @property
+    def role(self) -> str:
+        return "central" if self.central else f"uav{self.uav}"
+
+
+class WorldSilent(RuntimeError):
+    """No observation from the world for longer than the agent is configured to wait."""
+
+
+@dataclass
+class AgentStats:
+    observations: int = 0
+    actions: int = 0
+    episodes: int = 0
+    dropped: int = 0
+    restarts_seen: int = 0
+
+
+class Policy:
+    """What chooses the actions: a learner's streams (train), or a greedy network (fly)."""
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        from training.runtime import configure_torch
+
+        self.cfg = cfg
+        self.learner = None
+        self.streams: list[Any] = []
+        self._greedy: Callable[[np.ndarray], int] | None = None
+        self._checkpoint = cfg.checkpoint_dir / cfg.role / "learner.pt"
+        self._since_checkpoint = 0
+        self._segments: list[list] = []
+        if cfg.mode == "train":
+            from training.config import TrainConfig
+            from training.learner import Learner
+
+            tcfg = TrainConfig.from_toml(cfg.train_config)
+            configure_torch(tcfg.torch_threads)
+            n = cfg.num_uavs if cfg.central else 1
+            seed = tcfg.seed if cfg.central else tcfg.seed + cfg.uav
+            self.learner = Learner(tcfg, seed, num_streams=n)
+            self.streams = list(self.learner.streams)
+            self.resumed = self._resume()
+        else:
+            configure_torch(1)
+            self._greedy = load_greedy_policy(cfg.policy)
+            self.resumed = False
+        self._fresh = [True] * max(1, len(self.streams))
+
+    def _resume(self) -> bool:
+        from training.checkpoint import load_learner
+
+        if not self._checkpoint.exists():
+            return False
+        self._segments = load_learner(self.learner, self._checkpoint, self._checkpoint.parent)
+        return True
+
+    def act(
+        self, slot: int, frame: np.ndarray, reward: float, terminated: bool, truncated: bool, first: bool, run_step: int
+    ) -> int | None:
+        """The action for one UAV's observation, or None once its episode is over."""
+        if self._greedy is not None:
+            return None if (terminated or truncated) else self._greedy(frame)
+        stream = self.streams[slot]
+        if not first and (self._fresh[slot] or not stream.in_episode):
+            # Joined mid-episode (a restart): the pending transition is lost; start a new window here.
+            if terminated or truncated:
+                return None
+            first = True
+        self._fresh[slot] = False
+        action = stream.step(frame, reward, terminated, truncated, first, env_step=run_step)
+        self._since_checkpoint += 1
+        if self._since_checkpoint >= self.cfg.checkpoint_every:
+            self.save()
+        return action
+
+    def save(self) -> None:
+        """Checkpoint the learner (networks, optimiser, generators, replay) atomically; fly mode saves nothing."""
+        if self.learner is None:
+            return
+        from training.checkpoint import save_learner
+
+        self._segments = save_learner(
+            self.learner, self._checkpoint, run_dir=self._checkpoint.parent, frames_dir=Path("replay"),
+            segments=self._segments,
+        )
+        self._since_checkpoint = 0
+
+
+def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:
+    """A function frame -> greedy action, from a learner checkpoint or an exported TorchScript policy."""
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"policy {path} does not exist")
+    try:
+        scripted = torch.jit.load(str(path))
+    except RuntimeError:
+        scripted = None
+    if scripted is not None:
+        scripted.eval()
+
+        def act_scripted(frame: np.ndarray) -> int:
+            with torch.no_grad():
+                return int(scripted(torch.from_numpy(np.ascontiguousarray(frame))).item())
+
+        return act_scripted
+    from training.checkpoint import load_policy_network, read_learner_file
+    from training.config import TrainConfig
+
+    config = TrainConfig.from_dict(json.loads(read_learner_file(path)["config"]))
+    net = load_policy_network(path, config)
+    net.eval()
+
+    def act_network(frame: np.ndarray) -> int:
+        with torch.no_grad():
+            q = net.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        return int(q.argmax(dim=1).item())
+
+    return act_network
+
+
+class Agent:
+    """Subscribes to its UAV's observations, answers each with an action, until the world goes silent."""
+
+    def __init__(self, cfg: AgentConfig, announce: Callable[[str], None] = print) -> None:
+        self.cfg = cfg
+        self.announce = announce
+        self.policy = Policy(cfg)
+        self.stats = AgentStats()
+        self._stop = threading.Event()
+        self._inbox: queue.Queue = queue.Queue()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> AgentStats:
+        import zenoh
+
+        from swarm import codec, keyspace
+        from swarm.fabric import open_session
+
+        cfg = self.cfg
+        uavs = list(range(cfg.num_uavs)) if cfg.central else [cfg.uav]
+        stream_id = codec.new_stream_id()
+        seq = 0
+        with open_session(cfg.role, cfg.run, list(cfg.connect), cfg.creds_dir) as session:
+            intakes = {i: codec.observation_intake(cfg.run) for i in uavs}
+            subs = [
+                session.declare_subscriber(
+                    keyspace.obs_key(cfg.run, i), intakes[i].callback(lambda m, i=i: self._inbox.put((i, m)))
+                )
+                for i in uavs
+            ]
+            pubs = {
+                i: session.declare_publisher(
+                    keyspace.action_key(cfg.run, i), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+                )
+                for i in uavs
+            }
+            tokens = [session.liveliness().declare_token(keyspace.presence_key(cfg.run, i)) for i in uavs]
+            self.announce(
+                f"ready: agent {cfg.role} run={cfg.run} mode={cfg.mode}"
+                + (" resumed from checkpoint" if self.policy.resumed else "")
+            )
+            try:
+                self._loop(pubs, stream_id, seq, codec)
+            finally:
+                self.stats.dropped = sum(intake.counts.dropped for intake in intakes.values())
+                self.stats.restarts_seen = sum(intake.counts.restarts for intake in intakes.values())
+                self.policy.save()
+                for token in tokens:
+                    token.undeclare()
+                for sub in subs:
+                    sub.undeclare()
+        return self.stats
+
+    def _loop(self, pubs, stream_id: int, seq: int, codec) -> None:
+        cfg = self.cfg
+        last_seen = time.monotonic()
+        slots = {i: k for k, i in enumerate(sorted(pubs))}
+        while not self._stop.is_set():
+            try:
+                uav, msg = self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                if time.monotonic() - last_seen > cfg.world_timeout_s:
+                    raise WorldSilent(
+                        f"agent {cfg.role}: no observation from the world for {cfg.world_timeout_s:g} s; giving up"
+                    ) from None
+                continue
+            last_seen = time.monotonic()
+            self.stats.observations += 1
+            first = msg.step == 0
+            if first:
+                self.stats.episodes += 1
+            frame = np.array(msg.frame)  # the decoded frame is a read-only view of the message
+            action = self.policy.act(
+                slots[uav], frame, msg.reward, msg.terminated, msg.truncated, first, msg.run_step
+            )
+            if action is None:
+                continue
+            seq += 1
+            _wait_matched(pubs[uav], self._stop)
+            pubs[uav].put(codec.encode_action(codec.Action(cfg.run, stream_id, msg.episode, msg.step, seq, action)))
+            self.stats.actions += 1
+
+
+def _wait_matched(publisher: Any, stop: threading.Event, timeout_s: float = 5.0) -> None:
+    """Wait until the world's subscription to this action key is known: a put before that is dropped."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        status = publisher.matching_status
+        if getattr(status, "matching", status):
+            return
+        time.sleep(0.001)
+
+
+def agent_config_from(**values: Any) -> AgentConfig:
+    """An AgentConfig from keyword values, paths and tuples coerced."""
+    fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
+    out = {}
+    for key, value in values.items():
+        if key not in fields:
+            raise ValueError(f"unknown agent config field {key!r}")
+        if key in ("train_config", "policy", "checkpoint_dir", "creds_dir") and value is not None:
+            value = Path(value)
+        if key == "connect" and isinstance(value, list | str):
+            value = (value,) if isinstance(value, str) else tuple(value)
+        out[key] = value
+    return AgentConfig(**out)

@@ -1,0 +1,77 @@
+"""`swarm launch`: the router, the world and N agents as separate processes, supervised and stopped cleanly."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "launch",
+        help="start the router, the world and N agents as separate processes; supervise; stop them at the end",
+        description=(
+            "Start a Zenoh router with per-role access control, the world server, and one agent process per UAV "
+            "(or one central agent with --policy sp), each as its own OS process. Shows one progress line fed by "
+            "the world's status, restarts an agent that dies from its last checkpoint, and stops every process "
+            "it started at the end of the run or on Ctrl-C. Logs go to OUT/logs/."
+        ),
+    )
+    parser.add_argument("--scenario", default="s1", help="scenario name or .toml path (default: s1)")
+    parser.add_argument("--agents", type=int, default=3, help="number of UAVs / agent processes (default: 3)")
+    parser.add_argument("--algo", default="c51-duel", choices=("c51-duel", "duel", "dqn"))
+    parser.add_argument(
+        "--policy",
+        default="ip",
+        choices=("ip", "sp"),
+        help="ip: one agent per UAV; sp: one central agent (shared-policy baseline)",
+    )
+    parser.add_argument("--mode", default="train", choices=("train", "fly"))
+    parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="learner preset")
+    parser.add_argument("--steps", type=int, default=None, help="world steps (train default: the preset's)")
+    parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--run", default="swarm", help="run name: key prefix")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/RUN)")
+    parser.add_argument("--policy-dir", type=Path, default=None, help="fly mode: folder with uav<i>.pt")
+    parser.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--listen", default=None, help="router endpoint for other hosts, e.g. tcp/0.0.0.0:7447")
+    parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
+    parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
+    parser.set_defaults(handler=_launch)
+
+
+def _launch(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from swarm.launcher import LaunchConfig, Launcher
+    from swarm.processes import install_stop_handlers
+
+    cfg = LaunchConfig(
+        scenario=args.scenario,
+        agents=args.agents,
+        algo=args.algo,
+        policy=args.policy,
+        mode=args.mode,
+        preset=args.preset,
+        steps=args.steps,
+        episodes=args.episodes,
+        seed=args.seed,
+        run=args.run,
+        out=args.out or Path("runs") / args.run,
+        policy_dir=args.policy_dir,
+        port=args.port,
+        listen=args.listen,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        rate_hz=args.rate,
+        checkpoint_every=args.checkpoint_every,
+    )
+    launcher = Launcher(cfg, say=tqdm.write)
+    install_stop_handlers(launcher.stop)
+    summary = launcher.run()
+    print(
+        f"launch: {summary['episodes']} episodes, {summary['successes']} successes, "
+        f"{summary['restarts']} agent restarts, {summary['wall_s']} s; logs in {cfg.out / 'logs'}"
+    )
+    return 0

@@ -1,0 +1,331 @@
+"""`swarm launch`: the router, the world and N agents as separate OS processes, supervised.
+
+The launcher shows one progress line fed by the world's status (it listens as the read-only recorder
+role), restarts an agent that dies (it resumes from its own checkpoint and rejoins), and stops every
+process it started, by PID, at the end of the run or on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm.processes import Child
+
+POLICIES = ("ip", "sp")
+MODES = ("train", "fly")
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """A whole swarm session on one host (each process can also be started alone, on other hosts)."""
+
+    scenario: str = "s1"
+    """Scenario name or TOML path."""
+    agents: int = 3
+    """Number of agent processes (UAVs); must match the scenario."""
+    algo: str = "c51-duel"
+    """Learner: c51-duel, duel or dqn."""
+    policy: str = "ip"
+    """'ip': one agent process per UAV; 'sp': one central agent for all (the shared-policy baseline)."""
+    mode: str = "train"
+    """'train' or 'fly'."""
+    preset: str = "cpu"
+    """Learner preset: cpu or paper."""
+    steps: int | None = None
+    """World steps before the run ends; None: the learner config's steps (train) or until Ctrl-C (fly)."""
+    episodes: int | None = None
+    """Episodes before the run ends (fly mode); None: no limit."""
+    seed: int = 0
+    """Run seed: world episodes and learner i's seed + i."""
+    run: str = "swarm"
+    """Run name: the key prefix and the folder under runs/."""
+    out: Path = Path("runs/swarm")
+    """Run folder: credentials, configs, agent checkpoints, logs."""
+    policy_dir: Path | None = None
+    """Fly mode: folder with uav<i>.pt (or learner checkpoints) for each UAV."""
+    port: int | None = None
+    """Router port on 127.0.0.1; None picks a free one."""
+    listen: str | None = None
+    """Router listen endpoint (e.g. tcp/0.0.0.0:7447 for other hosts); overrides port."""
+    lockstep_timeout_s: float = 5.0
+    """Longest wait of the world for one agent's action."""
+    rate_hz: float | None = None
+    """Real-time stepping rate (fly demos, HITL); None: lockstep."""
+    world_timeout_s: float = 60.0
+    """Agents exit after this long without observations."""
+    checkpoint_every: int = 5000
+    """Agent checkpoints, in transitions."""
+    restart_agents: bool = True
+    """Restart an agent that dies, from its last checkpoint."""
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    """Learner config fields to change from the preset."""
+    trace: Path | None = None
+    """If set, the world writes every step's actions and rewards there (JSON lines)."""
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy={self.policy!r} is unknown: one of {', '.join(POLICIES)} is allowed")
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is unknown: one of {', '.join(MODES)} is allowed")
+        if self.agents < 1:
+            raise ValueError(f"agents={self.agents!r} is out of range: >= 1 is allowed")
+        if self.mode == "fly" and self.policy_dir is None:
+            raise ValueError("fly mode needs policy_dir, a folder with each UAV's policy (uav<i>.pt)")
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Launcher:
+    """Starts, watches and stops the processes of one session."""
+
+    def __init__(self, cfg: LaunchConfig, say: Callable[[str], None] = print, progress: bool = True) -> None:
+        from world import load_scenario
+
+        self.cfg = cfg
+        self.say = say
+        self.progress = progress
+        world_cfg = load_scenario(cfg.scenario)
+        if world_cfg.n_uavs != cfg.agents:
+            raise ValueError(f"scenario {cfg.scenario!r} has {world_cfg.n_uavs} UAVs, but --agents is {cfg.agents}")
+        self.out = Path(cfg.out)
+        self.creds = self.out / "creds"
+        self.logs = self.out / "logs"
+        self.endpoint = cfg.listen or f"tcp/127.0.0.1:{cfg.port or free_port()}"
+        self.connect = self.endpoint.replace("0.0.0.0", "127.0.0.1")
+        self.children: dict[str, Child] = {}
+        self.status: dict[str, Any] = {}
+        self.episodes: list[dict[str, Any]] = []
+        self.restarts = 0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # --- the processes -------------------------------------------------------------------------------
+
+    def _router(self) -> Child:
+        args = [
+            "router",
+            "--run",
+            self.cfg.run,
+            "--agents",
+            str(self.cfg.agents),
+            "--listen",
+            self.endpoint,
+            "--creds-dir",
+            str(self.creds),
+        ]
+        if self.cfg.policy == "sp":
+            args.append("--central")
+        return Child("router", args, self.logs / "router.log")
+
+    def _agent(self, uav: int | None, train_toml: Path | None) -> Child:
+        cfg = self.cfg
+        args = [
+            "agent",
+            "--run",
+            cfg.run,
+            "--mode",
+            cfg.mode,
+            "--connect",
+            self.connect,
+            "--creds-dir",
+            str(self.creds),
+            "--checkpoint-dir",
+            str(self.out / "agents"),
+            "--world-timeout-s",
+            str(cfg.world_timeout_s),
+            "--checkpoint-every",
+            str(cfg.checkpoint_every),
+        ]
+        if uav is None:
+            args += ["--central", "--num-uavs", str(cfg.agents)]
+            name = "central"
+        else:
+            args += ["--uav", str(uav)]
+            name = f"uav{uav}"
+        if cfg.mode == "train":
+            args += ["--train-config", str(train_toml)]
+        else:
+            args += ["--policy", str(self._policy_file(uav))]
+        return Child(name, args, self.logs / f"{name}.log")
+
+    def _policy_file(self, uav: int | None) -> Path:
+        folder = Path(self.cfg.policy_dir)
+        name = "central.pt" if uav is None else f"uav{uav}.pt"
+        path = folder / name
+        if not path.exists():
+            raise FileNotFoundError(f"no policy {path} for {'central' if uav is None else f'uav{uav}'}")
+        return path
+
+    def _world(self, steps: int | None) -> Child:
+        cfg = self.cfg
+        args = [
+            "world",
+            "serve",
+            "--run",
+            cfg.run,
+            "--scenario",
+            cfg.scenario,
+            "--seed",
+            str(cfg.seed),
+            "--connect",
+            self.connect,
+            "--creds-dir",
+            str(self.creds),
+            "--lockstep-timeout-s",
+            str(cfg.lockstep_timeout_s),
+        ]
+        if steps is not None:
+            args += ["--steps", str(steps)]
+        if cfg.episodes is not None:
+            args += ["--episodes", str(cfg.episodes)]
+        if cfg.rate_hz is not None:
+            args += ["--rate", str(cfg.rate_hz)]
+        if cfg.trace is not None:
+            args += ["--trace", str(cfg.trace)]
+        return Child("world", args, self.logs / "world.log")
+
+    def _train_config(self) -> tuple[Path | None, int | None]:
+        cfg = self.cfg
+        if cfg.mode != "train":
+            return None, cfg.steps
+        from training.config import make_config
+
+        changes = dict(cfg.train_overrides)
+        changes.update(policy=cfg.policy, scenario=cfg.scenario, seed=cfg.seed)
+        if cfg.steps is not None:
+            changes["steps"] = cfg.steps
+        tcfg = make_config(cfg.algo, cfg.preset, **changes)
+        path = self.out / "train.toml"
+        tcfg.write_toml(path)
+        return path, tcfg.steps
+
+    # --- the session ---------------------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        train_toml, steps = self._train_config()
+        started = time.monotonic()
+        try:
+            router = self._start(self._router(), 30.0)
+            self.say(f"router: {router.ready_line}")
+            uavs = [None] if self.cfg.policy == "sp" else list(range(self.cfg.agents))
+            for uav in uavs:
+                self._start(self._agent(uav, train_toml), 60.0)
+            world = self._start(self._world(steps), 60.0)
+            self.say(f"world: {world.ready_line}")
+            self._watch(world)
+        finally:
+            self._stop_all()
+        return {
+            "episodes": len(self.episodes),
+            "successes": sum(1 for e in self.episodes if e.get("success")),
+            "status": self.status,
+            "restarts": self.restarts,
+            "wall_s": round(time.monotonic() - started, 1),
+        }
+
+    def _start(self, child: Child, ready_s: float) -> Child:
+        self.children[child.name] = child
+        child.start()
+        child.wait_ready(ready_s)
+        return child
+
+    def _watch(self, world: Child) -> None:
+        from swarm import codec, keyspace
+        from swarm.fabric import open_session
+
+        with open_session("recorder", self.cfg.run, [self.connect], self.creds) as session:
+            subs = [
+                session.declare_subscriber(keyspace.world_key(self.cfg.run, "status"), self._on_json(codec)),
+                session.declare_subscriber(keyspace.world_key(self.cfg.run, "events"), self._on_json(codec)),
+            ]
+            try:
+                self._supervise(world)
+            finally:
+                for sub in subs:
+                    sub.undeclare()
+
+    def _on_json(self, codec) -> Callable[[Any], None]:
+        def on_sample(sample: Any) -> None:
+            try:
+                msg = codec.decode_json_message(sample.payload.to_bytes(), run=self.cfg.run)
+            except codec.DecodeError:
+                return
+            with self._lock:
+                if msg.kind == "status":
+                    self.status = msg.body
+                elif msg.body.get("event") == "episode_end":
+                    self.episodes.append(msg.body)
+                    self.say(_episode_line(msg.body, len(self.episodes)))
+
+        return on_sample
+
+    def _supervise(self, world: Child) -> None:
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, unit="step", dynamic_ncols=True, leave=True, disable=not self.progress, mininterval=0.5)
+        try:
+            while not self._stop.wait(0.2):
+                if not world.alive():
+                    break
+                for name, child in list(self.children.items()):
+                    if name in ("router", "world") or child.alive():
+                        continue
+                    if self.cfg.restart_agents:
+                        self.say(f"{name} exited with status {child.returncode()}; restarting it from its checkpoint")
+                        self.restarts += 1
+                        child.start()
+                with self._lock:
+                    status = dict(self.status)
+                if status:
+                    bar.n = int(status.get("total_steps", 0))
+                    bar.set_postfix_str(_status_line(status), refresh=False)
+                    bar.refresh()
+        finally:
+            bar.close()
+        code = world.returncode()
+        if code not in (None, 0):
+            raise RuntimeError(f"the world exited with status {code}: {world.last_lines()}")
+
+    def _stop_all(self) -> None:
+        order = ["world"] + [n for n in self.children if n not in ("world", "router")] + ["router"]
+        for name in order:
+            child = self.children.get(name)
+            if child is not None:
+                child.stop()
+
+
+def _status_line(status: dict[str, Any]) -> str:
+    rate = status.get("success_rate")
+    return (
+        f"episode {status.get('episode')} step {status.get('step')} | {status.get('steps_per_s', 0):.1f} steps/s | "
+        f"success {'-' if rate is None else f'{rate:.2f}'} | missed {status.get('missed_actions', 0)}"
+    )
+
+
+def _episode_line(body: dict[str, Any], count: int) -> str:
+    outcomes = ", ".join(f"{k}={v}" for k, v in sorted(body.get("outcomes", {}).items()))
+    verdict = "success" if body.get("success") else "failure"
+    return f"episode {body.get('episode')}: {verdict} in {body.get('steps')} steps ({outcomes})"
+
+
+def launch_config_from(**values: Any) -> LaunchConfig:
+    known = {f.name for f in dataclasses.fields(LaunchConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown launch option(s) {unknown}")
+    return LaunchConfig(**values)

@@ -1,0 +1,70 @@
+"""Over Zenoh, world + 3 agent processes in lockstep give exactly the in-process trainer's run."""
+
+from __future__ import annotations
+
+import json
+
+from swarm.launcher import LaunchConfig, Launcher
+from training.config import make_config
+from training.trainer import Trainer
+from world import make_env
+
+STEPS = 300
+# Small enough that learning starts early and the updates change the actions within the run.
+LEARNER = {
+    "learning_starts": 40,
+    "train_every": 2,
+    "batch_size": 8,
+    "target_update_every": 30,
+    "epsilon_decay_steps": 400,
+    "buffer_size": 2000,
+    "log_every": 10_000,
+    "torch_threads": 1,
+}
+
+
+class RecordingEnv:
+    """The world, recording each step as the world server's trace does."""
+
+    def __init__(self, env) -> None:
+        self._env = env
+        self.trace: list[dict] = []
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def step(self, actions):
+        episode, step = self._env.episode, self._env.step_count
+        out = self._env.step(actions)
+        _, rewards, terms, truncs, _ = out
+        self.trace.append(
+            {"episode": episode, "step": step, "actions": dict(actions), "rewards": rewards,
+             "terminated": terms, "truncated": truncs}
+        )
+        return out
+
+
+def normalise(record: dict) -> dict:
+    return json.loads(json.dumps(record, sort_keys=True))
+
+
+def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path):
+    env = RecordingEnv(make_env("s1"))
+    config = make_config("c51-duel", "cpu", scenario="s1", seed=3, steps=STEPS, **LEARNER)
+    Trainer(config, tmp_path / "in_process", env=env).run(progress=False)
+    env.close()
+    assert len(env.trace) == STEPS
+
+    trace = tmp_path / "trace.jsonl"
+    launch = LaunchConfig(
+        scenario="s1", agents=3, mode="train", steps=STEPS, seed=3, run="equiv", out=tmp_path / "zenoh",
+        train_overrides=LEARNER, trace=trace, lockstep_timeout_s=60.0, restart_agents=False,
+    )
+    summary = Launcher(launch, say=lambda line: None, progress=False).run()
+    over_zenoh = [json.loads(line) for line in trace.read_text().splitlines()]
+    assert summary["status"].get("missed_actions", 0) == 0
+    assert len(over_zenoh) == STEPS
+    episode_ends = sum(any(r["terminated"].values()) or any(r["truncated"].values()) for r in env.trace)
+    assert episode_ends >= 3  # the comparison crosses several episode boundaries
+    for step, (mine, theirs) in enumerate(zip(env.trace, over_zenoh, strict=True)):
+        assert normalise(mine) == normalise(theirs), f"first difference at step {step}"

@@ -1,0 +1,392 @@
+"""The world server: owns the city, publishes each UAV's camera on its own key, steps on their actions.
+
+Lockstep (default): the server publishes step t to every live UAV, each frame as soon as it is rendered
+(so agent 0 decides while the camera of UAV 1 renders), then waits for each present agent's action for
+step t, up to ``lockstep_timeout_s``. A UAV whose action did not come hovers and ``missed_actions``
+counts it; a UAV whose agent is absent (no liveliness token) hovers at once. Real time (``rate_hz``):
+the world steps at a fixed rate with each UAV's latest action, hovering those that sent none.
+
+The episodes are those of `UavCityEnv` with ``reset(seed=seed)`` first and ``reset()`` after, the
+same sequence as the in-process trainer, so the same seeds give the same run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from world.env import UavCityEnv, episode_seed, make_env
+from world.motion import HOVER
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """What the world server runs, and how it meets the agents."""
+
+    run: str = "default"
+    """Run name: the second chunk of every key."""
+    scenario: str = "s1"
+    """Scenario name or TOML path."""
+    seed: int = 0
+    """Run seed: episode k is reset with ``episode_seed(seed, k)``, as the in-process trainer does."""
+    steps: int | None = None
+    """World steps to run before stopping; None runs until stopped."""
+    episodes: int | None = None
+    """Episodes to run before stopping; None runs until stopped."""
+    lockstep_timeout_s: float = 5.0
+    """Longest wait for a present agent's action before its UAV hovers for that step."""
+    rate_hz: float | None = None
+    """Real-time stepping at this rate with the latest actions; None means lockstep."""
+    wait_agents_s: float = 30.0
+    """Longest wait at start for every agent to be present; then it starts with those present."""
+    status_every_s: float = 0.5
+    """Period of the status message on swarm/<run>/world/status."""
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Router endpoints."""
+    creds_dir: Path = Path("runs/default/creds")
+    """Folder of the run's credentials (the world role's file)."""
+    world_overrides: dict[str, Any] = field(default_factory=dict)
+    """World config fields to change from the scenario's."""
+    trace: Path | None = None
+    """If set, a JSON-lines file with every step's actions, rewards and episode ends (for checks and debugging)."""
+
+    def __post_init__(self) -> None:
+        if self.lockstep_timeout_s <= 0:
+            raise ValueError(f"lockstep_timeout_s={self.lockstep_timeout_s!r} is out of range: > 0 is allowed")
+        if self.rate_hz is not None and not 0 < self.rate_hz <= 1000:
+            raise ValueError(f"rate_hz={self.rate_hz!r} is out of range: 0 < rate <= 1000 is allowed")
+        for name in ("steps", "episodes"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name}={value!r} is out of range: None or an integer >= 1 is allowed")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["creds_dir"] = str(self.creds_dir)
+        out["trace"] = None if self.trace is None else str(self.trace)
+        return out
+
+
+@dataclass
+class ServerStats:
+    """Counters of a world server, published in its status."""
+
+    episode: int = 0
+    step: int = 0
+    total_steps: int = 0
+    episodes_done: int = 0
+    successes: int = 0
+    missed_actions: int = 0
+    late_actions: int = 0
+    """Actions that came for another step than the one being waited for (dropped)."""
+    dropped: int = 0
+    """Action messages that did not decode, or came stale from their sender (dropped)."""
+    steps_per_s: float = 0.0
+    present: list[int] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["success_rate"] = self.successes / self.episodes_done if self.episodes_done else None
+        return out
+
+
+class ActionBox:
+    """Actions received from the agents, keyed by (episode, step) and UAV.
+
+    An action may arrive before the world starts waiting for its step (an agent answers as soon as its
+    frame is published), so actions are kept by the step they answer, not only for the awaited one.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._by_step: dict[tuple[int, int], dict[int, int]] = {}
+        self._done: tuple[int, int] | None = None
+        self._latest: dict[int, int] = {}
+        self.late = 0
+
+    def offer(self, uav: int, episode: int, step: int, action: int) -> None:
+        with self._cond:
+            self._latest[uav] = action
+            key = (episode, step)
+            if self._done is not None and key <= self._done:
+                self.late += 1
+                return
+            self._by_step.setdefault(key, {})[uav] = action
+            self._cond.notify_all()
+
+    def wait(self, key: tuple[int, int], uavs: Callable[[], set[int]], timeout_s: float) -> dict[int, int]:
+        """Actions for step ``key`` from every UAV in ``uavs()`` (re-read on each wake), or what came in time."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                got = self._by_step.get(key, {})
+                if uavs() <= set(got):
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, 0.05))
+            self._finish(key)
+            return dict(got)
+
+    def _finish(self, key: tuple[int, int]) -> None:
+        """Forget this step and every earlier one: an action for them from now on is late."""
+        self._done = key if self._done is None else max(self._done, key)
+        for old in [k for k in self._by_step if k <= self._done]:
+            del self._by_step[old]
+
+    def take_latest(self) -> dict[int, int]:
+        with self._cond:
+            latest, self._latest = self._latest, {}
+            return latest
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+
+class WorldServer:
+    """Runs a `UavCityEnv` for agents on a Zenoh router; `run()` returns when the run ends or `stop()` is called."""
+
+    def __init__(self, config: ServerConfig, announce: Callable[[str], None] = print) -> None:
+        self.config = config
+        self.announce = announce
+        self.env: UavCityEnv = make_env(config.scenario, **config.world_overrides)
+        self.stats = ServerStats()
+        self.box = ActionBox()
+        self._stop = threading.Event()
+        self._present: set[int] = set()
+        self._present_lock = threading.Lock()
+        self._last_obs: dict[int, Any] = {}
+        self._obs_seq: dict[int, int] = {}
+        self._json_seq: dict[str, int] = {}
+        self._republish: set[int] = set()
+        self._trace = None
+        self._obs_pubs: list[Any] = []
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.box.wake()
+
+    # --- presence ----------------------------------------------------------------------------------
+
+    def present(self) -> set[int]:
+        """UAVs whose agent holds its presence token and whose observation key it is subscribed to.
+
+        The token alone is not enough: the router may pass it on before the agent's subscription, and a
+        publisher with no known subscriber drops what it puts.
+        """
+        with self._present_lock:
+            tokens = set(self._present)
+        return {i for i in tokens if i < len(self._obs_pubs) and _matched(self._obs_pubs[i])}
+
+    def _on_presence(self, uav: int, alive: bool) -> None:
+        with self._present_lock:
+            if alive:
+                if uav not in self._present:
+                    self._republish.add(uav)
+                self._present.add(uav)
+            else:
+                self._present.discard(uav)
+        self.box.wake()
+
+    # --- the run -------------------------------------------------------------------------------------
+
+    def run(self) -> ServerStats:
+        import zenoh
+
+        from swarm import codec, keyspace
+        from swarm.fabric import open_session
+
+        cfg = self.config
+        n = self.env.config.n_uavs
+        stream = codec.new_stream_id()
+        with open_session("world", cfg.run, list(cfg.connect), cfg.creds_dir) as session:
+            reliable = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+            obs_pubs = [session.declare_publisher(keyspace.obs_key(cfg.run, i), **reliable) for i in range(n)]
+            self._obs_pubs = obs_pubs
+            world_pubs = {
+                t: session.declare_publisher(keyspace.world_key(cfg.run, t), **reliable) for t in keyspace.WORLD_TOPICS
+            }
+            intakes = [codec.action_intake(cfg.run) for _ in range(n)]
+            subscribers = []
+            for i in range(n):
+                deliver = lambda msg, i=i: self.box.offer(i, msg.episode, msg.step, msg.action)  # noqa: E731
+                subscribers.append(
+                    session.declare_subscriber(keyspace.action_key(cfg.run, i), intakes[i].callback(deliver))
+                )
+            liveliness = session.liveliness().declare_subscriber(
+                keyspace.presence_keyexpr(cfg.run), self._presence_callback(keyspace), history=True
+            )
+
+            def publish_obs(i: int, episode: int, step: int, reward: float, term: bool, trunc: bool, frame) -> None:
+                # One sequence per key, so that a recorder can count what it never saw on each channel.
+                seq = self._obs_seq[i] = self._obs_seq.get(i, 0) + 1
+                msg = codec.Observation(
+                    cfg.run, stream, episode, step, seq, reward, term, trunc, frame, run_step=self.stats.total_steps
+                )
+                self._last_obs[i] = msg
+                obs_pubs[i].put(codec.encode_observation(msg))
+
+            def publish_json(topic: str, body: dict[str, Any]) -> None:
+                seq = self._json_seq[topic] = self._json_seq.get(topic, 0) + 1
+                world_pubs[topic].put(codec.encode_json_message(cfg.run, topic, {**body, "seq": seq, "stream": stream}))
+
+            trace = open(cfg.trace, "w", buffering=1) if cfg.trace is not None else None  # noqa: SIM115
+            self._trace = trace
+            try:
+                self._wait_for_agents(n)
+                publish_json("events", {"event": "world_start", "scenario": self.env.config.scenario,
+                                        "world_config": self.env.config.to_dict(), "server_config": cfg.to_dict()})
+                self._loop(publish_obs, publish_json, intakes)
+            finally:
+                if trace is not None:
+                    trace.close()
+                self.stats.dropped = sum(intake.counts.dropped for intake in intakes)
+                publish_json("status", {**self.stats.to_dict(), "state": "stopped"})
+                liveliness.undeclare()
+                for sub in subscribers:
+                    sub.undeclare()
+        self.env.close()
+        return self.stats
+
+    def _presence_callback(self, keyspace) -> Callable[[Any], None]:
+        import zenoh
+
+        def on_token(sample: Any) -> None:
+            uav = keyspace.parse_presence_key(str(sample.key_expr), self.config.run)
+            if uav is not None and uav < self.env.config.n_uavs:
+                self._on_presence(uav, sample.kind == zenoh.SampleKind.PUT)
+
+        return on_token
+
+    def _wait_for_agents(self, n: int) -> None:
+        deadline = time.monotonic() + self.config.wait_agents_s
+        while not self._stop.is_set() and len(self.present()) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        self.announce(f"ready: world run={self.config.run} agents present={sorted(self.present())} of {n}")
+
+    def _loop(self, publish_obs, publish_json, intakes) -> None:
+        cfg, env, stats = self.config, self.env, self.stats
+        names = env.possible_agents
+        index = {a: i for i, a in enumerate(names)}
+        observations, _ = env.reset(seed=episode_seed(cfg.seed, 0))
+        stats.episode = env.episode
+        self._republish.clear()
+        for agent, frame in observations.items():
+            publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
+        episode_rewards = dict.fromkeys(names, 0.0)
+        outcomes: dict[str, str] = {}
+        last_status = 0.0
+        rate_start, rate_steps = time.monotonic(), 0
+        period = 1.0 / cfg.rate_hz if cfg.rate_hz else None
+        next_tick = time.monotonic()
+        while not self._stop.is_set():
+            live = [index[a] for a in env.agents]
+            self._republish_rejoined(publish_obs, live)
+            if period is None:
+                got = self.box.wait(
+                    (env.episode, env.step_count), lambda live=live: self.present() & set(live), cfg.lockstep_timeout_s
+                )
+            else:
+                next_tick += period
+                self._stop.wait(max(0.0, next_tick - time.monotonic()))
+                got = self.box.take_latest()
+            if self._stop.is_set():
+                break
+            actions = {}
+            for i in live:
+                if i in got:
+                    actions[names[i]] = got[i]
+                else:
+                    actions[names[i]] = HOVER
+                    stats.missed_actions += 1
+            episode, step = env.episode, env.step_count
+            acted, rewards, terms, truncs, infos = env.advance(actions)
+            stats.total_steps += 1
+            if self._trace is not None:
+                self._trace.write(json.dumps({"episode": episode, "step": step, "actions": actions, "rewards": rewards,
+                                              "terminated": terms, "truncated": truncs}) + "\n")
+            for agent in acted:
+                i = index[agent]
+                publish_obs(i, env.episode, env.step_count, rewards[agent], terms[agent], truncs[agent],
+                            env.observe(agent))
+                episode_rewards[agent] += rewards[agent]
+                if terms[agent] or truncs[agent]:
+                    outcomes[agent] = infos[agent]["outcome"]
+                    publish_json("events", {"event": "uav_done", "episode": env.episode, "step": env.step_count,
+                                            "uav": i, **_outcome(infos[agent]), "reward": episode_rewards[agent]})
+            publish_json("poses", _poses(env, acted))
+            publish_json("target", {"episode": env.episode, "step": env.step_count,
+                                    "xy": [float(v) for v in env.target_xy]})
+            rate_steps += 1
+            stats.step = env.step_count
+            if not env.agents:
+                success = all(outcomes.get(a) == "arrived" for a in names)
+                stats.episodes_done += 1
+                stats.successes += int(success)
+                publish_json("events", {"event": "episode_end", "episode": env.episode, "steps": env.step_count,
+                                        "success": success, "outcomes": dict(outcomes),
+                                        "reward": float(sum(episode_rewards.values()))})
+                if self._done():
+                    break
+                observations, _ = env.reset(seed=episode_seed(cfg.seed, env.episode + 1))
+                stats.episode, stats.step = env.episode, 0
+                episode_rewards = dict.fromkeys(names, 0.0)
+                outcomes = {}
+                for agent, frame in observations.items():
+                    publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
+            elif cfg.steps is not None and stats.total_steps >= cfg.steps:
+                break
+            now = time.monotonic()
+            if now - last_status >= cfg.status_every_s:
+                stats.steps_per_s = rate_steps / max(now - rate_start, 1e-9)
+                rate_start, rate_steps = now, 0
+                stats.late_actions = self.box.late
+                stats.dropped = sum(intake.counts.dropped for intake in intakes)
+                stats.present = sorted(self.present())
+                publish_json("status", {**stats.to_dict(), "state": "running"})
+                last_status = now
+        stats.late_actions = self.box.late
+
+    def _done(self) -> bool:
+        cfg, stats = self.config, self.stats
+        if cfg.episodes is not None and stats.episodes_done >= cfg.episodes:
+            return True
+        return cfg.steps is not None and stats.total_steps >= cfg.steps
+
+    def _republish_rejoined(self, publish_obs, live: list[int]) -> None:
+        """An agent that (re)joined mid-episode gets its UAV's current frame again, so it can act at once."""
+        present = self.present()
+        with self._present_lock:
+            rejoined = self._republish & set(live) & present
+            self._republish -= rejoined
+        for i in rejoined:
+            last = self._last_obs.get(i)
+            if last is not None:
+                publish_obs(i, last.episode, last.step, last.reward, last.terminated, last.truncated, last.frame)
+
+
+def _matched(publisher: Any) -> bool:
+    status = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
+def _outcome(info: dict[str, Any]) -> dict[str, Any]:
+    return {k: info[k] for k in ("outcome", "collided_with", "collided_detail", "path_length_m") if k in info}
+
+
+def _poses(env: UavCityEnv, acted: list[str]) -> dict[str, Any]:
+    """Positions of the UAVs that flew this step (their last one for those that just ended)."""
+    return {
+        "episode": env.episode,
+        "step": env.step_count,
+        "uavs": {agent: [float(v) for v in env.positions[i]] for i, agent in enumerate(env.possible_agents)
+                 if agent in acted},
+    }
