@@ -9,6 +9,8 @@ import json
 # Benchmark name -> module in bench/ exposing add_arguments(parser) and run(args) -> dict.
 BENCHES = {
     "world": "bench.world",
+    "learner": "bench.learner",
+    "record": "bench.record",
 }
 
 

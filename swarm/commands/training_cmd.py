@@ -1,0 +1,136 @@
+"""`swarm train`, `swarm eval`, `swarm plot`: in-process training, greedy evaluation, learning curves."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from training.config import ALGOS, POLICIES, PRESETS
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    train = subparsers.add_parser(
+        "train",
+        help="train learners in one process (world and every learner), with metrics and checkpoints",
+        description=(
+            "Train DQN, Dueling or C51-Dueling learners on a scenario: one learner per UAV (--policy ip) or one "
+            "shared by all (--policy sp). Writes config.toml, metrics.csv and checkpoints into the run folder. "
+            "With --resume, continues a run exactly where its last checkpoint left it (only --steps may change)."
+        ),
+    )
+    train.add_argument("--algo", choices=ALGOS, help="learning algorithm (default c51-duel)")
+    train.add_argument("--policy", choices=POLICIES, help="ip: a learner per UAV; sp: one shared (default ip)")
+    train.add_argument("--scenario", help="world scenario (default s1)")
+    train.add_argument("--steps", type=int, help="total environment steps to train for (default 100000)")
+    train.add_argument("--out", type=Path, help="new run folder, e.g. runs/NAME")
+    train.add_argument("--preset", choices=PRESETS, help="hyper-parameter preset (default cpu)")
+    train.add_argument("--seed", type=int, help="run seed; learner i uses seed + i (default 0)")
+    train.add_argument("--log-every", type=int, help="steps between metrics rows and checkpoints (default 5000)")
+    train.add_argument("--config", type=Path, help="TOML file of config fields, applied over the preset")
+    train.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in this folder")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(handler=_train)
+
+    evaluate = subparsers.add_parser(
+        "eval",
+        help="fly greedy episodes with a run's policies: success rate with its 95%% interval",
+        description="Greedy evaluation of a run's latest checkpoint: success rate (every UAV arrived) with its "
+        "95%% Wilson interval, outcomes, collisions by kind, mean path length.",
+    )
+    evaluate.add_argument("run", type=Path, help="run folder")
+    evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly (default 100)")
+    evaluate.add_argument("--scenario", help="scenario to fly (default: the run's own)")
+    evaluate.add_argument("--seed", type=int, help="seed of the evaluation episodes (default: one apart from training)")
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate.set_defaults(handler=_eval)
+
+    plot = subparsers.add_parser(
+        "plot",
+        help="draw success rate and mean reward against steps, one line per run (PNG)",
+        description="Learning curves from each run's metrics.csv, like the paper's Figures 5 to 8.",
+    )
+    plot.add_argument("runs", type=Path, nargs="+", help="run folders")
+    plot.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    plot.set_defaults(handler=_plot)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from training.config import make_config, read_toml_values
+    from training.trainer import read_run, train
+
+    chosen = {
+        "algo": args.algo,
+        "policy": args.policy,
+        "scenario": args.scenario,
+        "preset": args.preset,
+        "seed": args.seed,
+        "log_every": args.log_every,
+    }
+    given = {key: value for key, value in chosen.items() if value is not None}
+    if args.resume is not None:
+        if args.out is not None and args.out != args.resume:
+            raise ValueError("give either --out (a new run) or --resume (an existing one), not both")
+        if args.config is not None:
+            raise ValueError("--resume keeps the run's own config: --config cannot change it")
+        config, record = read_run(args.resume)
+        for key, value in given.items():
+            if getattr(config, key) != value:
+                raise ValueError(
+                    f"run {args.resume} has {key} = {getattr(config, key)!r}, not {value!r}: "
+                    "--resume keeps the run's own config"
+                )
+        if args.steps is not None:
+            if args.steps < record["step"]:
+                raise ValueError(f"--steps {args.steps} is below the run's step {record['step']}")
+            config = config.replace(steps=args.steps)
+        summary = train(config, args.resume, resume=True, progress=not args.no_progress)
+    else:
+        if args.out is None:
+            raise ValueError("--out RUN_FOLDER is required for a new run")
+        overrides = dict(given)
+        if args.config is not None:
+            # The fields the file sets apply over the preset; the command line's options over both.
+            overrides = read_toml_values(args.config) | overrides
+        algo, preset = overrides.pop("algo", "c51-duel"), overrides.pop("preset", "cpu")
+        if args.steps is not None:
+            overrides["steps"] = args.steps
+        config = make_config(algo, preset, **overrides)
+        summary = train(config, args.out, progress=not args.no_progress)
+    print(json.dumps(summary, sort_keys=True))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from training.evaluate import DEFAULT_EVAL_SEED, evaluate
+
+    seed = DEFAULT_EVAL_SEED if args.seed is None else args.seed
+    result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+        return 0
+    low, high = result["success_ci95"]
+    print(f"episodes:            {result['episodes']}")
+    print(f"success rate:        {result['success_rate']:.3f}  (95% interval {low:.3f} .. {high:.3f})")
+    print(f"mean reward:         {result['mean_reward']:.2f}")
+    print(f"outcomes (per UAV):  {_counts(result['outcomes'])}")
+    print(f"collisions by kind:  {_counts(result['collisions_by_kind'])}")
+    print(f"mean path length:    {_number(result['mean_path_length_m'])} m")
+    print(f"mean steps to arrive: {_number(result['mean_steps_to_arrival'])}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from training.plots import plot_runs
+
+    print(plot_runs(args.runs, args.out))
+    return 0
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items()) or "none"
+
+
+def _number(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.1f}"

@@ -1,0 +1,83 @@
+"""Greedy evaluation of a trained run: success rate with its 95% interval, collisions, path lengths."""
+
+from __future__ import annotations
+
+import functools
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from training.checkpoint import load_policy_network
+from training.metrics import EpisodeTally, wilson_interval
+from training.networks import QNetwork
+from training.runtime import configure_torch
+from training.trainer import episode_seed, read_run
+
+# Evaluation episodes draw their world seeds from this run seed unless told otherwise, apart from training's.
+DEFAULT_EVAL_SEED = 1_000_003
+
+
+def load_policies(run_dir: Path) -> tuple[list[QNetwork], str]:
+    """The online network of each learner in a run's latest checkpoint, and the run's default scenario."""
+    config, record = read_run(run_dir)
+    configure_torch(config.torch_threads)
+    return [load_policy_network(Path(run_dir) / name, config) for name in record["learners"]], config.scenario
+
+
+def greedy_action(network: QNetwork, frame: np.ndarray) -> int:
+    with torch.no_grad():
+        return int(network.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0)).argmax(1).item())
+
+
+def evaluate(run_dir: Path, *, episodes: int = 100, scenario: str | None = None, seed: int = DEFAULT_EVAL_SEED) -> dict:
+    """Fly ``episodes`` greedy episodes of a run's policies and summarise them."""
+    from world import make_env
+
+    if episodes < 1:
+        raise ValueError(f"episodes = {episodes} is out of range: at least 1")
+    networks, default_scenario = load_policies(run_dir)
+    env = make_env(scenario or default_scenario)
+    agents = env.possible_agents
+    if len(networks) == 1:
+        networks = networks * len(agents)
+    elif len(networks) != len(agents):
+        raise ValueError(f"{run_dir} has {len(networks)} independent learners but the scenario has {len(agents)} UAVs")
+    actors = {agent: functools.partial(greedy_action, network) for agent, network in zip(agents, networks, strict=True)}
+    try:
+        return run_episodes(env, actors, episodes=episodes, seed=seed)
+    finally:
+        env.close()
+
+
+def run_episodes(env: Any, actors: dict[str, Callable[[np.ndarray], int]], *, episodes: int, seed: int) -> dict:
+    """Episodes where each UAV's action is ``actors[uav](frame)``; episode k's world seed as in training."""
+    successes, reward_sum, outcomes, kinds, paths, arrival_steps = 0, 0.0, Counter(), Counter(), [], []
+    for k in range(episodes):
+        observations, _ = env.reset(seed=episode_seed(seed, k))
+        tally, step = EpisodeTally(), 0
+        while env.agents:
+            actions = {agent: actors[agent](observations[agent]) for agent in env.agents}
+            observations, rewards, terminations, truncations, infos = env.step(actions)
+            step += 1
+            tally.add_step(rewards, terminations, truncations, infos, step)
+        successes += tally.success
+        reward_sum += sum(tally.rewards.values())
+        outcomes.update(tally.outcomes.values())
+        kinds.update(tally.collided_with.values())
+        paths.extend(tally.path_lengths.values())
+        arrival_steps.extend(tally.end_steps[a] for a, o in tally.outcomes.items() if o == "arrived")
+    low, high = wilson_interval(successes, episodes)
+    return {
+        "episodes": episodes,
+        "success_rate": successes / episodes,
+        "success_ci95": [low, high],
+        "mean_reward": reward_sum / episodes,
+        "outcomes": dict(sorted(outcomes.items())),
+        "collisions_by_kind": dict(sorted(kinds.items())),
+        "mean_path_length_m": float(np.mean(paths)) if paths else float("nan"),
+        "mean_steps_to_arrival": float(np.mean(arrival_steps)) if arrival_steps else float("nan"),
+    }

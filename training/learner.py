@@ -1,0 +1,219 @@
+"""A learner (network, target network, optimiser, replay, generators) and the UAV streams that drive it.
+
+The same code runs in the in-process trainer and in an agent process: both feed each UAV's observations to
+``UavStream.step`` and send back the action it returns, so one seed gives the same actions in both.
+
+The schedules (epsilon, learning starts, updates, target copies) run on environment steps: each
+observation carries ``env_step``, the number of world steps taken in the run so far. A learner whose UAV
+ended its episode early sees no observation until the next episode starts; it then catches up on the
+updates and target copies those steps were due, in order, so every learner updates once every
+``train_every`` environment steps whether its UAV flies or not. A shared learner (SP) counts each
+environment step once, however many UAVs it acts for.
+
+Losses:
+
+- ``dqn`` and ``duel``: Huber loss between Q(s, a) and R + gamma^k max_a' Q_target(s', a').
+- ``c51-duel``: cross-entropy between the online distribution of (s, a) and the target distribution
+  R + gamma^k Z_target(s', a*), a* = argmax_a' E[Z_target(s', a')], projected onto the support
+  (``project_distribution``).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from training.config import TrainConfig
+from training.networks import NUM_ACTIONS, PACKED_FRAME_BYTES, QNetwork, pack_frames
+from training.projection import project_distribution
+from training.replay import Batch, ReplayBuffer
+from training.schedules import linear_epsilon
+
+CHECKPOINT_FORMAT = "uav-swarm-learner"
+CHECKPOINT_VERSION = 1
+
+
+class Learner:
+    """One policy and everything it learns with; fed by ``num_streams`` UAV streams (1 for IP, N for SP)."""
+
+    def __init__(self, config: TrainConfig, seed: int, *, num_streams: int = 1) -> None:
+        self.config = config
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        """Draws exploration and replay samples."""
+        self.torch_generator = torch.Generator().manual_seed(seed)
+        """Draws the initial network weights."""
+        self.online = self._network()
+        self.target = self._network()
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.learning_rate, eps=config.adam_eps)
+        # Frames are stored packed (training.networks.pack_frames): the torso reads them without a shuffle.
+        self.replay = ReplayBuffer(
+            config.buffer_size,
+            gamma=config.gamma,
+            n_step=config.n_step,
+            num_streams=num_streams,
+            frame_shape=(PACKED_FRAME_BYTES,),
+        )
+        self.clock = 0
+        """Environment steps completed so far: the time of every schedule."""
+        self.transitions = 0
+        """Transitions acted on so far, over every stream."""
+        self.updates = 0
+        """Gradient updates done so far."""
+        self.last_loss = float("nan")
+        self._replay_ready = False
+        self.streams = [UavStream(self, index) for index in range(num_streams)]
+
+    def _network(self) -> QNetwork:
+        c = self.config
+        return QNetwork(c.algo, num_atoms=c.num_atoms, v_min=c.v_min, v_max=c.v_max, generator=self.torch_generator)
+
+    @property
+    def epsilon(self) -> float:
+        return self.epsilon_at(self.clock)
+
+    def epsilon_at(self, env_step: int) -> float:
+        c = self.config
+        return linear_epsilon(env_step, c.epsilon_start, c.epsilon_final, c.epsilon_decay_steps)
+
+    def greedy_action(self, frame: np.ndarray) -> int:
+        """argmax_a Q(frame, a) of the online network."""
+        with torch.no_grad():
+            q = self.online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        return int(q.argmax(dim=1).item())
+
+    def explore_or_exploit(self, frame: np.ndarray, env_step: int) -> int:
+        """An epsilon-greedy action at ``env_step``; one uniform draw always, a second only when exploring."""
+        if self.rng.random() < self.epsilon_at(max(env_step, self.clock)):
+            return int(self.rng.integers(NUM_ACTIONS))
+        return self.greedy_action(frame)
+
+    def advance_clock(self, env_steps_done: int) -> None:
+        """Run the updates and target copies due up to ``env_steps_done`` environment steps, in order."""
+        c = self.config
+        for tick in range(self.clock + 1, env_steps_done + 1):
+            if tick >= c.learning_starts and tick % c.train_every == 0 and self._replay_can_sample():
+                self.last_loss = self.update(self.replay.sample(c.batch_size, self.rng))
+            if tick % c.target_update_every == 0:
+                self.target.load_state_dict(self.online.state_dict())
+        self.clock = max(self.clock, env_steps_done)
+
+    def _replay_can_sample(self) -> bool:
+        # A full scan, but only until the replay first holds a complete transition: it always will after.
+        self._replay_ready = self._replay_ready or self.replay.can_sample()
+        return self._replay_ready
+
+    def update(self, batch: Batch) -> float:
+        """One gradient step on ``batch``; returns the loss."""
+        frames = torch.from_numpy(batch.frames)
+        next_frames = torch.from_numpy(batch.next_frames)
+        actions = torch.from_numpy(batch.actions)
+        returns = torch.from_numpy(batch.returns)
+        discounts = torch.from_numpy(batch.discounts)
+        rows = torch.arange(actions.shape[0])
+        if self.online.distributional:
+            with torch.no_grad():
+                next_probs = self.target(next_frames).exp()
+                best = (next_probs * self.target.support).sum(dim=-1).argmax(dim=1)
+                target = project_distribution(next_probs[rows, best], returns, discounts, self.target.support)
+            log_probs = self.online(frames)[rows, actions]
+            loss = -(target * log_probs).sum(dim=-1).mean()
+        else:
+            with torch.no_grad():
+                target = returns + discounts * self.target(next_frames).max(dim=1).values
+            loss = F.smooth_l1_loss(self.online(frames)[rows, actions], target)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.updates += 1
+        return float(loss.item())
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly, except the replay's frames (see training.checkpoint)."""
+        replay = self.replay.state_dict()
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "algo": self.config.algo,
+            "config": json.dumps(self.config.to_dict(), sort_keys=True),
+            "seed": self.seed,
+            "clock": self.clock,
+            "transitions": self.transitions,
+            "updates": self.updates,
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "numpy_rng": json.dumps(self.rng.bit_generator.state),
+            "torch_rng": self.torch_generator.get_state(),
+            "streams": json.dumps([s.state_dict() for s in self.streams]),
+            "replay_scalars": json.dumps({k: v for k, v in replay.items() if not isinstance(v, np.ndarray)}),
+            "replay_arrays": {k: torch.from_numpy(v) for k, v in replay.items() if isinstance(v, np.ndarray)},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = json.loads(state["numpy_rng"])
+        self.torch_generator.set_state(state["torch_rng"])
+        self.clock = int(state["clock"])
+        self.transitions = int(state["transitions"])
+        self.updates = int(state["updates"])
+        for stream, stream_state in zip(self.streams, json.loads(state["streams"]), strict=True):
+            stream.load_state_dict(stream_state)
+        replay = json.loads(state["replay_scalars"])
+        replay.update({k: v.numpy() for k, v in state["replay_arrays"].items()})
+        self.replay.load_state_dict(replay)
+
+
+class UavStream:
+    """One UAV's view of a learner: frames, rewards and episode ends in, actions out.
+
+    ``step`` is the only call an agent needs. Its fixed order (record the outcome, store the frame, act,
+    update) is what makes an agent process and the in-process trainer produce the same actions.
+    """
+
+    def __init__(self, learner: Learner, index: int) -> None:
+        self.learner = learner
+        self.index = index
+        self.in_episode = False
+
+    def step(
+        self, frame: np.ndarray, reward: float, terminated: bool, truncated: bool, first: bool, env_step: int
+    ) -> int | None:
+        """Take the UAV's latest observation and return its next action, or None once its episode is over.
+
+        ``first`` marks the first frame of an episode (its reward and flags are ignored). Otherwise ``reward``,
+        ``terminated`` and ``truncated`` are what the UAV's last action led to, and ``frame`` is what it
+        sees now (the real last frame when the episode just ended). ``env_step`` is the number of world
+        steps taken in the run before this observation (the action returned is for world step ``env_step``).
+        """
+        learner, replay, stream = self.learner, self.learner.replay, self.index
+        if first:
+            replay.begin_episode(stream)
+            self.in_episode = True
+        else:
+            if not self.in_episode:
+                raise ValueError(f"stream {stream}: an outcome arrived outside an episode (first frame missing)")
+            replay.record_outcome(stream, float(reward), bool(terminated), bool(truncated))
+            if truncated and not terminated:
+                replay.add_final_frame(stream, pack_frames(frame))
+            if terminated or truncated:
+                self.in_episode = False
+                return None
+        action = learner.explore_or_exploit(frame, env_step)
+        replay.add(stream, pack_frames(frame), action)
+        learner.transitions += 1
+        learner.advance_clock(env_step + 1)
+        return action
+
+    def state_dict(self) -> dict:
+        return {"in_episode": self.in_episode}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.in_episode = bool(state["in_episode"])

@@ -1,0 +1,238 @@
+"""n-step replay that stores each frame once, fed by one or more UAV streams.
+
+Layout: a ring of ``capacity`` slots. A slot holds one frame and, when an action was taken from that frame,
+the action, the reward that followed and whether that step ended the episode. A transition's next frame is
+not copied: it is the slot that the same stream wrote next, found through ``next_serial``. Every frame ever
+written has a serial number (0, 1, 2, ...) and lives in slot ``serial % capacity``; a frame's successor has
+a larger serial, so the ring always overwrites a chain from its start and a surviving slot's window is
+intact. Several streams (the shared-policy learner's UAVs) write into one ring; their chains interleave in
+the slots but never link to each other, and a stream's chain is cut at every episode start.
+
+At an episode's end: a terminated step gets no successor (the return does not bootstrap); a truncated step
+links to one extra slot holding the real last frame, with no action, which is only ever a bootstrap frame.
+So memory per transition is one frame plus 22 bytes, and one more frame per truncated episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Slot flags.
+HAS_ACTION = 1  # an action was taken from this frame
+COMPLETE = 2  # the reward and episode flags of that action are known
+TERMINATED = 4  # the step ended the episode: no bootstrap
+TRUNCATED = 8  # the step was cut by a time limit: bootstrap from the successor (the real last frame)
+
+NO_SERIAL = -1
+
+
+@dataclass
+class Batch:
+    """Sampled n-step transitions: target = returns + discounts * value(next_frames)."""
+
+    frames: np.ndarray
+    """uint8 (B, H, W, C): the frame each action was taken from."""
+    actions: np.ndarray
+    """int64 (B,)."""
+    returns: np.ndarray
+    """float32 (B,): sum of gamma^k r_{t+k+1} over the k steps before bootstrapping or termination."""
+    discounts: np.ndarray
+    """float32 (B,): gamma^k where the target bootstraps after k steps, 0 where the episode terminated."""
+    next_frames: np.ndarray
+    """uint8 (B, H, W, C): the bootstrap frame (any frame where the discount is 0)."""
+
+
+class ReplayBuffer:
+    """A ring of frames with n-step sampling; see the module docstring for the layout."""
+
+    def __init__(
+        self,
+        capacity: int,
+        *,
+        gamma: float,
+        n_step: int,
+        num_streams: int = 1,
+        frame_shape: tuple[int, ...] = (84, 84, 3),
+    ) -> None:
+        if capacity < 2 or n_step < 1 or num_streams < 1:
+            raise ValueError(f"bad replay shape: capacity {capacity}, n_step {n_step}, streams {num_streams}")
+        self.capacity = capacity
+        self.gamma = float(gamma)
+        self.n_step = n_step
+        self.num_streams = num_streams
+        self.frame_shape = tuple(frame_shape)
+        self.frames = np.zeros((capacity, *frame_shape), dtype=np.uint8)
+        self.actions = np.zeros(capacity, dtype=np.uint8)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.flags = np.zeros(capacity, dtype=np.uint8)
+        self.serials = np.full(capacity, NO_SERIAL, dtype=np.int64)
+        self.next_serials = np.full(capacity, NO_SERIAL, dtype=np.int64)
+        self.write_count = 0
+        """Frames written so far; the next frame gets this serial."""
+        self.last_serial = [NO_SERIAL] * num_streams
+        """Per stream: the serial of its latest frame in the current episode, or NO_SERIAL."""
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffer's arrays."""
+        arrays = (self.frames, self.actions, self.rewards, self.flags, self.serials, self.next_serials)
+        return sum(a.nbytes for a in arrays)
+
+    def __len__(self) -> int:
+        """Frames currently stored."""
+        return min(self.write_count, self.capacity)
+
+    def begin_episode(self, stream: int) -> None:
+        """Cut ``stream``'s chain: its next frame starts an episode. An action left without outcome is dropped."""
+        self.last_serial[stream] = NO_SERIAL
+
+    def add(self, stream: int, frame: np.ndarray, action: int) -> None:
+        """Store ``frame`` as ``stream``'s next frame, with the ``action`` taken from it."""
+        slot = self._write(stream, frame)
+        self.actions[slot] = action
+        self.flags[slot] = HAS_ACTION
+
+    def add_final_frame(self, stream: int, frame: np.ndarray) -> None:
+        """Store the last frame of a truncated episode: a bootstrap frame only, and the chain ends there."""
+        self._write(stream, frame)
+        self.last_serial[stream] = NO_SERIAL
+
+    def record_outcome(self, stream: int, reward: float, terminated: bool, truncated: bool) -> None:
+        """Complete ``stream``'s latest transition with the reward and episode flags that followed it."""
+        serial = self.last_serial[stream]
+        if serial == NO_SERIAL:
+            raise ValueError(f"stream {stream} has no action waiting for an outcome")
+        slot = serial % self.capacity
+        if self.serials[slot] == serial:
+            self.rewards[slot] = reward
+            self.flags[slot] |= COMPLETE | (TERMINATED if terminated else 0) | (TRUNCATED if truncated else 0)
+        if terminated:
+            self.last_serial[stream] = NO_SERIAL
+
+    def _write(self, stream: int, frame: np.ndarray) -> int:
+        if frame.shape != self.frame_shape or frame.dtype != np.uint8:
+            raise ValueError(f"expected a uint8 frame of shape {self.frame_shape}, got {frame.dtype} {frame.shape}")
+        serial = self.write_count
+        slot = serial % self.capacity
+        self.frames[slot] = frame
+        self.flags[slot] = 0
+        self.rewards[slot] = 0.0
+        self.serials[slot] = serial
+        self.next_serials[slot] = NO_SERIAL
+        previous = self.last_serial[stream]
+        # The predecessor may be gone only in a ring smaller than one episode.
+        if previous != NO_SERIAL and self.serials[previous % self.capacity] == previous:
+            self.next_serials[previous % self.capacity] = serial
+        self.last_serial[stream] = serial
+        self.write_count += 1
+        return slot
+
+    def n_step_targets(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For transitions starting at ``slots``: (valid, returns, discounts, bootstrap slots).
+
+        Walks each chain up to ``n_step`` steps, all rows at once. A row is invalid if its start holds no
+        action or its window reaches a step whose outcome, or a frame, is not stored yet.
+        """
+        cap = self.capacity
+        rows = slots.shape[0]
+        valid = (self.flags[slots] & HAS_ACTION) != 0
+        active = valid.copy()
+        current = slots.copy()
+        returns = np.zeros(rows, dtype=np.float64)
+        discounts = np.zeros(rows, dtype=np.float64)
+        bootstrap = slots.copy()
+        power = 1.0
+        for step in range(self.n_step):
+            flags = self.flags[current]
+            valid &= ~active | ((flags & COMPLETE) != 0)
+            active &= valid
+            returns += np.where(active, power * self.rewards[current], 0.0)
+            power *= self.gamma
+            successor = self.next_serials[current]
+            terminated = active & ((flags & TERMINATED) != 0)
+            truncated = active & ((flags & TRUNCATED) != 0)
+            # A truncated step bootstraps from the real last frame, one step on.
+            discounts = np.where(truncated, power, discounts)
+            bootstrap = np.where(truncated, successor % cap, bootstrap)
+            active &= ~(terminated | truncated)
+            # A continuing step needs its successor frame stored.
+            valid &= ~active | (successor != NO_SERIAL)
+            active &= valid
+            current = np.where(active, successor % cap, current)
+            if step == self.n_step - 1:
+                discounts = np.where(active, power, discounts)
+                bootstrap = np.where(active, current, bootstrap)
+        return valid, returns.astype(np.float32), discounts.astype(np.float32), bootstrap
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """``batch_size`` transitions drawn uniformly (with replacement) from the valid ones."""
+        size = len(self)
+        slots = rng.integers(0, size, batch_size)
+        valid, returns, discounts, bootstrap = self.n_step_targets(slots)
+        # Invalid draws (a chain's newest steps, final frames) are few: redraw just those rows.
+        for _ in range(1000):
+            bad = np.flatnonzero(~valid)
+            if bad.size == 0:
+                break
+            slots[bad] = rng.integers(0, size, bad.size)
+            v, r, d, b = self.n_step_targets(slots[bad])
+            valid[bad], returns[bad], discounts[bad], bootstrap[bad] = v, r, d, b
+        else:
+            raise ValueError("replay holds no complete transition to sample")
+        return Batch(
+            frames=self.frames[slots],
+            actions=self.actions[slots].astype(np.int64),
+            returns=returns,
+            discounts=discounts,
+            next_frames=self.frames[bootstrap],
+        )
+
+    def can_sample(self) -> bool:
+        """Whether at least one complete transition is stored."""
+        if self.write_count == 0:
+            return False
+        return bool(self.n_step_targets(np.arange(len(self)))[0].any())
+
+    def state_dict(self) -> dict[str, np.ndarray | int | list[int]]:
+        """Everything but the frames (saved apart, see ``frames_in``); about 22 bytes per slot."""
+        return {
+            "capacity": self.capacity,
+            "n_step": self.n_step,
+            "num_streams": self.num_streams,
+            "write_count": self.write_count,
+            "last_serial": list(self.last_serial),
+            "actions": self.actions.copy(),
+            "rewards": self.rewards.copy(),
+            "flags": self.flags.copy(),
+            "serials": self.serials.copy(),
+            "next_serials": self.next_serials.copy(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("capacity", "n_step", "num_streams"):
+            if int(state[key]) != getattr(self, key):
+                raise ValueError(f"replay {key} is {state[key]} in the checkpoint, {getattr(self, key)} here")
+        self.write_count = int(state["write_count"])
+        self.last_serial = [int(s) for s in state["last_serial"]]
+        for key in ("actions", "rewards", "flags", "serials", "next_serials"):
+            getattr(self, key)[...] = np.asarray(state[key])
+
+    def live_serials(self) -> tuple[int, int]:
+        """The serial range [first, end) of the frames stored now."""
+        return max(0, self.write_count - self.capacity), self.write_count
+
+    def frames_in(self, first: int, end: int) -> np.ndarray:
+        """A copy of the frames with serials in [first, end), in serial order; all must still be stored."""
+        low, high = self.live_serials()
+        if not low <= first <= end <= high:
+            raise ValueError(f"frames {first}..{end} are not all stored (stored: {low}..{high})")
+        return self.frames[np.arange(first, end) % self.capacity]
+
+    def put_frames(self, first: int, frames: np.ndarray) -> None:
+        """Restore frames with serials from ``first``, skipping those the ring no longer holds."""
+        low, high = self.live_serials()
+        serials = np.arange(first, first + frames.shape[0])
+        keep = (serials >= low) & (serials < high)
+        self.frames[serials[keep] % self.capacity] = frames[keep]
