@@ -1,0 +1,174 @@
+"""Recording cost: steps/s of a fly-mode `swarm launch` session recorded by `swarm record`, over steps/s without.
+
+Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twice, without and then with a
+recorder on the run, started as `swarm launch --record` starts it: its own `swarm record` process, ready
+before the world steps. steps/s is the world's stepping rate, from the first to the last of its status
+messages that report steps, so start-up and shut-down are left out. Reported: the median ``record_ratio``
+over repeats (goal >= 0.9), the median steps/s of each kind, ``bytes_per_step`` of the recordings and
+``dropped`` (sequence numbers the recorder never saw, worst repeat; goal 0). The policies are untrained
+learner checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy
+learnt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
+    parser.add_argument("--steps", type=int, default=1000, help="world steps per session")
+    parser.add_argument("--repeats", type=int, default=3, help="pairs of sessions; the median ratio is reported")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy-dir", type=Path, default=None, help="folder with uav<i>.pt (default: untrained)")
+    parser.add_argument("--image", choices=("raw", "png"), default="raw", help="the recorder's camera channels")
+    parser.add_argument("--lockstep-timeout-s", type=float, default=5.0, help="the world's wait for an action")
+    parser.add_argument("--out", type=Path, default=None, help="keep run folders and recordings here")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from world import load_scenario
+
+    if args.steps < 10 or args.repeats < 1:
+        raise ValueError("--steps must be >= 10 and --repeats >= 1")
+    agents = load_scenario(args.scenario).n_uavs
+    with tempfile.TemporaryDirectory(prefix="bench-record-") as scratch:
+        work = Path(args.out or scratch)
+        policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
+        plain, recorded, ratios, sizes, dropped = [], [], [], [], []
+        for repeat in range(args.repeats):
+            rate_plain, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
+            path = work / f"record-{repeat}" / "session.mcap"
+            rate_record, steps = _session(args, agents, policies, work / f"record-{repeat}", path)
+            found = _inspect(path)
+            plain.append(rate_plain)
+            recorded.append(rate_record)
+            ratios.append(rate_record / rate_plain)
+            sizes.append(path.stat().st_size / max(steps, 1))
+            dropped.append(found["dropped"])
+            print(
+                f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_record:.1f} recorded, "
+                f"{sizes[-1]:.0f} bytes/step, dropped {dropped[-1]}",
+                flush=True,
+            )
+    return {
+        "record_ratio": round(statistics.median(ratios), 3),
+        "steps_per_s_plain": round(statistics.median(plain), 2),
+        "steps_per_s_recorded": round(statistics.median(recorded), 2),
+        "bytes_per_step": round(statistics.median(sizes)),
+        "dropped": max(dropped),
+        "scenario": args.scenario,
+        "agents": agents,
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "image": args.image,
+    }
+
+
+def _untrained_policies(folder: Path, scenario: str, seed: int) -> Path:
+    """An untrained learner checkpoint per UAV whose first greedy action is a move: hovering UAVs would see a
+    still picture, which compresses far better than a flight does."""
+    from training.checkpoint import save_learner
+    from training.config import make_config
+    from training.learner import Learner
+    from world import HOVER, make_env
+
+    env = make_env(scenario)
+    first_views, _ = env.reset(seed=seed)
+    names = list(env.possible_agents)
+    env.close()
+    config = make_config("c51-duel", "cpu", buffer_size=64, batch_size=8, learning_starts=10)
+    candidate = seed
+    for uav, agent in enumerate(names):
+        while (learner := Learner(config, seed=candidate)).greedy_action(first_views[agent]) == HOVER:
+            candidate += 1
+        save_learner(learner, folder / f"uav{uav}.pt", run_dir=folder, frames_dir=Path("replay"), segments=[])
+        candidate += 1
+    return folder
+
+
+def _session(
+    args: argparse.Namespace, agents: int, policies: Path, out: Path, record: Path | None
+) -> tuple[float, int]:
+    """One fly-mode session; returns the world's steps/s and its steps."""
+    from swarm.launcher import LaunchConfig, Launcher
+    from swarm.processes import Child
+
+    cfg = LaunchConfig(
+        scenario=args.scenario,
+        agents=agents,
+        mode="fly",
+        steps=args.steps,
+        seed=args.seed,
+        run="bench",
+        out=out,
+        policy_dir=policies,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        restart_agents=False,
+    )
+    recorder: list[Child] = []
+
+    def say(line: str) -> None:
+        # The recorder joins once the router is up and before the agents and the world start, as --record does.
+        if record is not None and line.startswith("router:") and not recorder:
+            recorder.append(
+                Child(
+                    "recorder",
+                    [
+                        "record",
+                        "--run",
+                        cfg.run,
+                        "--out",
+                        str(record),
+                        "--creds-dir",
+                        str(launcher.creds),
+                        "--connect",
+                        launcher.connect,
+                        "--agents",
+                        str(agents),
+                        "--scenario",
+                        args.scenario,
+                        "--image",
+                        args.image,
+                    ],
+                    launcher.logs / "recorder.log",
+                ).start()
+            )
+            recorder[0].wait_ready(60.0)
+
+    launcher = Launcher(cfg, say=say)
+    result: list[dict] = []
+    thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
+    thread.start()
+    samples: list[tuple[float, int]] = []
+    try:
+        while thread.is_alive():
+            status = launcher.status
+            steps = int(status.get("total_steps") or 0)
+            if steps and (not samples or samples[-1][1] != steps):
+                samples.append((time.monotonic(), steps))
+            if recorder and status.get("state") == "stopped":
+                # The world's last message is in: stop the recorder before the launcher stops the router.
+                recorder[0].stop()
+            thread.join(0.02)
+    finally:
+        for child in recorder:
+            child.stop()
+    if not result:
+        raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
+    if len(samples) < 2:
+        raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
+    (t0, s0), (t1, s1) = samples[0], samples[-1]
+    return (s1 - s0) / (t1 - t0), s1
+
+
+def _inspect(path: Path) -> dict[str, Any]:
+    from swarm.inspection import inspect_recording
+
+    return inspect_recording(path).to_dict()

@@ -1,0 +1,212 @@
+"""`swarm record`, `swarm inspect`, `swarm replay`: a session to an MCAP file, what it holds, playing it back."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from swarm.fabric import DEFAULT_ENDPOINT
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    _register_record(subparsers)
+    _register_inspect(subparsers)
+    _register_replay(subparsers)
+
+
+def _register_record(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "record",
+        help="record a whole run to one MCAP file (Foxglove-ready, every frame and action kept exactly)",
+        description=(
+            "Connect as the read-only recorder role, subscribe to every key of the run and write one chunked, "
+            "zstd-compressed MCAP file: each UAV's camera (foxglove.RawImage or CompressedImage), poses and target "
+            "(foxglove.FrameTransform), the city (foxglove.SceneUpdate), actions, rewards, events and status (JSON), "
+            "and the raw observation and action bytes (lossless). Prints a line starting with 'ready:' once "
+            "subscribed. SIGINT or SIGTERM finishes the file and prints per-channel counts and dropped sequence "
+            "numbers; after a SIGKILL the file is readable up to its last complete chunk."
+        ),
+    )
+    parser.add_argument("--run", required=True, help="run name (second chunk of every key)")
+    parser.add_argument("--out", type=Path, required=True, help="the MCAP file to write")
+    parser.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"router endpoint (repeatable), default {DEFAULT_ENDPOINT}",
+    )
+    parser.add_argument(
+        "--image",
+        choices=("raw", "png"),
+        default="raw",
+        help="camera channels: raw = foxglove.RawImage rgb8 (default: zstd over a chunk also exploits the "
+        "likeness of consecutive frames, so it is smaller and cheaper than png); png = foxglove.CompressedImage "
+        "(each message small on its own)",
+    )
+    parser.add_argument("--scenario", default=None, help="scenario name or .toml: the city is known from the start")
+    parser.add_argument(
+        "--agents",
+        type=int,
+        default=None,
+        help="number of UAVs, to subscribe to their actions from the start (default: as they appear)",
+    )
+    parser.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        metavar="BYTES",
+        help="bytes of messages per chunk before compression (default 1 MiB)",
+    )
+    parser.add_argument(
+        "--chunk-interval-s",
+        type=float,
+        default=None,
+        help="longest time a chunk stays open, i.e. the most a SIGKILL loses (default 1 s)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    parser.add_argument("--json", action="store_true", help="print the final report as one JSON object last")
+    parser.set_defaults(handler=_record)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from swarm.processes import install_stop_handlers
+    from swarm.recorder import Recorder, RecorderConfig
+
+    extra = {}
+    if args.chunk_size is not None:
+        extra["chunk_size"] = args.chunk_size
+    if args.chunk_interval_s is not None:
+        extra["chunk_interval_s"] = args.chunk_interval_s
+    cfg = RecorderConfig(
+        run=args.run,
+        out=args.out,
+        creds_dir=args.creds_dir,
+        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+        image_format=args.image,
+        scenario=args.scenario,
+        agents=args.agents,
+        overwrite=args.overwrite,
+        **extra,
+    )
+    recorder = Recorder(cfg, announce=lambda line: print(line, flush=True))
+    install_stop_handlers(recorder.stop)
+    try:
+        report = recorder.run()
+    except ConnectionError as exc:
+        print(f"swarm record: error: {exc}", file=sys.stderr)
+        return 1
+    print("\n".join(report.lines()), flush=True)
+    if args.json:
+        print(json.dumps(report.to_dict(), sort_keys=True), flush=True)
+    return 0
+
+
+def _register_inspect(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "inspect",
+        help="what a recording holds: duration, channels, episodes, success rate, drops, finished or not",
+        description=(
+            "Read a recording made by `swarm record` and print its duration, channels with message counts, "
+            "episodes with their outcome, the success rate, dropped sequence numbers and whether the recorder "
+            "finished the file. A file whose recorder was killed is read up to its last complete chunk."
+        ),
+    )
+    parser.add_argument("file", type=Path, help="the MCAP file")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(handler=_inspect)
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from swarm.inspection import inspect_recording
+
+    found = inspect_recording(args.file)
+    print(json.dumps(found.to_dict(), sort_keys=True) if args.json else found.text())
+    return 0
+
+
+def _register_replay(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "replay",
+        help="a recording as a video, a summary picture of the trails, or published back on Zenoh",
+        description=(
+            "--video: an mp4 with every UAV's camera side by side and a top-down map with the trails and the "
+            "moving target, one frame per world step. --png: one episode's trails on the city map. --republish: "
+            "publish the recorded observations and world messages on the keys of --run as the world role, with "
+            "their recorded timing (divided by --speed), so that agents in fly mode can run against the recording; "
+            "prints a line starting with 'ready:' once the agents are present."
+        ),
+    )
+    parser.add_argument("file", type=Path, help="the MCAP file")
+    parser.add_argument("--video", type=Path, default=None, metavar="OUT.mp4", help="write a video")
+    parser.add_argument("--fps", type=float, default=10.0, help="video frames (world steps) per second")
+    parser.add_argument("--scale", type=int, default=4, help="camera enlargement in the video")
+    parser.add_argument("--png", type=Path, default=None, metavar="OUT.png", help="write a summary picture")
+    parser.add_argument("--episode", type=int, default=None, help="episode of the picture (default: the last ended)")
+    parser.add_argument("--republish", action="store_true", help="publish the recording back on Zenoh")
+    parser.add_argument("--speed", type=float, default=1.0, help="republish time scale (inf: as fast as possible)")
+    parser.add_argument("--run", default=None, help="republish: run name (default: the recorded run)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"republish: router endpoint (repeatable), default {DEFAULT_ENDPOINT}",
+    )
+    parser.add_argument("--creds-dir", type=Path, default=None, help="republish: folder of the run's credentials")
+    parser.add_argument(
+        "--wait-agents-s", type=float, default=30.0, help="republish: longest wait for the agents of the recorded UAVs"
+    )
+    parser.set_defaults(handler=_replay)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from swarm.replay import write_summary_png, write_video
+
+    if not (args.video or args.png or args.republish):
+        raise ValueError("nothing to do: give --video, --png and/or --republish")
+    if args.republish and args.creds_dir is None:
+        raise ValueError("--republish needs --creds-dir")
+    if args.video:
+        done = write_video(args.file, args.video, fps=args.fps, scale=args.scale)
+        print(f"video {done['video']}: {done['frames']} frames, {done['width']}x{done['height']}, {done['fps']:g} fps")
+    if args.png:
+        done = write_summary_png(args.file, args.png, episode=args.episode)
+        print(f"picture {done['png']}: episode {done['episode']} ({done['outcome']}, {done['steps']} steps)")
+    if args.republish:
+        return _republish(args)
+    return 0
+
+
+def _republish(args: argparse.Namespace) -> int:
+    import threading
+
+    from swarm.inspection import require_recording
+    from swarm.processes import install_stop_handlers
+    from swarm.replay import RepublishConfig, republish
+
+    run = args.run or require_recording(args.file)["run"]
+    cfg = RepublishConfig(
+        recording=args.file,
+        run=run,
+        creds_dir=args.creds_dir,
+        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+        speed=args.speed,
+        wait_agents_s=args.wait_agents_s,
+    )
+    stop = threading.Event()
+    install_stop_handlers(stop.set)
+    try:
+        sent = republish(cfg, stop, announce=lambda line: print(line, flush=True))
+    except ConnectionError as exc:
+        print(f"swarm replay: error: {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"republished {sent['observations']} observations and {sent['world_messages']} world messages "
+        f"in {sent['duration_s']} s",
+        flush=True,
+    )
+    return 0

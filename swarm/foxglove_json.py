@@ -1,0 +1,356 @@
+"""Foxglove's well-known message types in their JSON encoding: schemas and builders for what the recorder writes.
+
+Foxglove recognises a channel by its schema name (``foxglove.RawImage`` ...) with ``jsonschema`` schemas and
+``json`` messages; binary fields are base64 strings. Only the types the recorder uses are here: RawImage,
+CompressedImage, FrameTransform and SceneUpdate (cubes, spheres and cylinders). Times are ``{sec, nsec}``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+IMAGE_FORMATS = ("raw", "png")
+"""Camera channel types: 'raw' is foxglove.RawImage rgb8, 'png' is foxglove.CompressedImage png (both lossless)."""
+
+WORLD_FRAME = "world"
+TARGET_FRAME = "target"
+
+
+def uav_frame(uav: int) -> str:
+    """Frame id of UAV ``uav``'s body and camera."""
+    return f"uav_{uav}"
+
+
+# --- JSON schemas ------------------------------------------------------------------------------------
+
+
+def _number(description: str) -> dict[str, Any]:
+    return {"type": "number", "description": description}
+
+
+def _object(title: str, description: str, properties: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+    }
+
+
+def _time(description: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "title": "time",
+        "description": description,
+        "properties": {
+            "sec": {"type": "integer", "minimum": 0},
+            "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+        },
+    }
+
+
+def _duration(description: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "title": "duration",
+        "description": description,
+        "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
+    }
+
+
+def _vector3(description: str) -> dict[str, Any]:
+    return _object("foxglove.Vector3", description, {axis: _number(f"{axis} length") for axis in "xyz"})
+
+
+def _quaternion(description: str) -> dict[str, Any]:
+    return _object("foxglove.Quaternion", description, {part: _number(f"{part} value") for part in "xyzw"})
+
+
+def _pose(description: str) -> dict[str, Any]:
+    return _object(
+        "foxglove.Pose",
+        description,
+        {"position": _vector3("Position in 3D space"), "orientation": _quaternion("Orientation in 3D space")},
+    )
+
+
+def _color(description: str) -> dict[str, Any]:
+    return _object("foxglove.Color", description, {c: _number(f"{c} value between 0 and 1") for c in "rgba"})
+
+
+def _primitive(title: str, description: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    properties = {"pose": _pose("Pose of the primitive's centre"), "size": _vector3("Size along each axis")}
+    properties.update(extra or {})
+    properties["color"] = _color("Colour of the primitive")
+    return {"type": "array", "items": _object(title, description, properties)}
+
+
+def _any_array(description: str) -> dict[str, Any]:
+    return {"type": "array", "items": {"type": "object"}, "description": description}
+
+
+RAW_IMAGE_SCHEMA = {
+    "title": "foxglove.RawImage",
+    "description": "A raw image",
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of the image"),
+        "frame_id": {"type": "string", "description": "Frame of reference of the camera"},
+        "width": {"type": "integer", "minimum": 0, "description": "Image width in pixels"},
+        "height": {"type": "integer", "minimum": 0, "description": "Image height in pixels"},
+        "encoding": {"type": "string", "description": "Pixel encoding (rgb8 here)"},
+        "step": {"type": "integer", "minimum": 0, "description": "Bytes per row"},
+        "data": {"type": "string", "contentEncoding": "base64", "description": "Pixel data"},
+    },
+}
+
+COMPRESSED_IMAGE_SCHEMA = {
+    "title": "foxglove.CompressedImage",
+    "description": "A compressed image",
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of the image"),
+        "frame_id": {"type": "string", "description": "Frame of reference of the camera"},
+        "data": {"type": "string", "contentEncoding": "base64", "description": "Compressed image data"},
+        "format": {"type": "string", "description": "Image format (png here)"},
+    },
+}
+
+FRAME_TRANSFORM_SCHEMA = {
+    "title": "foxglove.FrameTransform",
+    "description": "A transform between two reference frames in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of the transform"),
+        "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+        "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+        "translation": _vector3("Translation component of the transform"),
+        "rotation": _quaternion("Rotation component of the transform"),
+    },
+}
+
+SCENE_UPDATE_SCHEMA = {
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene",
+    "type": "object",
+    "properties": {
+        "deletions": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.SceneEntityDeletion",
+                "type": "object",
+                "properties": {
+                    "timestamp": _time("Timestamp of the deletion"),
+                    "type": {"type": "integer", "description": "0: the entity with id; 1: all entities"},
+                    "id": {"type": "string", "description": "Identifier of the entity to delete"},
+                },
+            },
+            "description": "Scene entities to delete",
+        },
+        "entities": {
+            "type": "array",
+            "description": "Scene entities to add or replace",
+            "items": {
+                "title": "foxglove.SceneEntity",
+                "description": "A visual element in a 3D scene",
+                "type": "object",
+                "properties": {
+                    "timestamp": _time("Timestamp of the entity"),
+                    "frame_id": {"type": "string", "description": "Frame of reference"},
+                    "id": {"type": "string", "description": "Identifier; a later entity with the same id replaces it"},
+                    "lifetime": _duration("How long the entity stays; zero means until replaced or deleted"),
+                    "frame_locked": {"type": "boolean", "description": "Whether the entity follows its frame"},
+                    "metadata": {
+                        "type": "array",
+                        "items": _object(
+                            "foxglove.KeyValuePair",
+                            "A key with its value",
+                            {"key": {"type": "string"}, "value": {"type": "string"}},
+                        ),
+                    },
+                    "arrows": _any_array("Arrow primitives (unused)"),
+                    "cubes": _primitive("foxglove.CubePrimitive", "A cube or rectangular prism"),
+                    "spheres": _primitive("foxglove.SpherePrimitive", "A sphere or ellipsoid"),
+                    "cylinders": _primitive(
+                        "foxglove.CylinderPrimitive",
+                        "A cylinder, elliptic cylinder or truncated cone",
+                        {
+                            "bottom_scale": _number("Radius scale of the bottom face"),
+                            "top_scale": _number("Radius scale of the top face"),
+                        },
+                    ),
+                    "lines": _any_array("Line primitives (unused)"),
+                    "triangles": _any_array("Triangle list primitives (unused)"),
+                    "texts": _any_array("Text primitives (unused)"),
+                    "models": _any_array("Model primitives (unused)"),
+                },
+            },
+        },
+    },
+}
+
+
+def schema_bytes(schema: dict[str, Any]) -> bytes:
+    """A JSON schema as the bytes of an MCAP schema record."""
+    return json.dumps(schema, separators=(",", ":")).encode("utf-8")
+
+
+# --- messages ----------------------------------------------------------------------------------------
+
+
+def stamp(time_ns: int) -> dict[str, int]:
+    """A Foxglove time from nanoseconds since the epoch."""
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def encode(message: dict[str, Any]) -> bytes:
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+def raw_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
+    """A foxglove.RawImage of an RGB uint8 H x W x 3 frame."""
+    height, width, channels = frame.shape
+    if channels != 3 or frame.dtype != np.uint8:
+        raise ValueError(f"expected an RGB uint8 frame, got {frame.dtype} {frame.shape}")
+    return {
+        "timestamp": stamp(time_ns),
+        "frame_id": frame_id,
+        "width": width,
+        "height": height,
+        "encoding": "rgb8",
+        "step": width * 3,
+        "data": base64.b64encode(np.ascontiguousarray(frame).tobytes()).decode("ascii"),
+    }
+
+
+def png_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
+    """A foxglove.CompressedImage (lossless png) of an RGB uint8 H x W x 3 frame."""
+    import cv2
+
+    ok, png = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"opencv could not encode a {frame.shape} frame as png")
+    return {
+        "timestamp": stamp(time_ns),
+        "frame_id": frame_id,
+        "data": base64.b64encode(png.tobytes()).decode("ascii"),
+        "format": "png",
+    }
+
+
+def decode_image(schema_name: str, data: bytes) -> np.ndarray:
+    """The RGB uint8 frame of a RawImage (rgb8) or CompressedImage message."""
+    message = json.loads(data)
+    pixels = base64.b64decode(message["data"])
+    if schema_name == "foxglove.RawImage":
+        if message["encoding"] != "rgb8":
+            raise ValueError(f"unsupported RawImage encoding {message['encoding']!r}")
+        rows = np.frombuffer(pixels, dtype=np.uint8).reshape(message["height"], message["step"])
+        return rows[:, : message["width"] * 3].reshape(message["height"], message["width"], 3)
+    if schema_name == "foxglove.CompressedImage":
+        import cv2
+
+        bgr = cv2.imdecode(np.frombuffer(pixels, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"opencv could not decode a {message.get('format')!r} image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    raise ValueError(f"{schema_name!r} is not an image schema")
+
+
+def frame_transform(child: str, translation: Sequence[float], time_ns: int) -> dict[str, Any]:
+    """A foxglove.FrameTransform from the world frame to ``child``, translated, not rotated."""
+    x, y, z = (float(v) for v in translation)
+    return {
+        "timestamp": stamp(time_ns),
+        "parent_frame_id": WORLD_FRAME,
+        "child_frame_id": child,
+        "translation": {"x": x, "y": y, "z": z},
+        "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+    }
+
+
+def _rgba(colour: Sequence[float], alpha: float = 1.0) -> dict[str, float]:
+    r, g, b = (float(v) for v in colour[:3])
+    return {"r": r, "g": g, "b": b, "a": float(colour[3]) if len(colour) > 3 else alpha}
+
+
+def _box(centre: Sequence[float], size: Sequence[float], colour: dict[str, float]) -> dict[str, Any]:
+    cx, cy, cz = (float(v) for v in centre)
+    sx, sy, sz = (float(v) for v in size)
+    return {
+        "pose": {"position": {"x": cx, "y": cy, "z": cz}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+        "size": {"x": sx, "y": sy, "z": sz},
+        "color": colour,
+    }
+
+
+def _entity(entity_id: str, frame_id: str, time_ns: int, *, locked: bool = False, **primitives: list) -> dict:
+    entity = {
+        "timestamp": stamp(time_ns),
+        "frame_id": frame_id,
+        "id": entity_id,
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": locked,
+        "metadata": [],
+    }
+    # Every primitive list is present, empty where unused, so that no reader has to guess a default.
+    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        entity[kind] = primitives.get(kind, [])
+    return entity
+
+
+def city_scene(city: Any, n_uavs: int, beacon_height_m: float, time_ns: int) -> dict[str, Any]:
+    """A foxglove.SceneUpdate of a `world.City`: ground, one cube per building, the green zone, the target's
+    beacon (on the target frame) and a marker per UAV (on its frame), so the 3D panel shows them move."""
+    from world.scene import BEACON_RGBA, GROUND_RGBA, UAV_RGBA, ZONE_RGBA
+
+    sx, sy = city.size_m
+    buildings = [
+        _box((lo + hi) / 2.0, hi - lo, _rgba(colour))
+        for lo, hi, colour in zip(city.box_min, city.box_max, city.colours, strict=True)
+    ]
+    x0, y0, x1, y1 = city.target_zone
+    entities = [
+        _entity(
+            "ground", WORLD_FRAME, time_ns, cubes=[_box((sx / 2, sy / 2, -0.05), (sx, sy, 0.1), _rgba(GROUND_RGBA))]
+        ),
+        _entity("buildings", WORLD_FRAME, time_ns, cubes=buildings),
+        _entity(
+            "target_zone",
+            WORLD_FRAME,
+            time_ns,
+            cubes=[_box(((x0 + x1) / 2, (y0 + y1) / 2, 0.02), (x1 - x0, y1 - y0, 0.04), _rgba(ZONE_RGBA))],
+        ),
+        _entity(
+            "target",
+            TARGET_FRAME,
+            time_ns,
+            locked=True,
+            cylinders=[
+                {
+                    **_box((0.0, 0.0, beacon_height_m / 2), (1.0, 1.0, beacon_height_m), _rgba(BEACON_RGBA)),
+                    "bottom_scale": 1.0,
+                    "top_scale": 1.0,
+                }
+            ],
+        ),
+    ]
+    for i in range(n_uavs):
+        colour = _rgba(UAV_RGBA[i % len(UAV_RGBA)])
+        entities.append(
+            _entity(
+                uav_frame(i),
+                uav_frame(i),
+                time_ns,
+                locked=True,
+                spheres=[_box((0.0, 0.0, 0.0), (1.4, 1.4, 1.4), colour)],
+            )
+        )
+    return {"deletions": [], "entities": entities}

@@ -1,0 +1,193 @@
+"""`swarm inspect`: what a recording holds: duration, channels, episodes and their outcome, drops, finished or not.
+
+It reads the file in one pass that stops at the first cut-short record, so a recording whose recorder was
+killed is read up to its last complete chunk and reported as not finished. Drops are counted again from
+the sequence numbers in the file, the same way the recorder counts them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm import codec
+from swarm.mcap_io import ReadStatus, RecordedMessage, read_header, read_messages
+from swarm.recorder import CODEC_ENCODING, FORMAT_VERSION, RECORDING_FORMAT, SequenceTracker, parse_key
+
+
+def require_recording(path: Path) -> dict[str, str]:
+    """The ``swarm`` metadata of a recording; FileNotFoundError or ValueError naming what is wrong."""
+    header = read_header(path)
+    meta = header.metadata.get("swarm")
+    if meta is None or meta.get("format") != RECORDING_FORMAT:
+        writer = header.library or "an unnamed writer"
+        raise ValueError(
+            f"{path} is an MCAP file but not a swarm recording (written by {writer!r}, "
+            "without the recorder's 'swarm' metadata)"
+        )
+    if meta.get("format_version") != str(FORMAT_VERSION):
+        raise ValueError(
+            f"{path} is a swarm recording of format version {meta.get('format_version')!r}; "
+            f"this software reads version {FORMAT_VERSION}"
+        )
+    return meta
+
+
+@dataclass
+class Inspection:
+    path: str
+    run: str
+    version: str
+    finished: bool
+    stopped_reason: str
+    start_unix_ns: int | None = None
+    end_unix_ns: int | None = None
+    channels: dict[str, dict[str, Any]] = field(default_factory=dict)
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=dict)
+    before_start: dict[str, int] = field(default_factory=dict)
+    malformed: int = 0
+    world_config: bool = False
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_unix_ns is None or self.end_unix_ns is None:
+            return 0.0
+        return (self.end_unix_ns - self.start_unix_ns) / 1e9
+
+    @property
+    def ended_episodes(self) -> list[dict[str, Any]]:
+        return [e for e in self.episodes if e.get("ended")]
+
+    @property
+    def success_rate(self) -> float | None:
+        ended = self.ended_episodes
+        return sum(1 for e in ended if e.get("success")) / len(ended) if ended else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": self.path,
+            "run": self.run,
+            "version": self.version,
+            "finished": self.finished,
+            "stopped_reason": self.stopped_reason,
+            "duration_s": round(self.duration_s, 6),
+            "messages": sum(c["messages"] for c in self.channels.values()),
+            "channels": self.channels,
+            "episodes": self.episodes,
+            "episodes_ended": len(self.ended_episodes),
+            "success_rate": self.success_rate,
+            "dropped": sum(self.dropped.values()),
+            "dropped_by_key": self.dropped,
+            "before_start": sum(self.before_start.values()),
+            "malformed": self.malformed,
+            "world_config": self.world_config,
+        }
+
+    def text(self) -> str:
+        state = (
+            "finished" if self.finished else f"NOT finished (read up to the last complete chunk: {self.stopped_reason})"
+        )
+        lines = [
+            f"{self.path}: swarm recording of run {self.run!r} (software {self.version}), {state}",
+            f"duration {self.duration_s:.3f} s, {sum(c['messages'] for c in self.channels.values())} messages",
+            "channels:",
+        ]
+        width = max((len(topic) for topic in self.channels), default=5)
+        for topic, info in sorted(self.channels.items()):
+            lines.append(f"  {topic:<{width}}  {info['messages']:>8}  {info['schema'] or '-'} ({info['encoding']})")
+        ended = self.ended_episodes
+        rate = "-" if self.success_rate is None else f"{self.success_rate:.2f}"
+        lines.append(f"episodes: {len(ended)} ended, success rate {rate}")
+        for episode in self.episodes:
+            if episode.get("ended"):
+                outcomes = ", ".join(f"{k}={v}" for k, v in sorted(episode.get("outcomes", {}).items()))
+                verdict = "success" if episode.get("success") else "failure"
+                lines.append(f"  episode {episode['episode']}: {verdict} in {episode.get('steps')} steps ({outcomes})")
+            else:
+                lines.append(f"  episode {episode['episode']}: not ended in the recording ({episode['steps']} steps)")
+        lines.append(
+            f"dropped {sum(self.dropped.values())} (sequence numbers never seen), before start "
+            f"{sum(self.before_start.values())}, malformed {self.malformed}"
+        )
+        return "\n".join(lines)
+
+
+def inspect_recording(path: Path) -> Inspection:
+    """Read a recording; FileNotFoundError or ValueError if it is missing, not MCAP, or not a swarm recording."""
+    meta = require_recording(path)
+    run = meta.get("run", "")
+    status = ReadStatus()
+    found = Inspection(path=str(path), run=run, version=meta.get("version", ""), finished=False, stopped_reason="")
+    sequences = SequenceTracker()
+    episodes: dict[int, dict[str, Any]] = {}
+    for item in read_messages(path, status):
+        if not isinstance(item, RecordedMessage):
+            found.world_config = found.world_config or item[0].startswith("world_config.")
+            continue
+        _count(found, item)
+        parsed = parse_key(item.topic, run) if run else None
+        if parsed is None:
+            continue
+        area, _, name = parsed
+        if item.message_encoding == CODEC_ENCODING:
+            _track_binary(sequences, item, name)
+        elif area == "world":
+            _track_world(sequences, episodes, item, name)
+    found.finished = status.finished
+    found.stopped_reason = status.reason
+    found.episodes = [episodes[k] for k in sorted(episodes)]
+    found.dropped = sequences.dropped
+    found.before_start = sequences.before_start
+    found.malformed = found.channels.get("/malformed", {}).get("messages", 0)
+    return found
+
+
+def _count(found: Inspection, item: RecordedMessage) -> None:
+    info = found.channels.setdefault(
+        item.topic, {"messages": 0, "schema": item.schema_name, "encoding": item.message_encoding}
+    )
+    info["messages"] += 1
+    if found.start_unix_ns is None or item.log_time_ns < found.start_unix_ns:
+        found.start_unix_ns = item.log_time_ns
+    if found.end_unix_ns is None or item.log_time_ns > found.end_unix_ns:
+        found.end_unix_ns = item.log_time_ns
+
+
+def _track_binary(sequences: SequenceTracker, item: RecordedMessage, name: str) -> None:
+    decode = codec.decode_observation if name == "obs" else codec.decode_action
+    try:
+        msg = decode(item.data)
+    except codec.DecodeError:
+        return
+    sequences.see(item.topic, msg.stream, msg.seq)
+
+
+def _track_world(
+    sequences: SequenceTracker, episodes: dict[int, dict[str, Any]], item: RecordedMessage, topic: str
+) -> None:
+    try:
+        body = json.loads(item.data)["body"]
+    except (ValueError, KeyError, TypeError):
+        return
+    seq, stream = body.get("seq"), body.get("stream")
+    if isinstance(seq, int) and isinstance(stream, int):
+        sequences.see(item.topic, stream, seq)
+    episode = body.get("episode")
+    if not isinstance(episode, int):
+        return
+    entry = episodes.setdefault(episode, {"episode": episode, "ended": False, "steps": 0})
+    if topic in ("poses", "target") and isinstance(body.get("step"), int):
+        entry["steps"] = max(entry["steps"], body["step"])
+    elif topic == "events" and body.get("event") == "uav_done":
+        entry.setdefault("uavs", {})[f"uav_{body.get('uav')}"] = body.get("outcome")
+    elif topic == "events" and body.get("event") == "episode_end":
+        entry.update(
+            ended=True,
+            steps=body.get("steps", entry["steps"]),
+            success=bool(body.get("success")),
+            outcomes=body.get("outcomes", {}),
+            reward=body.get("reward"),
+        )

@@ -1,0 +1,424 @@
+"""`swarm replay`: a recording as a video, as a summary picture of the trails, or back on Zenoh.
+
+- Video (opencv): one frame per world step (each ``world/target`` message ends a step): every UAV's camera
+  side by side, enlarged, and a top-down map of the city with the UAVs' trails and the moving target.
+- Summary picture: one episode's trails on the map of the city (`world.show.draw_map`).
+- Republish: the recorded observations and world messages go back out on the keys of a run, as the
+  ``world`` role, with their recorded timing divided by ``speed``, so that agents (fly mode) can be run
+  against a recording. Observations are re-encoded only when the run name changes (the name is in the bytes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm import codec, keyspace
+from swarm.fabric import DEFAULT_ENDPOINT
+from swarm.inspection import require_recording
+from swarm.mcap_io import ReadStatus, RecordedMessage, read_messages, read_metadata
+from swarm.recorder import CODEC_ENCODING, parse_key
+
+_MARGIN_PX = 6
+_TEXT = (255, 255, 255)
+
+
+def recorded_world_config(path: Path) -> Any:
+    """The WorldConfig of a recording (from the world's world_start, else the recorder's scenario)."""
+    from world import WorldConfig
+
+    metadata = read_metadata(path)
+    for source in ("world_config.world_start", "world_config.scenario"):
+        if source in metadata:
+            return WorldConfig().replace(**json.loads(metadata[source]["world_config"]))
+    raise ValueError(
+        f"{path} holds no world config (no world_start event was recorded and no --scenario "
+        "was given to the recorder), so the city cannot be drawn"
+    )
+
+
+def _uav_colours_bgr(n: int) -> list[tuple[int, int, int]]:
+    from world.scene import UAV_RGBA
+
+    return [tuple(int(255 * c) for c in reversed(UAV_RGBA[i % len(UAV_RGBA)][:3])) for i in range(n)]
+
+
+class MapCanvas:
+    """A top-down map of a city drawn once with opencv; trails and markers are drawn on copies of it."""
+
+    def __init__(self, city: Any, height_px: int) -> None:
+        import cv2
+
+        sx, sy = city.size_m
+        self.city = city
+        self.scale = (height_px - 2 * _MARGIN_PX) / sy
+        width_px = int(round(sx * self.scale)) + 2 * _MARGIN_PX
+        self.size = (width_px + width_px % 2, height_px)
+        image = np.full((height_px, self.size[0], 3), 30, dtype=np.uint8)
+        cv2.rectangle(image, self.pixel((0, 0)), self.pixel((sx, sy)), (99, 94, 92), thickness=-1)
+        x0, y0, x1, y1 = city.target_zone
+        cv2.rectangle(image, self.pixel((x0, y0)), self.pixel((x1, y1)), (51, 191, 26), thickness=-1)
+        for lo, hi, colour, kind in zip(city.box_min, city.box_max, city.colours, city.kinds, strict=True):
+            bgr = tuple(int(255 * c) for c in reversed(colour[:3]))
+            cv2.rectangle(image, self.pixel(lo[:2]), self.pixel(hi[:2]), bgr, thickness=-1)
+            if kind == "villa":
+                # Villas can be overflown: outlined in black so they read differently from tall buildings.
+                cv2.rectangle(image, self.pixel(lo[:2]), self.pixel(hi[:2]), (0, 0, 0), thickness=1)
+        self.background = image
+
+    def pixel(self, xy: Any) -> tuple[int, int]:
+        """Image coordinates of a world (x, y): x to the right, y (north) up."""
+        _, sy = self.city.size_m
+        return (
+            int(round(_MARGIN_PX + float(xy[0]) * self.scale)),
+            int(round(_MARGIN_PX + (sy - float(xy[1])) * self.scale)),
+        )
+
+    def draw(self, trails: dict[int, list], target_trail: list, colours: list[tuple[int, int, int]]) -> np.ndarray:
+        import cv2
+
+        image = self.background.copy()
+        if len(target_trail) > 1:
+            points = np.array([self.pixel(p) for p in target_trail], dtype=np.int32)
+            cv2.polylines(image, [points], False, (40, 40, 230), 1, cv2.LINE_AA)
+        for uav, trail in sorted(trails.items()):
+            colour = colours[uav % len(colours)]
+            points = np.array([self.pixel(p) for p in trail], dtype=np.int32)
+            if len(points) > 1:
+                cv2.polylines(image, [points], False, colour, 2, cv2.LINE_AA)
+            if len(points):
+                cv2.circle(image, tuple(points[-1]), 4, colour, -1, cv2.LINE_AA)
+        if target_trail:
+            cv2.circle(image, self.pixel(target_trail[-1]), 5, (40, 40, 230), -1, cv2.LINE_AA)
+        return image
+
+
+@dataclass
+class _Step:
+    """What the video shows at one world step."""
+
+    episode: int = -1
+    step: int = 0
+    frames: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
+    rewards: dict[int, float] = dataclasses.field(default_factory=dict)
+    outcomes: dict[int, str] = dataclasses.field(default_factory=dict)
+    trails: dict[int, list] = dataclasses.field(default_factory=dict)
+    target_trail: list = dataclasses.field(default_factory=list)
+
+    def start_episode(self, episode: int) -> None:
+        if episode != self.episode:
+            self.episode = episode
+            self.outcomes.clear()
+            self.trails.clear()
+            self.target_trail.clear()
+
+
+def _world_body(item: RecordedMessage) -> dict[str, Any] | None:
+    try:
+        body = json.loads(item.data)["body"]
+    except (ValueError, KeyError, TypeError):
+        return None
+    return body if isinstance(body, dict) else None
+
+
+def _steps(path: Path, run: str) -> Iterator[_Step]:
+    """Yield the state after each world step of the recording, in file order."""
+    state = _Step()
+    for item in read_messages(path, ReadStatus()):
+        if not isinstance(item, RecordedMessage):
+            continue
+        parsed = parse_key(item.topic, run)
+        if parsed is None:
+            continue
+        area, uav, name = parsed
+        if area == "uav" and name == "obs" and item.message_encoding == CODEC_ENCODING:
+            try:
+                msg = codec.decode_observation(item.data)
+            except codec.DecodeError:
+                continue
+            state.start_episode(msg.episode)
+            state.frames[uav] = msg.frame
+            state.rewards[uav] = msg.reward
+            continue
+        if area != "world":
+            continue
+        body = _world_body(item)
+        if body is None or not isinstance(body.get("episode"), int):
+            continue
+        if name == "poses":
+            state.start_episode(body["episode"])
+            for agent, position in body.get("uavs", {}).items():
+                state.trails.setdefault(int(agent.removeprefix("uav_")), []).append(position[:2])
+        elif name == "events" and body.get("event") == "uav_done":
+            state.outcomes[int(body["uav"])] = str(body.get("outcome"))
+        elif name == "target":
+            state.start_episode(body["episode"])
+            state.step = int(body.get("step", 0))
+            state.target_trail.append(body["xy"])
+            yield state
+
+
+def _label(image: np.ndarray, text: str, origin: tuple[int, int], colour: tuple[int, int, int]) -> None:
+    """Text on a dark band, readable over any camera frame."""
+    import cv2
+
+    (width, height), baseline = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+    x, y = origin
+    cv2.rectangle(image, (x - 3, y - height - 3), (x + width + 3, y + baseline), (0, 0, 0), thickness=-1)
+    cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+
+
+def write_video(path: Path, out: Path, *, fps: float = 10.0, scale: int = 4) -> dict[str, Any]:
+    """An mp4 of the recording, one frame per world step; returns what it wrote."""
+    import cv2
+
+    meta = require_recording(path)
+    if not fps > 0 or scale < 1:
+        raise ValueError(f"fps={fps!r} and scale={scale!r} are out of range: fps > 0 and scale >= 1 are allowed")
+    from world import generate_city
+
+    config = recorded_world_config(path)
+    n = config.n_uavs
+    side = config.image_size * scale
+    canvas = MapCanvas(generate_city(config), side)
+    colours = _uav_colours_bgr(n)
+    width, height = side * n + canvas.size[0], side
+    out.parent.mkdir(parents=True, exist_ok=True)
+    video = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+    if not video.isOpened():
+        raise ValueError(f"opencv cannot write an mp4 video to {out}")
+    blank = np.zeros((side, side, 3), dtype=np.uint8)
+    frames = 0
+    try:
+        for state in _steps(path, meta["run"]):
+            panels = []
+            for i in range(n):
+                frame = state.frames.get(i)
+                panel = (
+                    blank.copy()
+                    if frame is None
+                    else cv2.resize(
+                        cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), (side, side), interpolation=cv2.INTER_NEAREST
+                    )
+                )
+                label = f"uav_{i} r={state.rewards.get(i, 0.0):+.2f} {state.outcomes.get(i, '')}"
+                _label(panel, label, (6, 18), colours[i])
+                panels.append(panel)
+            panels.append(canvas.draw(state.trails, state.target_trail, colours))
+            image = np.concatenate(panels, axis=1)
+            _label(image, f"episode {state.episode} step {state.step}", (6, height - 8), _TEXT)
+            video.write(image)
+            frames += 1
+    finally:
+        video.release()
+    if frames == 0:
+        out.unlink(missing_ok=True)
+        raise ValueError(f"{path} holds no world steps (no world/target messages): nothing to put in a video")
+    return {"video": str(out), "frames": frames, "width": width, "height": height, "fps": fps}
+
+
+def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> dict[str, Any]:
+    """One episode's trails on the city map (the last ended episode unless ``episode`` is given)."""
+    from world import generate_city
+    from world.show import draw_map
+
+    meta = require_recording(path)
+    config = recorded_world_config(path)
+    trails: dict[int, dict[int, list]] = {}
+    targets: dict[int, list] = {}
+    ends: dict[int, dict[str, Any]] = {}
+    for item in read_messages(path, ReadStatus()):
+        if not isinstance(item, RecordedMessage):
+            continue
+        parsed = parse_key(item.topic, meta["run"])
+        if parsed is None or parsed[0] != "world":
+            continue
+        body = _world_body(item)
+        if body is None or not isinstance(body.get("episode"), int):
+            continue
+        k = body["episode"]
+        if parsed[2] == "poses":
+            for agent, position in body.get("uavs", {}).items():
+                trails.setdefault(k, {}).setdefault(int(agent.removeprefix("uav_")), []).append(position[:2])
+        elif parsed[2] == "target":
+            targets.setdefault(k, []).append(body["xy"])
+        elif parsed[2] == "events" and body.get("event") == "episode_end":
+            ends[k] = body
+    if not trails:
+        raise ValueError(f"{path} holds no UAV poses: no trails to draw")
+    if episode is None:
+        episode = max(ends) if ends else max(trails)
+    if episode not in trails:
+        raise ValueError(f"episode {episode} has no poses in {path}; episodes with poses: {sorted(trails)}")
+    end = ends.get(episode)
+    verdict = "not ended" if end is None else ("success" if end.get("success") else "failure")
+    outcomes = "" if end is None else ", ".join(f"{k}={v}" for k, v in sorted(end.get("outcomes", {}).items()))
+    title = f"run {meta['run']} episode {episode}: {verdict}" + (f"\n{outcomes}" if outcomes else "")
+    target = np.array(
+        targets.get(episode)
+        or [[(config.target_zone[0] + config.target_zone[2]) / 2, (config.target_zone[1] + config.target_zone[3]) / 2]]
+    )
+    draw_map(
+        generate_city(config),
+        np.array(config.starts),
+        target[-1],
+        out,
+        title,
+        trails={f"uav_{i}": np.array(points) for i, points in sorted(trails[episode].items())},
+        target_trail=target,
+    )
+    return {
+        "png": str(out),
+        "episode": episode,
+        "outcome": verdict,
+        "steps": max(len(points) for points in trails[episode].values()),
+    }
+
+
+# --- back on Zenoh -----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RepublishConfig:
+    """Publishing a recording back on a run's keys, as the world role."""
+
+    recording: Path
+    """The MCAP file."""
+    run: str
+    """Run whose keys get the messages (the recorded run's name is replaced by it)."""
+    creds_dir: Path
+    """Folder of the run's credentials (the world role's file)."""
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    """Router endpoints."""
+    speed: float = 1.0
+    """Time scale: 2 plays twice as fast; inf sends everything as fast as it can."""
+    wait_agents_s: float = 30.0
+    """Longest wait at start for the agent of every recorded UAV to be present; then it goes on without."""
+
+    def __post_init__(self) -> None:
+        keyspace.validate_run_name(self.run)
+        if not self.speed > 0 or math.isnan(self.speed):
+            raise ValueError(f"speed={self.speed!r} is out of range: > 0 (or inf) is allowed")
+        if self.wait_agents_s < 0:
+            raise ValueError(f"wait_agents_s={self.wait_agents_s!r} is out of range: >= 0 is allowed")
+
+
+def republish(cfg: RepublishConfig, stop: threading.Event, announce: Callable[[str], None] = print) -> dict[str, Any]:
+    """Publish the recorded observations and world messages with their timing; returns what was sent."""
+    import zenoh
+
+    from swarm.fabric import open_session
+
+    meta = require_recording(cfg.recording)
+    recorded_run = meta["run"]
+    uavs: set[int] = set()
+    first_ns: int | None = None
+    for item in read_messages(cfg.recording, ReadStatus()):
+        if isinstance(item, RecordedMessage) and _republished(item, recorded_run) is not None:
+            parsed = parse_key(item.topic, recorded_run)
+            if parsed[0] == "uav":
+                uavs.add(parsed[1])
+            first_ns = item.log_time_ns if first_ns is None else min(first_ns, item.log_time_ns)
+    if first_ns is None:
+        raise ValueError(f"{cfg.recording} holds no observations or world messages to republish")
+    sent = {"observations": 0, "world_messages": 0}
+    with open_session("world", cfg.run, list(cfg.connect), cfg.creds_dir) as session:
+        reliable = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+        publishers = {
+            keyspace.obs_key(cfg.run, i): session.declare_publisher(keyspace.obs_key(cfg.run, i), **reliable)
+            for i in sorted(uavs)
+        }
+        for topic in keyspace.WORLD_TOPICS:
+            key = keyspace.world_key(cfg.run, topic)
+            publishers[key] = session.declare_publisher(key, **reliable)
+        present = _wait_for_agents(session, cfg, {i: publishers[keyspace.obs_key(cfg.run, i)] for i in uavs}, stop)
+        announce(
+            f"ready: replay run={cfg.run} from {cfg.recording} uavs={sorted(uavs)} present={sorted(present)} "
+            f"speed={cfg.speed:g}"
+        )
+        started = time.monotonic()
+        for item in read_messages(cfg.recording, ReadStatus()):
+            if stop.is_set():
+                break
+            if not isinstance(item, RecordedMessage):
+                continue
+            kind = _republished(item, recorded_run)
+            if kind is None:
+                continue
+            due = (item.log_time_ns - first_ns) / 1e9 / cfg.speed
+            if stop.wait(max(0.0, due - (time.monotonic() - started))):
+                break
+            key, payload = _for_run(item, recorded_run, cfg.run, kind)
+            if key is None:
+                continue
+            publishers[key].put(payload)
+            sent["observations" if kind == "obs" else "world_messages"] += 1
+        for publisher in publishers.values():
+            publisher.undeclare()
+    sent.update(uavs=sorted(uavs), present=sorted(present), duration_s=round(time.monotonic() - started, 3))
+    return sent
+
+
+def _republished(item: RecordedMessage, run: str) -> str | None:
+    """'obs' or 'world' for a message that goes back out, else None."""
+    parsed = parse_key(item.topic, run)
+    if parsed is None:
+        return None
+    if parsed[0] == "uav" and parsed[2] == "obs" and item.message_encoding == CODEC_ENCODING:
+        return "obs"
+    if parsed[0] == "world" and parsed[2] in keyspace.WORLD_TOPICS and item.message_encoding == "json":
+        return "world"
+    return None
+
+
+def _for_run(item: RecordedMessage, recorded_run: str, run: str, kind: str) -> tuple[str | None, bytes]:
+    """The key and the bytes of a recorded message on ``run``."""
+    key = keyspace.run_prefix(run) + item.topic.removeprefix(keyspace.run_prefix(recorded_run))
+    if run == recorded_run:
+        return key, item.data
+    try:
+        if kind == "obs":
+            msg = codec.decode_observation(item.data)
+            return key, codec.encode_observation(dataclasses.replace(msg, run=run))
+        msg = codec.decode_json_message(item.data)
+        return key, codec.encode_json_message(run, msg.kind, msg.body)
+    except codec.DecodeError:
+        return None, b""
+
+
+def _wait_for_agents(session: Any, cfg: RepublishConfig, publishers: dict[int, Any], stop: threading.Event) -> set[int]:
+    """Wait (up to wait_agents_s) for every UAV's agent token and for its observation key to have a subscriber.
+
+    A publisher that knows of no subscriber sends nothing, so the first observations would be lost."""
+    import zenoh
+
+    present: set[int] = set()
+    lock = threading.Lock()
+
+    def on_token(sample: Any) -> None:
+        uav = keyspace.parse_presence_key(str(sample.key_expr), cfg.run)
+        if uav is not None:
+            with lock:
+                (present.add if sample.kind == zenoh.SampleKind.PUT else present.discard)(uav)
+
+    watch = session.liveliness().declare_subscriber(keyspace.presence_keyexpr(cfg.run), on_token, history=True)
+    deadline = time.monotonic() + cfg.wait_agents_s
+    try:
+        while not stop.is_set() and time.monotonic() < deadline:
+            with lock:
+                ready = set(present)
+            if set(publishers) <= ready and all(publishers[i].matching_status.matching for i in ready):
+                break
+            stop.wait(0.01)
+    finally:
+        watch.undeclare()
+    return set(present)
