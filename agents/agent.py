@@ -251,30 +251,87 @@ class Agent:
         cfg = self.cfg
         last_seen = time.monotonic()
         slots = {i: k for k, i in enumerate(sorted(pubs))}
+        gather = StepGather(sorted(pubs))
         while not self._stop.is_set():
             try:
-                uav, msg = self._inbox.get(timeout=0.1)
+                uav, msg = self._inbox.get(timeout=0.05)
             except queue.Empty:
-                if time.monotonic() - last_seen > cfg.world_timeout_s:
+                ready = gather.overdue()
+                if not ready and time.monotonic() - last_seen > cfg.world_timeout_s:
                     raise WorldSilent(
                         f"agent {cfg.role}: no observation from the world for {cfg.world_timeout_s:g} s; giving up"
                     ) from None
-                continue
-            last_seen = time.monotonic()
-            self.stats.observations += 1
-            first = msg.step == 0
-            if first:
-                self.stats.episodes += 1
-            frame = np.array(msg.frame)  # the decoded frame is a read-only view of the message
-            action = self.policy.act(
-                slots[uav], frame, msg.reward, msg.terminated, msg.truncated, first, msg.run_step
-            )
-            if action is None:
-                continue
-            seq += 1
-            _wait_matched(pubs[uav], self._stop)
-            pubs[uav].put(codec.encode_action(codec.Action(cfg.run, stream_id, msg.episode, msg.step, seq, action)))
-            self.stats.actions += 1
+            else:
+                last_seen = time.monotonic()
+                ready = gather.add(uav, msg)
+            for uav, msg in ready:
+                self.stats.observations += 1
+                first = msg.step == 0
+                if first:
+                    self.stats.episodes += 1
+                frame = np.array(msg.frame)  # the decoded frame is a read-only view of the message
+                action = self.policy.act(
+                    slots[uav], frame, msg.reward, msg.terminated, msg.truncated, first, msg.run_step
+                )
+                gather.answered(uav, msg, action is not None)
+                if action is None:
+                    continue
+                seq += 1
+                _wait_matched(pubs[uav], self._stop)
+                pubs[uav].put(
+                    codec.encode_action(codec.Action(cfg.run, stream_id, msg.episode, msg.step, seq, action))
+                )
+                self.stats.actions += 1
+
+
+class StepGather:
+    """Hands over a step's observations in UAV order, once every UAV expected at that step has sent one.
+
+    Zenoh calls back each subscriber on its own thread, so observations of different UAVs can arrive in
+    any order; a learner acting for several UAVs (the shared policy) must see them in the order the
+    in-process trainer does. A single UAV's agent passes every observation straight through.
+    """
+
+    def __init__(self, uavs: list[int], patience_s: float = 2.0) -> None:
+        self.uavs = uavs
+        self.patience_s = patience_s
+        self._waiting: dict[tuple[int, int, int], dict[int, Any]] = {}
+        self._since: dict[tuple[int, int, int], float] = {}
+        self._expected: dict[tuple[int, int, int], set[int]] = {}
+
+    def add(self, uav: int, msg: Any) -> list[tuple[int, Any]]:
+        if len(self.uavs) == 1:
+            return [(uav, msg)]
+        key = (msg.stream, msg.episode, msg.step)
+        self._waiting.setdefault(key, {})[uav] = msg
+        self._since.setdefault(key, time.monotonic())
+        expected = set(self.uavs) if msg.step == 0 else self._expected.get(key, set(self.uavs))
+        if expected <= set(self._waiting[key]):
+            return self._release(key)
+        return []
+
+    def answered(self, uav: int, msg: Any, continues: bool) -> None:
+        """Record that this UAV expects an observation at the next step (it acted) or not (it ended)."""
+        if len(self.uavs) == 1:
+            return
+        following = (msg.stream, msg.episode, msg.step + 1)
+        expected = self._expected.setdefault(following, set())
+        if continues:
+            expected.add(uav)
+
+    def overdue(self) -> list[tuple[int, Any]]:
+        """Steps waited on longer than the patience (a UAV's observation was lost): released as they are."""
+        now = time.monotonic()
+        out: list[tuple[int, Any]] = []
+        for key in sorted(k for k, t in self._since.items() if now - t > self.patience_s):
+            out.extend(self._release(key))
+        return out
+
+    def _release(self, key: tuple[int, int, int]) -> list[tuple[int, Any]]:
+        msgs = self._waiting.pop(key, {})
+        self._since.pop(key, None)
+        self._expected.pop(key, None)
+        return sorted(msgs.items())
 
 
 def _wait_matched(publisher: Any, stop: threading.Event, timeout_s: float = 5.0) -> None:

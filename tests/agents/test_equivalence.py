@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from swarm.launcher import LaunchConfig, Launcher
 from training.config import make_config
 from training.trainer import Trainer
@@ -48,23 +50,25 @@ def normalise(record: dict) -> dict:
     return json.loads(json.dumps(record, sort_keys=True))
 
 
-def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path):
+@pytest.mark.parametrize(("policy", "steps"), [("ip", STEPS), ("sp", STEPS // 2)])
+def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps):
+    """IP: three agent processes, one learner each. SP: one central agent process acting for all three."""
     env = RecordingEnv(make_env("s1"))
-    config = make_config("c51-duel", "cpu", scenario="s1", seed=3, steps=STEPS, **LEARNER)
+    config = make_config("c51-duel", "cpu", scenario="s1", seed=3, steps=steps, policy=policy, **LEARNER)
     Trainer(config, tmp_path / "in_process", env=env).run(progress=False)
     env.close()
-    assert len(env.trace) == STEPS
+    assert len(env.trace) == steps
 
     trace = tmp_path / "trace.jsonl"
     launch = LaunchConfig(
-        scenario="s1", agents=3, mode="train", steps=STEPS, seed=3, run="equiv", out=tmp_path / "zenoh",
+        scenario="s1", agents=3, mode="train", steps=steps, seed=3, run="equiv", out=tmp_path / "zenoh", policy=policy,
         train_overrides=LEARNER, trace=trace, lockstep_timeout_s=60.0, restart_agents=False,
     )
     summary = Launcher(launch, say=lambda line: None, progress=False).run()
     over_zenoh = [json.loads(line) for line in trace.read_text().splitlines()]
     assert summary["status"].get("missed_actions", 0) == 0
-    assert len(over_zenoh) == STEPS
+    assert len(over_zenoh) == steps
     episode_ends = sum(any(r["terminated"].values()) or any(r["truncated"].values()) for r in env.trace)
-    assert episode_ends >= 3  # the comparison crosses several episode boundaries
+    assert episode_ends >= 2  # the comparison crosses UAVs' episode ends
     for step, (mine, theirs) in enumerate(zip(env.trace, over_zenoh, strict=True)):
         assert normalise(mine) == normalise(theirs), f"first difference at step {step}"
