@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "swarm.commands.deploy_cmd",
     "swarm.commands.agent_cmd",
     "swarm.commands.launch_cmd",
+    "swarm.commands.bench_pong_cmd",
     "swarm.commands.record_cmd",
 )
 

@@ -88,6 +88,9 @@ class ServerStats:
     dropped: int = 0
     """Action messages that did not decode, or came stale from their sender (dropped)."""
     steps_per_s: float = 0.0
+    """Steps per second over the last status period."""
+    elapsed_s: float = 0.0
+    """Time since the first observation was published."""
     present: list[int] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -285,6 +288,7 @@ class WorldServer:
         outcomes: dict[str, str] = {}
         last_status = 0.0
         rate_start, rate_steps = time.monotonic(), 0
+        run_start = rate_start
         period = 1.0 / cfg.rate_hz if cfg.rate_hz else None
         next_tick = time.monotonic()
         while not self._stop.is_set():
@@ -345,6 +349,7 @@ class WorldServer:
             elif cfg.steps is not None and stats.total_steps >= cfg.steps:
                 break
             now = time.monotonic()
+            stats.elapsed_s = now - run_start
             if now - last_status >= cfg.status_every_s:
                 stats.steps_per_s = rate_steps / max(now - rate_start, 1e-9)
                 rate_start, rate_steps = now, 0

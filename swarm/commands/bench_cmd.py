@@ -10,6 +10,7 @@ import json
 BENCHES = {
     "world": "bench.world",
     "learner": "bench.learner",
+    "transport": "bench.transport",
     "record": "bench.record",
 }
 

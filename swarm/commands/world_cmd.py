@@ -106,7 +106,7 @@ def _serve(args: argparse.Namespace) -> int:
     stats = server.run()
     print(
         f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
-        f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages",
+        f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, {stats.elapsed_s:.3f} s",
         flush=True,
     )
     return 0
