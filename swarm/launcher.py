@@ -216,17 +216,23 @@ class Launcher:
     # --- the session ---------------------------------------------------------------------------------
 
     def run(self) -> dict[str, Any]:
+        if self.cfg.mode == "train" and (self.out / "agents").exists():
+            raise ValueError(
+                f"{self.out} already holds a training session (its agents' checkpoints): "
+                "choose another --run or --out, or remove that folder"
+            )
         self.out.mkdir(parents=True, exist_ok=True)
         train_toml, steps = self._train_config()
         started = time.monotonic()
         try:
             router = self._start(self._router(), 30.0)
-            self.say(f"router: {router.ready_line}")
+            self.say(f"router (pid {router.pid}): {router.ready_line}")
             uavs = [None] if self.cfg.policy == "sp" else list(range(self.cfg.agents))
             for uav in uavs:
-                self._start(self._agent(uav, train_toml), 60.0)
+                agent = self._start(self._agent(uav, train_toml), 60.0)
+                self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
             world = self._start(self._world(steps), 60.0)
-            self.say(f"world: {world.ready_line}")
+            self.say(f"world (pid {world.pid}): {world.ready_line}")
             self._watch(world)
         finally:
             self._stop_all()
