@@ -22,6 +22,8 @@ import statistics
 import tempfile
 import time
 
+from training.config import TrainConfig
+
 FRAME_BYTES = 84 * 84 * 3
 
 
@@ -31,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario for train_steps_per_s (default s1, 3 UAVs)")
     parser.add_argument("--train-steps", type=int, default=600, help="environment steps timed for training")
     parser.add_argument("--learning-starts", type=int, default=200, help="learning starts for the training run")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (the presets use 2)")
+    parser.add_argument(
+        "--threads", type=int, default=TrainConfig().torch_threads, help="torch threads (default: the presets')"
+    )
     parser.add_argument("--skip-train", action="store_true", help="leave out the training measurement")
 
 
@@ -112,7 +116,6 @@ def _update_time(batch: int, repeats: int) -> tuple[float, float]:
 
 
 def _bytes_per_transition() -> float:
-    from training.config import TrainConfig
     from training.replay import ReplayBuffer
 
     paper = TrainConfig()

@@ -116,7 +116,7 @@ def _session(
 
     def say(line: str) -> None:
         # The recorder joins once the router is up and before the agents and the world start, as --record does.
-        if record is not None and line.startswith("router:") and not recorder:
+        if record is not None and line.startswith("router") and not recorder:
             recorder.append(
                 Child(
                     "recorder",
@@ -162,6 +162,8 @@ def _session(
             child.stop()
     if not result:
         raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
+    if record is not None and not recorder:
+        raise RuntimeError("the launcher never said its router was up, so no recorder was started")
     if len(samples) < 2:
         raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
     (t0, s0), (t1, s1) = samples[0], samples[-1]

@@ -35,11 +35,22 @@ def require_recording(path: Path) -> dict[str, str]:
     return meta
 
 
+def require_codec(meta: dict[str, str], path: Path) -> None:
+    """ValueError if the recording's lossless channels use another version of the wire codec than this software."""
+    recorded = meta.get("codec_version")
+    if recorded is not None and recorded != str(codec.VERSION):
+        raise ValueError(
+            f"{path} holds observations and actions of codec version {recorded}; this software "
+            f"decodes version {codec.VERSION}"
+        )
+
+
 @dataclass
 class Inspection:
     path: str
     run: str
     version: str
+    codec_version: str
     finished: bool
     stopped_reason: str
     start_unix_ns: int | None = None
@@ -49,6 +60,8 @@ class Inspection:
     dropped: dict[str, int] = field(default_factory=dict)
     before_start: dict[str, int] = field(default_factory=dict)
     malformed: int = 0
+    undecodable: int = 0
+    """Observations and actions on the lossless channels that this software's codec cannot decode."""
     world_config: bool = False
 
     @property
@@ -71,6 +84,7 @@ class Inspection:
             "path": self.path,
             "run": self.run,
             "version": self.version,
+            "codec_version": self.codec_version,
             "finished": self.finished,
             "stopped_reason": self.stopped_reason,
             "duration_s": round(self.duration_s, 6),
@@ -83,6 +97,7 @@ class Inspection:
             "dropped_by_key": self.dropped,
             "before_start": sum(self.before_start.values()),
             "malformed": self.malformed,
+            "undecodable": self.undecodable,
             "world_config": self.world_config,
         }
 
@@ -112,6 +127,11 @@ class Inspection:
             f"dropped {sum(self.dropped.values())} (sequence numbers never seen), before start "
             f"{sum(self.before_start.values())}, malformed {self.malformed}"
         )
+        if self.undecodable:
+            lines.append(
+                f"{self.undecodable} observations and actions do not decode with this software's codec "
+                f"(version {codec.VERSION}; the recorder's was {self.codec_version})"
+            )
         return "\n".join(lines)
 
 
@@ -120,7 +140,14 @@ def inspect_recording(path: Path) -> Inspection:
     meta = require_recording(path)
     run = meta.get("run", "")
     status = ReadStatus()
-    found = Inspection(path=str(path), run=run, version=meta.get("version", ""), finished=False, stopped_reason="")
+    found = Inspection(
+        path=str(path),
+        run=run,
+        version=meta.get("version", ""),
+        codec_version=meta.get("codec_version", "unknown"),
+        finished=False,
+        stopped_reason="",
+    )
     sequences = SequenceTracker()
     episodes: dict[int, dict[str, Any]] = {}
     for item in read_messages(path, status):
@@ -133,7 +160,7 @@ def inspect_recording(path: Path) -> Inspection:
             continue
         area, _, name = parsed
         if item.message_encoding == CODEC_ENCODING:
-            _track_binary(sequences, item, name)
+            found.undecodable += not _track_binary(sequences, item, name)
         elif area == "world":
             _track_world(sequences, episodes, item, name)
     found.finished = status.finished
@@ -156,13 +183,15 @@ def _count(found: Inspection, item: RecordedMessage) -> None:
         found.end_unix_ns = item.log_time_ns
 
 
-def _track_binary(sequences: SequenceTracker, item: RecordedMessage, name: str) -> None:
+def _track_binary(sequences: SequenceTracker, item: RecordedMessage, name: str) -> bool:
+    """Count the message's sequence number; False if it does not decode."""
     decode = codec.decode_observation if name == "obs" else codec.decode_action
     try:
         msg = decode(item.data)
     except codec.DecodeError:
-        return
+        return False
     sequences.see(item.topic, msg.stream, msg.seq)
+    return True
 
 
 def _track_world(

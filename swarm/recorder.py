@@ -136,6 +136,7 @@ REWARD_SCHEMA = _json(
         "reward": _NUM,
         "terminated": _BOOL,
         "truncated": _BOOL,
+        "run_step": {"type": "integer", "description": "world steps of the run before this observation"},
     },
 )
 ACTION_CHOICE_SCHEMA = _json(
@@ -369,6 +370,7 @@ class SessionRecorder:
                 "version": __version__,
                 "run": self.run,
                 "image_format": image_format,
+                "codec_version": str(codec.VERSION),
                 "recorder_config": json.dumps(dict(config or {}), sort_keys=True, default=str),
                 "started_unix_ns": str(time.time_ns()),
             },
@@ -455,6 +457,7 @@ class SessionRecorder:
             "reward": msg.reward,
             "terminated": msg.terminated,
             "truncated": msg.truncated,
+            "run_step": msg.run_step,
         }
         self._write(reward_topic(uav), REWARD_SCHEMA, "json", t, foxglove_json.encode(reward), msg.seq)
         self._episode = msg.episode

@@ -24,7 +24,7 @@ import numpy as np
 
 from swarm import codec, keyspace
 from swarm.fabric import DEFAULT_ENDPOINT
-from swarm.inspection import require_recording
+from swarm.inspection import require_codec, require_recording
 from swarm.mcap_io import ReadStatus, RecordedMessage, read_messages, read_metadata
 from swarm.recorder import CODEC_ENCODING, parse_key
 
@@ -104,7 +104,7 @@ class MapCanvas:
 
 @dataclass
 class _Step:
-    """What the video shows at one world step."""
+    """What the video shows at one world step; an episode's trails stay valid after the next episode starts."""
 
     episode: int = -1
     step: int = 0
@@ -113,13 +113,19 @@ class _Step:
     outcomes: dict[int, str] = dataclasses.field(default_factory=dict)
     trails: dict[int, list] = dataclasses.field(default_factory=dict)
     target_trail: list = dataclasses.field(default_factory=list)
+    ends: dict[int, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    """The episode_end event of each episode that ended so far."""
+    undecodable: int = 0
+    """Recorded observations this software's codec cannot decode (their camera panel stays as it was)."""
 
     def start_episode(self, episode: int) -> None:
         if episode != self.episode:
             self.episode = episode
-            self.outcomes.clear()
-            self.trails.clear()
-            self.target_trail.clear()
+            self.outcomes, self.trails, self.target_trail = {}, {}, []
+
+
+def _xy(values: Any) -> tuple[float, float]:
+    return float(values[0]), float(values[1])
 
 
 def _world_body(item: RecordedMessage) -> dict[str, Any] | None:
@@ -130,9 +136,8 @@ def _world_body(item: RecordedMessage) -> dict[str, Any] | None:
     return body if isinstance(body, dict) else None
 
 
-def _steps(path: Path, run: str) -> Iterator[_Step]:
-    """Yield the state after each world step of the recording, in file order."""
-    state = _Step()
+def _steps(path: Path, run: str, state: _Step) -> Iterator[_Step]:
+    """Update ``state`` from the recording in file order, and yield it after each world step."""
     for item in read_messages(path, ReadStatus()):
         if not isinstance(item, RecordedMessage):
             continue
@@ -144,6 +149,7 @@ def _steps(path: Path, run: str) -> Iterator[_Step]:
             try:
                 msg = codec.decode_observation(item.data)
             except codec.DecodeError:
+                state.undecodable += 1
                 continue
             state.start_episode(msg.episode)
             state.frames[uav] = msg.frame
@@ -154,17 +160,23 @@ def _steps(path: Path, run: str) -> Iterator[_Step]:
         body = _world_body(item)
         if body is None or not isinstance(body.get("episode"), int):
             continue
-        if name == "poses":
-            state.start_episode(body["episode"])
-            for agent, position in body.get("uavs", {}).items():
-                state.trails.setdefault(int(agent.removeprefix("uav_")), []).append(position[:2])
-        elif name == "events" and body.get("event") == "uav_done":
-            state.outcomes[int(body["uav"])] = str(body.get("outcome"))
-        elif name == "target":
-            state.start_episode(body["episode"])
-            state.step = int(body.get("step", 0))
-            state.target_trail.append(body["xy"])
-            yield state
+        try:
+            if name == "poses":
+                state.start_episode(body["episode"])
+                for agent, position in body["uavs"].items():
+                    state.trails.setdefault(int(agent.removeprefix("uav_")), []).append(_xy(position))
+            elif name == "events" and body.get("event") == "uav_done":
+                state.outcomes[int(body["uav"])] = str(body.get("outcome"))
+            elif name == "events" and body.get("event") == "episode_end":
+                state.ends[body["episode"]] = body
+            elif name == "target":
+                state.start_episode(body["episode"])
+                state.step = int(body.get("step", 0))
+                state.target_trail.append(_xy(body["xy"]))
+                yield state
+        except (KeyError, TypeError, ValueError, AttributeError):
+            # A body the recorder kept as it came but that does not say what the video needs: skipped.
+            continue
 
 
 def _label(image: np.ndarray, text: str, origin: tuple[int, int], colour: tuple[int, int, int]) -> None:
@@ -182,6 +194,7 @@ def write_video(path: Path, out: Path, *, fps: float = 10.0, scale: int = 4) -> 
     import cv2
 
     meta = require_recording(path)
+    require_codec(meta, path)
     if not fps > 0 or scale < 1:
         raise ValueError(f"fps={fps!r} and scale={scale!r} are out of range: fps > 0 and scale >= 1 are allowed")
     from world import generate_city
@@ -198,8 +211,9 @@ def write_video(path: Path, out: Path, *, fps: float = 10.0, scale: int = 4) -> 
         raise ValueError(f"opencv cannot write an mp4 video to {out}")
     blank = np.zeros((side, side, 3), dtype=np.uint8)
     frames = 0
+    state = _Step()
     try:
-        for state in _steps(path, meta["run"]):
+        for _ in _steps(path, meta["run"], state):
             panels = []
             for i in range(n):
                 frame = state.frames.get(i)
@@ -223,7 +237,14 @@ def write_video(path: Path, out: Path, *, fps: float = 10.0, scale: int = 4) -> 
     if frames == 0:
         out.unlink(missing_ok=True)
         raise ValueError(f"{path} holds no world steps (no world/target messages): nothing to put in a video")
-    return {"video": str(out), "frames": frames, "width": width, "height": height, "fps": fps}
+    return {
+        "video": str(out),
+        "frames": frames,
+        "width": width,
+        "height": height,
+        "fps": fps,
+        "undecodable": state.undecodable,
+    }
 
 
 def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> dict[str, Any]:
@@ -236,23 +257,10 @@ def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> d
     trails: dict[int, dict[int, list]] = {}
     targets: dict[int, list] = {}
     ends: dict[int, dict[str, Any]] = {}
-    for item in read_messages(path, ReadStatus()):
-        if not isinstance(item, RecordedMessage):
-            continue
-        parsed = parse_key(item.topic, meta["run"])
-        if parsed is None or parsed[0] != "world":
-            continue
-        body = _world_body(item)
-        if body is None or not isinstance(body.get("episode"), int):
-            continue
-        k = body["episode"]
-        if parsed[2] == "poses":
-            for agent, position in body.get("uavs", {}).items():
-                trails.setdefault(k, {}).setdefault(int(agent.removeprefix("uav_")), []).append(position[:2])
-        elif parsed[2] == "target":
-            targets.setdefault(k, []).append(body["xy"])
-        elif parsed[2] == "events" and body.get("event") == "episode_end":
-            ends[k] = body
+    for state in _steps(path, meta["run"], _Step()):
+        # References, not copies: the generator starts new containers for each episode.
+        trails[state.episode], targets[state.episode], ends = state.trails, state.target_trail, state.ends
+    trails = {k: v for k, v in trails.items() if v}
     if not trails:
         raise ValueError(f"{path} holds no UAV poses: no trails to draw")
     if episode is None:
@@ -263,10 +271,7 @@ def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> d
     verdict = "not ended" if end is None else ("success" if end.get("success") else "failure")
     outcomes = "" if end is None else ", ".join(f"{k}={v}" for k, v in sorted(end.get("outcomes", {}).items()))
     title = f"run {meta['run']} episode {episode}: {verdict}" + (f"\n{outcomes}" if outcomes else "")
-    target = np.array(
-        targets.get(episode)
-        or [[(config.target_zone[0] + config.target_zone[2]) / 2, (config.target_zone[1] + config.target_zone[3]) / 2]]
-    )
+    target = np.array(targets[episode])
     draw_map(
         generate_city(config),
         np.array(config.starts),
@@ -319,6 +324,7 @@ def republish(cfg: RepublishConfig, stop: threading.Event, announce: Callable[[s
     from swarm.fabric import open_session
 
     meta = require_recording(cfg.recording)
+    require_codec(meta, cfg.recording)
     recorded_run = meta["run"]
     uavs: set[int] = set()
     first_ns: int | None = None

@@ -15,7 +15,8 @@ from training.checkpoint import load_policy_network
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork
 from training.runtime import configure_torch
-from training.trainer import episode_seed, read_run
+from training.trainer import read_run
+from world import episode_seed, make_env
 
 # Evaluation episodes draw their world seeds from this run seed unless told otherwise, apart from training's.
 DEFAULT_EVAL_SEED = 1_000_003
@@ -35,8 +36,6 @@ def greedy_action(network: QNetwork, frame: np.ndarray) -> int:
 
 def evaluate(run_dir: Path, *, episodes: int = 100, scenario: str | None = None, seed: int = DEFAULT_EVAL_SEED) -> dict:
     """Fly ``episodes`` greedy episodes of a run's policies and summarise them."""
-    from world import make_env
-
     if episodes < 1:
         raise ValueError(f"episodes = {episodes} is out of range: at least 1")
     networks, default_scenario = load_policies(run_dir)

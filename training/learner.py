@@ -174,8 +174,9 @@ class Learner:
 class UavStream:
     """One UAV's view of a learner: frames, rewards and episode ends in, actions out.
 
-    ``step`` is the only call an agent needs. Its fixed order (record the outcome, store the frame, act,
-    update) is what makes an agent process and the in-process trainer produce the same actions.
+    ``step`` is the only call an agent needs. Its fixed order (record the outcome, act, store the frame with
+    its action, run the updates due) is what makes an agent process and the in-process trainer produce the
+    same actions.
     """
 
     def __init__(self, learner: Learner, index: int) -> None:

@@ -35,6 +35,7 @@ from training.config import TrainConfig
 from training.learner import Learner, UavStream
 from training.metrics import EpisodeTally, Window, append_row, truncate_after, write_header
 from training.runtime import configure_torch
+from world import episode_seed, make_env
 
 CONFIG_FILE = "config.toml"
 CHECKPOINT_FILE = "checkpoint.json"
@@ -44,11 +45,6 @@ RUN_VERSION = 1
 
 Feed = dict[str, tuple[np.ndarray, float, bool, bool, bool]]
 """Per UAV: its next UavStream.step arguments but env_step (frame, reward, terminated, truncated, first)."""
-
-
-def episode_seed(run_seed: int, episode: int) -> int:
-    """The world seed of episode ``episode`` of a run: independent of every other episode's."""
-    return int(np.random.SeedSequence([run_seed, episode]).generate_state(1)[0])
 
 
 def build_learners(config: TrainConfig, num_uavs: int) -> list[Learner]:
@@ -87,8 +83,6 @@ class Trainer:
     """Trains ``config`` into ``run_dir``; ``resume=True`` continues the run saved there."""
 
     def __init__(self, config: TrainConfig, run_dir: Path, *, resume: bool = False, env: Any = None) -> None:
-        from world import make_env
-
         configure_torch(config.torch_threads)
         self.config = config
         self.run_dir = Path(run_dir)

@@ -172,6 +172,12 @@ def _replay(args: argparse.Namespace) -> int:
         raise ValueError("--republish needs --creds-dir")
     if args.video:
         done = write_video(args.file, args.video, fps=args.fps, scale=args.scale)
+        if done["undecodable"]:
+            print(
+                f"swarm replay: warning: {done['undecodable']} observations did not decode; their cameras are "
+                "not shown (see swarm inspect)",
+                file=sys.stderr,
+            )
         print(f"video {done['video']}: {done['frames']} frames, {done['width']}x{done['height']}, {done['fps']:g} fps")
     if args.png:
         done = write_summary_png(args.file, args.png, episode=args.episode)

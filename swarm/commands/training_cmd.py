@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval",
         help="fly greedy episodes with a run's policies: success rate with its 95%% interval",
         description="Greedy evaluation of a run's latest checkpoint: success rate (every UAV arrived) with its "
-        "95%% Wilson interval, outcomes, collisions by kind, mean path length.",
+        "95% Wilson interval, outcomes, collisions by kind, mean path length.",
     )
     evaluate.add_argument("run", type=Path, help="run folder")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly (default 100)")

@@ -11,7 +11,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port
+from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port
 
 from swarm.cli import main
 

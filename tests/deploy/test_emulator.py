@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import FAST_EMULATOR, MAV, near, wait_for
+from tests.deploy.conftest import FAST_EMULATOR, MAV, near, wait_for
 from pymavlink import mavutil
 
 from deploy.px4 import HOLD, LAND, OFFBOARD

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import FAST_GATEWAY, MAV, free_udp_port, near, wait_for
+from tests.deploy.conftest import FAST_GATEWAY, MAV, free_udp_port, near, wait_for
 
 from deploy.gateway import ACTION_NAMES, Gateway, GatewayConfig, GatewayError, Telemetry
 from deploy.px4 import HOLD, LAND, OFFBOARD

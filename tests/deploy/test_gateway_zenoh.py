@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port, near, wait_for
+from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port, near, wait_for
 
 from deploy.gateway import GatewayConfig, Telemetry
 from deploy.gateway_zenoh import TELEMETRY_KIND, run_gateway
@@ -33,7 +33,7 @@ def router(tmp_path: Path) -> Iterator[RouterConfig]:
         run=RUN, agents=1, creds_dir=tmp_path / "creds", listen=(f"tcp/127.0.0.1:{port}",), gateways=True
     )
     stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=serve, args=(config, stop, lambda line: ready.set()), daemon=True)
+    thread = threading.Thread(target=serve, args=(config, lambda line: ready.set(), stop.wait), daemon=True)
     thread.start()
     assert ready.wait(WAIT_S), "the router did not start"
     yield config

@@ -13,11 +13,11 @@ from typing import TypeVar
 
 import numpy as np
 import zenoh
-from router_harness import WAIT_S, Router, subscribe, wait_matched
 
 from swarm import codec, keyspace
 from swarm.mcap_io import ReadStatus, RecordedMessage, read_messages
 from swarm.processes import Child
+from tests.swarm.router_harness import WAIT_S, Router, subscribe, wait_matched
 
 T = TypeVar("T")
 RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}

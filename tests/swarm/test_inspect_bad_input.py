@@ -56,3 +56,21 @@ def test_replay_needs_something_to_do_and_credentials_to_republish(tmp_path, cap
     assert main(["replay", str(path), "--video", str(tmp_path / "v.mp4")]) == 2
     assert "no world config" in capsys.readouterr().err
     assert not (tmp_path / "v.mp4").exists()
+
+
+def test_a_recording_of_another_codec_version_is_refused_where_frames_are_needed(tmp_path, capsys):
+    path = tmp_path / "old.mcap"
+    recorder = SessionRecorder(McapFileWriter(path, library=LIBRARY), "r1")
+    old = {**read_header_metadata(recorder), "codec_version": "0"}
+    recorder.writer.metadata("swarm", old)
+    recorder.finish()
+    assert main(["replay", str(path), "--video", str(tmp_path / "v.mp4")]) == 2
+    assert "codec version 0" in capsys.readouterr().err
+    assert main(["inspect", str(path), "--json"]) == 0
+    assert '"codec_version": "0"' in capsys.readouterr().out
+
+
+def read_header_metadata(recorder: SessionRecorder) -> dict:
+    from swarm.mcap_io import read_header
+
+    return read_header(recorder.writer.path).metadata["swarm"]

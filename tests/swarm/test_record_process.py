@@ -7,7 +7,14 @@ import json
 import signal
 
 import numpy as np
-from recording_support import (
+
+from swarm import __version__, codec, keyspace
+from swarm.cli import main
+from swarm.foxglove_json import decode_image
+from swarm.inspection import inspect_recording
+from swarm.mcap_io import read_metadata
+from swarm.recorder import camera_topic, reward_topic
+from tests.swarm.recording_support import (
     RELIABLE,
     by_topic,
     end,
@@ -18,14 +25,7 @@ from recording_support import (
     stopped_at_exit,
     wait_until,
 )
-from router_harness import wait_matched
-
-from swarm import __version__, codec, keyspace
-from swarm.cli import main
-from swarm.foxglove_json import decode_image
-from swarm.inspection import inspect_recording
-from swarm.mcap_io import read_metadata
-from swarm.recorder import camera_topic, reward_topic
+from tests.swarm.router_harness import wait_matched
 
 STEPS = 12
 

@@ -21,7 +21,7 @@ from contextlib import ExitStack
 import numpy as np
 import pytest
 import zenoh
-from router_harness import (
+from tests.swarm.router_harness import (
     OUTBOUND,
     WAIT_S,
     flush,

@@ -112,7 +112,7 @@ def test_same_generator_seed_same_weights():
         a.state_dict().items(), b.state_dict().values(), c.state_dict().values(), strict=True
     ):
         assert torch.equal(pa, pb), name
-        if name != "support":
+        if name.endswith("weight") or name == "head_bias":
             assert not torch.equal(pa, pc), name
 
 

@@ -58,21 +58,44 @@ def test_same_seed_same_run(tmp_path):
     assert not np.array_equal(other.learners[0].replay.actions, first.learners[0].replay.actions)
 
 
-def test_resume_continues_exactly_from_inside_an_episode(tmp_path):
+def test_resume_continues_exactly_from_inside_an_episode(tmp_path, grid_world):
+    # A world whose frames depend on its state alone: a resumed run must then match a straight one bit for bit.
     config = tiny_config()
-    straight = Trainer(config, tmp_path / "straight")
+    straight = Trainer(config, tmp_path / "straight", env=grid_world())
     straight.run(progress=False)
 
-    train(config.replace(steps=230), tmp_path / "split", progress=False)
+    Trainer(config.replace(steps=230), tmp_path / "split", env=grid_world()).run(progress=False)
     _, record = read_run(tmp_path / "split")
     assert record["step"] == 230 and record["episode_actions"], "the stop should fall inside an episode"
-    resumed = Trainer(config, tmp_path / "split", resume=True)
+    resumed = Trainer(config, tmp_path / "split", resume=True, env=grid_world())
     resumed.run(progress=False)
 
+    assert straight.learners[0].updates > 100
     assert_same_learners(straight.learners, resumed.learners)
     assert resumed.episode == straight.episode
     assert metrics_rows(tmp_path / "straight") == metrics_rows(tmp_path / "split")
     assert [r["step"] for r in metrics_rows(tmp_path / "split")] == ["100", "200", "300", "400"]
+
+
+def test_resume_brings_the_city_world_back_to_the_checkpoint(tmp_path):
+    config = tiny_config(steps=330)
+    train(config.replace(steps=230), tmp_path / "run", progress=False)
+    # Resuming replays the episode in progress and checks the frames against the checkpoint's CRC.
+    resumed = Trainer(config, tmp_path / "run", resume=True)
+    assert resumed.step == 230 and resumed.feed
+    resumed.run(progress=False)
+    assert [r["step"] for r in metrics_rows(tmp_path / "run")] == ["100", "200", "300"]
+
+
+def test_resume_refuses_a_world_that_does_not_come_back(tmp_path, grid_world):
+    class OtherStarts(grid_world):
+        def reset(self, seed=None, options=None):
+            return super().reset(seed=seed + 1, options=options)
+
+    config = tiny_config(steps=230)
+    Trainer(config, tmp_path / "run", env=grid_world()).run(progress=False)
+    with pytest.raises(ValueError, match="did not come back to the checkpointed state"):
+        Trainer(config, tmp_path / "run", resume=True, env=OtherStarts())
 
 
 def test_run_folder(tmp_path):
