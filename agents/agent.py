@@ -15,6 +15,7 @@ import json
 import queue
 import threading
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -165,10 +166,7 @@ def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"policy {path} does not exist")
-    try:
-        scripted = torch.jit.load(str(path))
-    except RuntimeError:
-        scripted = None
+    scripted = torch.jit.load(str(path)) if _is_torchscript(path) else None
     if scripted is not None:
         scripted.eval()
 
@@ -190,6 +188,14 @@ def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:
         return int(q.argmax(dim=1).item())
 
     return act_network
+
+
+def _is_torchscript(path: Path) -> bool:
+    """Whether ``path`` is a TorchScript archive (a zip with compiled code) rather than a learner checkpoint."""
+    if not zipfile.is_zipfile(path):
+        return False
+    with zipfile.ZipFile(path) as archive:
+        return any(name.endswith("/constants.pkl") for name in archive.namelist())
 
 
 class Agent:

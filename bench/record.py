@@ -4,8 +4,10 @@ Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twi
 recorder on the run, started as `swarm launch --record` starts it: its own `swarm record` process, ready
 before the world steps. steps/s is the world's stepping rate, from the first to the last of its status
 messages that report steps, so start-up and shut-down are left out. Reported: the median ``record_ratio``
-over repeats (goal >= 0.9), the median steps/s of each kind, ``bytes_per_step`` of the recordings and
-``dropped`` (sequence numbers the recorder never saw, worst repeat; goal 0). The policies are untrained
+over repeats (goal >= 0.9), the median steps/s of each kind, ``bytes_per_step`` of the recordings,
+``recorder_cpu_ms_per_step`` (the recorder process's CPU time per world step while the world stepped: a cost
+figure that a busy machine does not blur as it blurs rates) and ``dropped`` (sequence numbers the recorder
+never saw, worst repeat; goal 0). The policies are untrained
 learner checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy
 learnt.
 """
@@ -27,7 +29,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="pairs of sessions; the median ratio is reported")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy-dir", type=Path, default=None, help="folder with uav<i>.pt (default: untrained)")
-    parser.add_argument("--image", choices=("raw", "png"), default="raw", help="the recorder's camera channels")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0, help="the world's wait for an action")
     parser.add_argument("--out", type=Path, default=None, help="keep run folders and recordings here")
 
@@ -41,20 +42,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bench-record-") as scratch:
         work = Path(args.out or scratch)
         policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
-        plain, recorded, ratios, sizes, dropped = [], [], [], [], []
+        plain, recorded, ratios, sizes, dropped, cpu = [], [], [], [], [], []
         for repeat in range(args.repeats):
-            rate_plain, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
+            rate_plain, _, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
             path = work / f"record-{repeat}" / "session.mcap"
-            rate_record, steps = _session(args, agents, policies, work / f"record-{repeat}", path)
+            rate_record, steps, cpu_per_step = _session(args, agents, policies, work / f"record-{repeat}", path)
             found = _inspect(path)
             plain.append(rate_plain)
             recorded.append(rate_record)
             ratios.append(rate_record / rate_plain)
             sizes.append(path.stat().st_size / max(steps, 1))
             dropped.append(found["dropped"])
+            cpu.append(cpu_per_step * 1000.0)
             print(
                 f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_record:.1f} recorded, "
-                f"{sizes[-1]:.0f} bytes/step, dropped {dropped[-1]}",
+                f"{sizes[-1]:.0f} bytes/step, recorder {cpu[-1]:.2f} CPU ms/step, dropped {dropped[-1]}",
                 flush=True,
             )
     return {
@@ -62,12 +64,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "steps_per_s_plain": round(statistics.median(plain), 2),
         "steps_per_s_recorded": round(statistics.median(recorded), 2),
         "bytes_per_step": round(statistics.median(sizes)),
+        "recorder_cpu_ms_per_step": round(statistics.median(cpu), 3),
         "dropped": max(dropped),
         "scenario": args.scenario,
         "agents": agents,
         "steps": args.steps,
         "repeats": args.repeats,
-        "image": args.image,
     }
 
 
@@ -95,8 +97,8 @@ def _untrained_policies(folder: Path, scenario: str, seed: int) -> Path:
 
 def _session(
     args: argparse.Namespace, agents: int, policies: Path, out: Path, record: Path | None
-) -> tuple[float, int]:
-    """One fly-mode session; returns the world's steps/s and its steps."""
+) -> tuple[float, int, float]:
+    """One fly-mode session: the world's steps/s, its steps, and the recorder's CPU seconds per step (0 without)."""
     from swarm.launcher import LaunchConfig, Launcher
     from swarm.processes import Child
 
@@ -111,63 +113,49 @@ def _session(
         policy_dir=policies,
         lockstep_timeout_s=args.lockstep_timeout_s,
         restart_agents=False,
+        record=record,
     )
-    recorder: list[Child] = []
-
-    def say(line: str) -> None:
-        # The recorder joins once the router is up and before the agents and the world start, as --record does.
-        if record is not None and line.startswith("router") and not recorder:
-            recorder.append(
-                Child(
-                    "recorder",
-                    [
-                        "record",
-                        "--run",
-                        cfg.run,
-                        "--out",
-                        str(record),
-                        "--creds-dir",
-                        str(launcher.creds),
-                        "--connect",
-                        launcher.connect,
-                        "--agents",
-                        str(agents),
-                        "--scenario",
-                        args.scenario,
-                        "--image",
-                        args.image,
-                    ],
-                    launcher.logs / "recorder.log",
-                ).start()
-            )
-            recorder[0].wait_ready(60.0)
-
-    launcher = Launcher(cfg, say=say)
+    launcher = Launcher(cfg, say=lambda line: None, progress=False)
     result: list[dict] = []
     thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
     thread.start()
+    recorder: list[Child] = []
     samples: list[tuple[float, int]] = []
+    # The recorder's CPU seconds at the first status that reports steps, and once the world has stopped.
+    cpu_first = cpu_last = 0.0
     try:
         while thread.is_alive():
+            if record is not None and not recorder and "recorder" in launcher.children:
+                recorder.append(launcher.children["recorder"])
             status = launcher.status
             steps = int(status.get("total_steps") or 0)
             if steps and (not samples or samples[-1][1] != steps):
                 samples.append((time.monotonic(), steps))
-            if recorder and status.get("state") == "stopped":
+                if recorder and len(samples) == 1:
+                    cpu_first = _cpu_s(recorder[0])
+            if recorder and status.get("state") == "stopped" and recorder[0].alive():
                 # The world's last message is in: stop the recorder before the launcher stops the router.
+                cpu_last = _cpu_s(recorder[0])
                 recorder[0].stop()
             thread.join(0.02)
     finally:
-        for child in recorder:
-            child.stop()
+        if recorder and recorder[0].alive() and not cpu_last:
+            cpu_last = _cpu_s(recorder[0])
     if not result:
         raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
     if record is not None and not recorder:
-        raise RuntimeError("the launcher never said its router was up, so no recorder was started")
+        raise RuntimeError("the launcher started no recorder")
     if len(samples) < 2:
         raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
     (t0, s0), (t1, s1) = samples[0], samples[-1]
-    return (s1 - s0) / (t1 - t0), s1
+    return (s1 - s0) / (t1 - t0), s1, (cpu_last - cpu_first) / (s1 - s0)
+
+
+def _cpu_s(child: Any) -> float:
+    import psutil
+
+    times = psutil.Process(child.pid).cpu_times()
+    return times.user + times.system
 
 
 def _inspect(path: Path) -> dict[str, Any]:

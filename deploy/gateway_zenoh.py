@@ -9,7 +9,7 @@ whose body is ``Telemetry.to_dict()`` plus the intake's counts under ``action_in
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,13 @@ TELEMETRY_KIND = "telemetry"
 
 
 def run_gateway(
-    config: GatewayConfig, *, run: str, connect: Sequence[str], creds_dir: Path, stop: threading.Event
+    config: GatewayConfig,
+    *,
+    run: str,
+    connect: Sequence[str],
+    creds_dir: Path,
+    stop: threading.Event,
+    announce: Callable[[str], None] | None = None,
 ) -> Telemetry:
     """Fly UAV ``config.uav`` from its agent's actions until it lands, loses its link or ``stop`` is set.
 
@@ -37,8 +43,13 @@ def run_gateway(
         session.declare_publisher(telemetry_key(run, uav)) as publisher,
     ):
 
+        announced = threading.Event()
+
         def publish(telemetry: Telemetry) -> None:
             publisher.put(encode_json_message(run, TELEMETRY_KIND, telemetry_body(telemetry, intake)))
+            if announce is not None and telemetry.status == "flying" and not announced.is_set():
+                announced.set()
+                announce(f"ready: gateway {uav} run={run} flying, following uav/{uav}/action")
 
         gateway = Gateway(config, on_telemetry=publish)
 

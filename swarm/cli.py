@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "swarm.commands.training_cmd",
     "swarm.commands.router_cmd",
     "swarm.commands.deploy_cmd",
+    "swarm.commands.export_cmd",
     "swarm.commands.agent_cmd",
     "swarm.commands.launch_cmd",
     "swarm.commands.bench_pong_cmd",

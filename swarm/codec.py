@@ -35,7 +35,7 @@ import numpy as np
 from swarm.keyspace import validate_run_name
 
 MAGIC = b"SWRM"
-VERSION = 1
+VERSION = 2
 JSON_SCHEMA = 1
 ACTION_COUNT = 7
 """Actions 0..6: up, down, front, back, left, right, hover."""

@@ -68,6 +68,15 @@ class LaunchConfig:
     """Learner config fields to change from the preset."""
     trace: Path | None = None
     """If set, the world writes every step's actions and rewards there (JSON lines)."""
+    record: Path | None = None
+    """If set, a recorder process writes the whole session to this MCAP file."""
+    hitl: bool = False
+    """Hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4, and the world (real time)
+    renders each camera where the autopilot actually flew."""
+    emulate: bool = False
+    """HITL against one PX4 emulator per UAV instead of real autopilots."""
+    mavlink: dict[int, str] = field(default_factory=dict)
+    """HITL without emulation: each UAV's autopilot connection string (pymavlink URL or serial device)."""
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -78,6 +87,18 @@ class LaunchConfig:
             raise ValueError(f"agents={self.agents!r} is out of range: >= 1 is allowed")
         if self.mode == "fly" and self.policy_dir is None:
             raise ValueError("fly mode needs policy_dir, a folder with each UAV's policy (uav<i>.pt)")
+        if self.hitl:
+            if self.mode != "fly":
+                raise ValueError("--hitl flies trained policies: it needs --mode fly")
+            if self.rate_hz is None:
+                raise ValueError("--hitl needs a real-time rate (rate_hz)")
+            if not self.emulate and sorted(self.mavlink) != list(range(self.agents)):
+                raise ValueError(
+                    f"--hitl without --emulate needs --mavlink uav_<i>=URL for every UAV 0..{self.agents - 1}, "
+                    f"got {sorted(self.mavlink)}"
+                )
+        elif self.emulate or self.mavlink:
+            raise ValueError("--emulate and --mavlink belong to --hitl")
 
 
 def free_port() -> int:
@@ -129,7 +150,35 @@ class Launcher:
         ]
         if self.cfg.policy == "sp":
             args.append("--central")
+        if self.cfg.hitl:
+            args.append("--gateways")
         return Child("router", args, self.logs / "router.log")
+
+    def _recorder(self) -> Child:
+        cfg = self.cfg
+        args = ["record", "--run", cfg.run, "--out", str(cfg.record), "--creds-dir", str(self.creds), "--connect",
+                self.connect, "--agents", str(cfg.agents), "--scenario", cfg.scenario, "--overwrite"]
+        return Child("recorder", args, self.logs / "recorder.log")
+
+    def _vehicles(self) -> list[Child]:
+        """HITL: per UAV, a PX4 emulator (with --emulate) and the gateway that flies it."""
+        from world import load_scenario
+
+        starts = load_scenario(self.cfg.scenario).starts
+        children = []
+        for i in range(self.cfg.agents):
+            if self.cfg.emulate:
+                port = free_port()
+                children.append(Child(f"px4-{i}", ["px4-emulator", "--mavlink", f"udpout:127.0.0.1:{port}"],
+                                      self.logs / f"px4-{i}.log"))
+                url = f"udpin:127.0.0.1:{port}"
+            else:
+                url = self.cfg.mavlink[i]
+            children.append(Child(f"gateway{i}", [
+                "gateway", "--uav", str(i), "--mavlink", url, "--altitude", str(starts[i][2]), "--run", self.cfg.run,
+                "--connect", self.connect, "--creds-dir", str(self.creds),
+            ], self.logs / f"gateway{i}.log"))
+        return children
 
     def _agent(self, uav: int | None, train_toml: Path | None) -> Child:
         cfg = self.cfg
@@ -196,6 +245,8 @@ class Launcher:
             args += ["--rate", str(cfg.rate_hz)]
         if cfg.trace is not None:
             args += ["--trace", str(cfg.trace)]
+        if cfg.hitl:
+            args += ["--pose-source", "telemetry"]
         return Child("world", args, self.logs / "world.log")
 
     def _train_config(self) -> tuple[Path | None, int | None]:
@@ -227,6 +278,13 @@ class Launcher:
         try:
             router = self._start(self._router(), 30.0)
             self.say(f"router (pid {router.pid}): {router.ready_line}")
+            if self.cfg.record is not None:
+                recorder = self._start(self._recorder(), 60.0)
+                self.say(f"recorder (pid {recorder.pid}): {recorder.ready_line}")
+            if self.cfg.hitl:
+                for child in self._vehicles():
+                    self._start(child, 90.0)
+                    self.say(f"{child.name} (pid {child.pid}): {child.ready_line}")
             uavs = [None] if self.cfg.policy == "sp" else list(range(self.cfg.agents))
             for uav in uavs:
                 agent = self._start(self._agent(uav, train_toml), 60.0)
@@ -289,7 +347,7 @@ class Launcher:
                 if not world.alive():
                     break
                 for name, child in list(self.children.items()):
-                    if name in ("router", "world") or child.alive():
+                    if not (name.startswith("uav") or name == "central") or child.alive():
                         continue
                     if self.cfg.restart_agents:
                         self.say(f"{name} exited with status {child.returncode()}; restarting it from its checkpoint")
@@ -308,7 +366,8 @@ class Launcher:
             raise RuntimeError(f"the world exited with status {code}: {world.last_lines()}")
 
     def _stop_all(self) -> None:
-        order = ["world"] + [n for n in self.children if n not in ("world", "router")] + ["router"]
+        last = ("world", "recorder", "router")
+        order = ["world"] + [n for n in self.children if n not in last] + ["recorder", "router"]
         for name in order:
             child = self.children.get(name)
             if child is not None:

@@ -101,9 +101,36 @@ class UavCityEnv(ParallelEnv):
         if not live:
             raise ValueError("the episode is over (no live UAVs): call reset() first")
         chosen = self._check_actions(actions, live)
+        deltas = self._deltas[[chosen[a] for a in live]]
+        return self._move(live, deltas, {a: ACTION_NAMES[chosen[a]] for a in live})
+
+    def advance_to(self, positions: dict[str, Any]) -> tuple[list[str], dict, dict, dict, dict]:
+        """A step in which each live UAV flies straight to a given position (where its autopilot says it is).
+
+        The hardware-in-the-loop world uses it: the vehicles move, the world checks their paths against
+        the city and each other and scores them exactly as for a discrete move. A live UAV without a
+        position stays where it is.
+        """
+        live = list(self.agents)
+        if not live:
+            raise ValueError("the episode is over (no live UAVs): call reset() first")
+        unknown = sorted(set(positions) - set(live))
+        if unknown:
+            raise ValueError(f"positions for {unknown}, which are not live: live agents are {live}")
+        deltas = np.zeros((len(live), 3))
+        for k, agent in enumerate(live):
+            if agent in positions:
+                target = np.asarray(positions[agent], dtype=np.float64)
+                if target.shape != (3,) or not np.all(np.isfinite(target)):
+                    raise ValueError(f"position for {agent!r} must be three finite numbers, got {positions[agent]!r}")
+                deltas[k] = target - self.positions[self._index[agent]]
+        return self._move(live, deltas, dict.fromkeys(live, "flown"))
+
+    def _move(
+        self, live: list[str], deltas: np.ndarray, labels: dict[str, str]
+    ) -> tuple[list[str], dict, dict, dict, dict]:
         idx = [self._index[a] for a in live]
         starts = self.positions[idx]
-        deltas = self._deltas[[chosen[a] for a in live]]
         ends, contacts, travelled = resolve_moves(starts, deltas, live, self.city, self.config.uav_radius_m)
         self._target.advance()
         target_xy = self._target.position_xy
@@ -135,7 +162,7 @@ class UavCityEnv(ParallelEnv):
             terminations[agent] = terminated
             truncations[agent] = truncated
             info = self._info(agent)
-            info["action"] = ACTION_NAMES[chosen[agent]]
+            info["action"] = labels[agent]
             if outcome is not None:
                 info["outcome"] = outcome
                 if detail is not None:

@@ -55,12 +55,19 @@ class ServerConfig:
     """World config fields to change from the scenario's."""
     trace: Path | None = None
     """If set, a JSON-lines file with every step's actions, rewards and episode ends (for checks and debugging)."""
+    pose_source: str = "world"
+    """'world': the world moves the UAVs by their actions; 'telemetry': each UAV is where its MAVLink gateway
+    says its autopilot flew it (hardware in the loop; needs rate_hz), and cameras render there."""
 
     def __post_init__(self) -> None:
         if self.lockstep_timeout_s <= 0:
             raise ValueError(f"lockstep_timeout_s={self.lockstep_timeout_s!r} is out of range: > 0 is allowed")
         if self.rate_hz is not None and not 0 < self.rate_hz <= 1000:
             raise ValueError(f"rate_hz={self.rate_hz!r} is out of range: 0 < rate <= 1000 is allowed")
+        if self.pose_source not in ("world", "telemetry"):
+            raise ValueError(f"pose_source={self.pose_source!r} is unknown: 'world' or 'telemetry' is allowed")
+        if self.pose_source == "telemetry" and self.rate_hz is None:
+            raise ValueError("pose_source='telemetry' needs rate_hz: the vehicles fly in real time")
         for name in ("steps", "episodes"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):
@@ -160,7 +167,10 @@ class WorldServer:
     def __init__(self, config: ServerConfig, announce: Callable[[str], None] = print) -> None:
         self.config = config
         self.announce = announce
-        self.env: UavCityEnv = make_env(config.scenario, **config.world_overrides)
+        overrides = dict(config.world_overrides)
+        if config.pose_source == "telemetry":
+            overrides["start_jitter_m"] = 0.0  # the vehicles start where they stand
+        self.env: UavCityEnv = make_env(config.scenario, **overrides)
         self.stats = ServerStats()
         self.box = ActionBox()
         self._stop = threading.Event()
@@ -172,6 +182,8 @@ class WorldServer:
         self._republish: set[int] = set()
         self._trace = None
         self._obs_pubs: list[Any] = []
+        self._telemetry: dict[int, dict[str, Any]] = {}
+        self._telemetry_lock = threading.Lock()
 
     def stop(self) -> None:
         self._stop.set()
@@ -227,6 +239,11 @@ class WorldServer:
             liveliness = session.liveliness().declare_subscriber(
                 keyspace.presence_keyexpr(cfg.run), self._presence_callback(keyspace), history=True
             )
+            if cfg.pose_source == "telemetry":
+                subscribers += [
+                    session.declare_subscriber(keyspace.telemetry_key(cfg.run, i), self._telemetry_callback(i, codec))
+                    for i in range(n)
+                ]
 
             def publish_obs(i: int, episode: int, step: int, reward: float, term: bool, trunc: bool, frame) -> None:
                 # One sequence per key, so that a recorder can count what it never saw on each channel.
@@ -269,11 +286,47 @@ class WorldServer:
 
         return on_token
 
+    def _telemetry_callback(self, uav: int, codec) -> Callable[[Any], None]:
+        def on_telemetry(sample: Any) -> None:
+            try:
+                body = codec.decode_json_message(sample.payload.to_bytes(), run=self.config.run).body
+            except codec.DecodeError:
+                self.stats.dropped += 1
+                return
+            with self._telemetry_lock:
+                self._telemetry[uav] = body
+
+        return on_telemetry
+
+    def flying(self) -> set[int]:
+        """UAVs whose gateway reports its vehicle in the air, following setpoints (telemetry mode)."""
+        with self._telemetry_lock:
+            return {i for i, body in self._telemetry.items() if body.get("status") in ("flying", "hold")}
+
+    def _flown_positions(self, live: list[str]) -> dict[str, list[float]]:
+        """Where each live UAV's autopilot has flown it: its start plus the gateway's offset (world axes)."""
+        starts = self.env.config.starts
+        out = {}
+        with self._telemetry_lock:
+            for agent in live:
+                i = self.env.possible_agents.index(agent)
+                offset = self._telemetry.get(i, {}).get("offset_world_m")
+                if offset is not None:
+                    out[agent] = [starts[i][0] + offset[0], starts[i][1] + offset[1], offset[2]]
+        return out
+
     def _wait_for_agents(self, n: int) -> None:
         deadline = time.monotonic() + self.config.wait_agents_s
-        while not self._stop.is_set() and len(self.present()) < n and time.monotonic() < deadline:
+
+        def waiting() -> bool:
+            if len(self.present()) < n:
+                return True
+            return self.config.pose_source == "telemetry" and len(self.flying()) < n
+
+        while not self._stop.is_set() and waiting() and time.monotonic() < deadline:
             time.sleep(0.01)
-        self.announce(f"ready: world run={self.config.run} agents present={sorted(self.present())} of {n}")
+        extra = f", vehicles flying={sorted(self.flying())}" if self.config.pose_source == "telemetry" else ""
+        self.announce(f"ready: world run={self.config.run} agents present={sorted(self.present())} of {n}{extra}")
 
     def _loop(self, publish_obs, publish_json, intakes) -> None:
         cfg, env, stats = self.config, self.env, self.stats
@@ -284,6 +337,7 @@ class WorldServer:
         self._republish.clear()
         for agent, frame in observations.items():
             publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
+        self._publish_ground_truth(publish_json)
         episode_rewards = dict.fromkeys(names, 0.0)
         outcomes: dict[str, str] = {}
         last_status = 0.0
@@ -312,7 +366,10 @@ class WorldServer:
                     actions[names[i]] = HOVER
                     stats.missed_actions += 1
             episode, step = env.episode, env.step_count
-            acted, rewards, terms, truncs, infos = env.advance(actions)
+            if cfg.pose_source == "telemetry":
+                acted, rewards, terms, truncs, infos = env.advance_to(self._flown_positions(env.agents))
+            else:
+                acted, rewards, terms, truncs, infos = env.advance(actions)
             stats.total_steps += 1
             if self._trace is not None:
                 self._trace.write(json.dumps({"episode": episode, "step": step, "actions": actions, "rewards": rewards,
@@ -326,9 +383,7 @@ class WorldServer:
                     outcomes[agent] = infos[agent]["outcome"]
                     publish_json("events", {"event": "uav_done", "episode": env.episode, "step": env.step_count,
                                             "uav": i, **_outcome(infos[agent]), "reward": episode_rewards[agent]})
-            publish_json("poses", _poses(env, acted))
-            publish_json("target", {"episode": env.episode, "step": env.step_count,
-                                    "xy": [float(v) for v in env.target_xy]})
+            self._publish_ground_truth(publish_json, acted)
             rate_steps += 1
             stats.step = env.step_count
             if not env.agents:
@@ -346,6 +401,7 @@ class WorldServer:
                 outcomes = {}
                 for agent, frame in observations.items():
                     publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
+                self._publish_ground_truth(publish_json)
             elif cfg.steps is not None and stats.total_steps >= cfg.steps:
                 break
             now = time.monotonic()
@@ -359,6 +415,13 @@ class WorldServer:
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
         stats.late_actions = self.box.late
+
+    def _publish_ground_truth(self, publish_json, acted: list[str] | None = None) -> None:
+        """Poses of the UAVs that flew (all of them at a reset) and the target, on the world's own keys."""
+        env = self.env
+        publish_json("poses", _poses(env, env.possible_agents if acted is None else acted))
+        target = [float(v) for v in env.target_xy]
+        publish_json("target", {"episode": env.episode, "step": env.step_count, "xy": target})
 
     def _done(self) -> bool:
         cfg, stats = self.config, self.stats

@@ -117,6 +117,7 @@ def _fly(config: GatewayConfig, args: argparse.Namespace, stop: threading.Event)
         connect=args.connect or [DEFAULT_ENDPOINT],
         creds_dir=args.creds_dir or Path("runs") / args.run / "creds",
         stop=stop,
+        announce=lambda line: print(line, flush=True),
     )
 
 
@@ -138,7 +139,7 @@ def _emulator(args: argparse.Namespace) -> int:
     vehicle = Px4Emulator(config)
     try:
         with _on_signals(lambda *_: vehicle.stop()):
-            print(f"px4-emulator {config.sysid}/{config.compid} on {config.mavlink_url}", flush=True)
+            print(f"ready: px4-emulator {config.sysid}/{config.compid} on {config.mavlink_url}", flush=True)
             vehicle.run()
     except OSError as exc:
         print(f"swarm px4-emulator: error: cannot open {config.mavlink_url!r}: {exc}", file=sys.stderr)

@@ -39,6 +39,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
+    parser.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                        help="record the whole session to an MCAP file (a recorder process, read-only role)")
+    parser.add_argument("--hitl", action="store_true",
+                        help="hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4; the world "
+                        "runs in real time (--rate, default 1 Hz) and renders where each autopilot flew")
+    parser.add_argument("--emulate", action="store_true", help="HITL against a PX4 emulator per UAV")
+    parser.add_argument("--mavlink", action="append", default=[], metavar="uav_I=URL",
+                        help="HITL: UAV I's autopilot, e.g. uav_0=/dev/ttyACM0 or uav_0=udpin:0.0.0.0:14540")
     parser.set_defaults(handler=_launch)
 
 
@@ -48,6 +56,14 @@ def _launch(args: argparse.Namespace) -> int:
     from swarm.launcher import LaunchConfig, Launcher
     from swarm.processes import install_stop_handlers
 
+    mavlink = {}
+    for item in args.mavlink:
+        name, sep, url = item.partition("=")
+        if not sep or not name.startswith("uav_") or not name[4:].isdecimal() or not url:
+            raise ValueError(f"--mavlink {item!r} is not of the form uav_I=URL")
+        mavlink[int(name[4:])] = url
+    rate = args.rate if args.rate is not None else (1.0 if args.hitl else None)
+    episodes = args.episodes if args.episodes is not None else (1 if args.hitl else None)
     cfg = LaunchConfig(
         scenario=args.scenario,
         agents=args.agents,
@@ -56,7 +72,7 @@ def _launch(args: argparse.Namespace) -> int:
         mode=args.mode,
         preset=args.preset,
         steps=args.steps,
-        episodes=args.episodes,
+        episodes=episodes,
         seed=args.seed,
         run=args.run,
         out=args.out or Path("runs") / args.run,
@@ -64,8 +80,12 @@ def _launch(args: argparse.Namespace) -> int:
         port=args.port,
         listen=args.listen,
         lockstep_timeout_s=args.lockstep_timeout_s,
-        rate_hz=args.rate,
+        rate_hz=rate,
         checkpoint_every=args.checkpoint_every,
+        record=args.record,
+        hitl=args.hitl,
+        emulate=args.emulate,
+        mavlink=mavlink,
     )
     launcher = Launcher(cfg, say=tqdm.write)
     install_stop_handlers(launcher.stop)

@@ -57,6 +57,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
     serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
+    serve.add_argument("--pose-source", choices=("world", "telemetry"), default="world",
+                       help="telemetry: each UAV is where its MAVLink gateway reports it (HITL; needs --rate)")
     serve.set_defaults(handler=_serve)
 
 
@@ -100,6 +102,7 @@ def _serve(args: argparse.Namespace) -> int:
         connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
         creds_dir=args.creds_dir,
         trace=args.trace,
+        pose_source=args.pose_source,
     )
     server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(server.stop)

@@ -84,7 +84,7 @@ def test_both_verbs_as_processes_speaking_mavlink_2(tmp_path):
         processes.append(emulator)
         lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=lambda: [lines.put(line) for line in emulator.stdout], daemon=True).start()
-        assert lines.get(timeout=WAIT_S).startswith(f"px4-emulator 1/1 on udpin:127.0.0.1:{port}")
+        assert lines.get(timeout=WAIT_S).startswith(f"ready: px4-emulator 1/1 on udpin:127.0.0.1:{port}")
         # The emulator listens: the gateway speaks first (its heartbeat), then the emulator answers.
         gateway = subprocess.Popen(gateway_command, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
         processes.append(gateway)

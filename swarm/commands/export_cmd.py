@@ -1,0 +1,52 @@
+"""`swarm export`: one UAV's trained policy as a self-contained TorchScript file for onboard flight."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    export = subparsers.add_parser(
+        "export",
+        help="write one UAV's greedy policy as a self-contained TorchScript file (frames in, actions out)",
+        description=(
+            "Exports the greedy policy of a run's latest checkpoint (or of one learner checkpoint file) as a "
+            "TorchScript file that `swarm agent --mode fly --policy FILE` or any torch.jit.load flies without the "
+            "training code: uint8 frames (84, 84, 3) or (N, 84, 84, 3) in, int64 actions out. The file carries its "
+            "metadata (algorithm, scenario, UAV, frame shape, action names, software version), printed as JSON; "
+            "--info prints it again from an exported file."
+        ),
+    )
+    export.add_argument("source", type=Path, help="run folder or learner checkpoint; with --info, an exported policy")
+    export.add_argument(
+        "--uav", type=int, help="UAV whose policy to export: required for an ip run folder, optional otherwise"
+    )
+    export.add_argument("--out", type=Path, help="TorchScript file to write, e.g. policy.pt")
+    export.add_argument("--info", action="store_true", help="print the metadata of an exported policy and exit")
+    export.set_defaults(handler=_export)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from deploy.export import export_policy, read_policy_info, run_learner
+
+    if args.info:
+        if args.out is not None or args.uav is not None:
+            raise ValueError("--info reads an exported policy: it takes no --out or --uav")
+        print(json.dumps(read_policy_info(args.source), sort_keys=True))
+        return 0
+    if args.out is None:
+        raise ValueError("--out FILE is required (or --info to show an exported policy)")
+    if not args.source.exists():
+        raise FileNotFoundError(f"{args.source} does not exist: give a run folder or a learner checkpoint")
+    from world import ACTION_NAMES
+
+    checkpoint = args.source
+    if args.source.is_dir():
+        from training.trainer import read_run
+
+        config, record = read_run(args.source)
+        checkpoint = run_learner(args.source, config, record, args.uav)
+    print(json.dumps(export_policy(checkpoint, args.out, uav=args.uav, action_names=ACTION_NAMES), sort_keys=True))
+    return 0
