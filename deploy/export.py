@@ -4,11 +4,10 @@ The file holds the network's weights and compiled code, and a ``policy.json`` of
 scenario, UAV, frame shape, action names, software version); ``torch.jit.load`` runs it with neither the
 training code nor this project installed.
 
-``QNetwork`` cannot be scripted or traced whole: its torso reads module-level tuples, and it views frame bytes
-as int32 words, which TorchScript reads as a view to a shape. Its packed-frame path has neither, so the
-network's own ``q_values`` is traced on packed frames, and a scripted wrapper checks the input, packs the
-frames as ``training.networks.pack_frames`` does and takes the argmax. The ops are the network's, in its
-order, so the Q-values are bit-identical to the checkpoint's network.
+``QNetwork`` itself compiles neither by scripting (its torso reads module-level tuples) nor by tracing (it views
+frame bytes as int32 words). ``GreedyPolicy`` therefore restates its forward pass in TorchScript: the same
+products in the same order, on weights in the layout the network computes them in, so that its Q-values are
+bit-identical to the network's (tests/deploy/test_export.py holds it to that, for every head).
 """
 
 from __future__ import annotations
@@ -21,14 +20,13 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
-from training.networks import FRAME_SHAPE, pack_frames
+from training.networks import CHANNELS, FRAME_SHAPE, QNetwork
 
 POLICY_FORMAT = "uav-swarm-policy"
 POLICY_VERSION = 1
@@ -37,12 +35,34 @@ METADATA_FILE = "policy.json"
 
 
 class GreedyPolicy(nn.Module):
-    """uint8 frames (84, 84, 3) -> int64 action of shape (), or (N, 84, 84, 3) -> int64 actions (N,)."""
+    """uint8 frames (84, 84, 3) -> int64 action of shape (), or (N, 84, 84, 3) -> int64 actions (N,).
 
-    def __init__(self, network: torch.jit.ScriptModule) -> None:
+    The products of ``QNetwork``'s forward pass, in its order, on weights in the layout it computes them in.
+    """
+
+    __constants__ = ["distributional", "dueling"]
+
+    def __init__(self, network: QNetwork) -> None:
         super().__init__()
-        self.network = network
+        torso = network.torso
+        c1, c2, c3 = CHANNELS
+        self.distributional = network.distributional
+        self.dueling = network.algo != "dqn"
+        self.num_actions = network.num_actions
+        self.num_atoms = network.num_atoms
         self.frame_shape = list(FRAME_SHAPE)
+        # addmm's beta and alpha, read from an attribute: TorchScript splits an addmm whose scale factors are
+        # constants into mm + add, whose rounding differs from the network's.
+        self.addmm_scale = 1.0
+        self.register_buffer("conv1_weight", torso.conv1_weight.permute(2, 3, 1, 0).reshape(48, c1) * (1.0 / 255.0))
+        self.register_buffer("conv2_weight", torso.conv2_weight.permute(2, 3, 1, 0).reshape(16 * c1, c2))
+        self.register_buffer("conv3_weight", torso.conv3_weight.permute(2, 3, 1, 0).reshape(25 * c2, c3))
+        for name in ("conv1_bias", "conv2_bias", "conv3_bias", "fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias"):
+            self.register_buffer(name, getattr(torso, name).detach().clone())
+        self.register_buffer("head_weight", network.head_weight.detach().clone())
+        self.register_buffer("head_bias", network.head_bias.detach().clone())
+        if self.distributional:
+            self.register_buffer("support", network.support.clone())
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.q_values(frames).argmax(dim=-1)
@@ -56,15 +76,32 @@ class GreedyPolicy(nn.Module):
         batch = frames.unsqueeze(0) if single else frames
         if batch.dim() != 4 or batch.shape[1:] != self.frame_shape or batch.shape[0] == 0:
             raise ValueError(f"expected frames of shape (84, 84, 3) or (N, 84, 84, 3), N >= 1, got {frames.shape}")
-        q = self.network.q_values(_pack(batch))
+        q = self._head(self._torso(batch))
         return q[0] if single else q
 
+    def _torso(self, frames: torch.Tensor) -> torch.Tensor:
+        n = frames.shape[0]
+        # conv1's 4x4 patches in the order of training.networks.pack_frames: (N * 400, 48).
+        patches = frames[:, :80, :80].reshape(n, 5, 4, 4, 5, 4, 4, 3).permute(0, 1, 4, 2, 5, 3, 6, 7)
+        h = torch.mm(patches.reshape(n * 400, 48).float(), self.conv1_weight).add_(self.conv1_bias).relu_()
+        h = torch.mm(h.view(n * 25, -1), self.conv2_weight).add_(self.conv2_bias).relu_().view(n, -1)
+        scale = self.addmm_scale
+        h = torch.addmm(self.conv3_bias, h, self.conv3_weight, beta=scale, alpha=scale).relu_()
+        h = torch.tanh(torch.addmm(self.fc1_bias, h, self.fc1_weight.t(), beta=scale, alpha=scale))
+        return torch.tanh(torch.addmm(self.fc2_bias, h, self.fc2_weight.t(), beta=scale, alpha=scale))
 
-def _pack(frames: torch.Tensor) -> torch.Tensor:
-    """(N, 84, 84, 3) -> (N, 21168) in the layout of ``pack_frames``: conv1's patches, then the unused border."""
-    n = frames.shape[0]
-    core = frames[:, :80, :80].reshape(n, 5, 4, 4, 5, 4, 4, 3).permute(0, 1, 4, 2, 5, 3, 6, 7).reshape(n, -1)
-    return torch.cat([core, frames[:, 80:].reshape(n, -1), frames[:, :80, 80:].reshape(n, -1)], dim=1)
+    def _head(self, features: torch.Tensor) -> torch.Tensor:
+        scale = self.addmm_scale
+        out = torch.addmm(self.head_bias, features, self.head_weight.t(), beta=scale, alpha=scale)
+        if not self.dueling:
+            return out
+        atoms = self.num_atoms
+        value = out[:, :atoms].unsqueeze(1)
+        advantage = out[:, atoms:].view(-1, self.num_actions, atoms)
+        combined = value + advantage - advantage.mean(dim=1, keepdim=True)
+        if not self.distributional:
+            return combined.squeeze(-1)
+        return (torch.log_softmax(combined, dim=-1).exp() * self.support).sum(dim=-1)
 
 
 def run_learner(run_dir: Path, config: TrainConfig, record: dict[str, Any], uav: int | None) -> Path:
@@ -91,7 +128,7 @@ def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names:
     config = TrainConfig.from_dict(json.loads(state["config"]))
     network = load_policy_network(checkpoint, config).eval()
     if len(action_names) != network.num_actions:
-        raise ValueError(f"{len(action_names)} action names given, the network of {checkpoint} has {network.num_actions}")
+        raise ValueError(f"{len(action_names)} action names for the {network.num_actions} actions of {checkpoint}")
     info = {
         "format": POLICY_FORMAT,
         "version": POLICY_VERSION,
@@ -105,10 +142,8 @@ def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names:
         "checkpoint": str(checkpoint),
         "updates": int(state["updates"]),
     }
-    example = torch.from_numpy(pack_frames(np.zeros((2, *FRAME_SHAPE), np.uint8)))
     with _quiet_jit():
-        traced = torch.jit.trace_module(network, {"q_values": example})
-        scripted = torch.jit.script(GreedyPolicy(traced))
+        scripted = torch.jit.script(GreedyPolicy(network))
         # Saved to memory first: saved to atomic_write's temporary file, the archive would be named after it.
         archive = io.BytesIO()
         torch.jit.save(scripted, archive, _extra_files={METADATA_FILE: json.dumps(info, sort_keys=True)})
@@ -150,8 +185,7 @@ def _uav_of(state: dict[str, Any], config: TrainConfig, uav: int | None, checkpo
 
 @contextlib.contextmanager
 def _quiet_jit() -> Iterator[None]:
-    """Silence torch.jit's deprecation notices, and the tracer's notes that the network's input checks are fixed."""
+    """Silence torch.jit's notices that it is deprecated: its archive is still what onboard runtimes load."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit\.")
-        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         yield

@@ -21,9 +21,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     export.add_argument("source", type=Path, help="run folder or learner checkpoint; with --info, an exported policy")
     export.add_argument(
-        "--uav", type=int, help="UAV whose policy to export: required for an ip run folder, optional otherwise"
+        "--uav",
+        type=int,
+        metavar="I",
+        help="UAV whose policy to export: required for an ip run folder, optional otherwise",
     )
-    export.add_argument("--out", type=Path, help="TorchScript file to write, e.g. policy.pt")
+    export.add_argument("--out", type=Path, metavar="FILE", help="TorchScript file to write, e.g. policy.pt")
     export.add_argument("--info", action="store_true", help="print the metadata of an exported policy and exit")
     export.set_defaults(handler=_export)
 

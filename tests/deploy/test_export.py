@@ -14,13 +14,16 @@ import pytest
 import torch
 
 from agents.agent import load_greedy_policy
-from deploy.export import export_policy, read_policy_info
+from deploy.export import export_policy, read_policy_info, run_learner
 from swarm import __version__
 from swarm.cli import main
 from training.checkpoint import load_policy_network, read_learner_file, save_learner
 from training.config import TrainConfig, make_config
 from training.learner import Learner
+from training.networks import QNetwork
 from world import ACTION_NAMES, make_env
+
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
 
 SMALL = {"buffer_size": 64, "batch_size": 8, "learning_starts": 4, "train_every": 2}
 """A learner that makes a few updates within the run's 12 steps, so the exported weights are trained ones."""
@@ -32,8 +35,8 @@ def ip_run(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("export")
     settings = root / "small.toml"
     settings.write_text("".join(f"{key} = {value}\n" for key, value in SMALL.items()))
-    argv = ["train", "--scenario", "s1", "--steps", "12", "--log-every", "12", "--no-progress", "--config", str(settings)]
-    assert main([*argv, "--out", str(root / "ip")]) == 0
+    argv = ["train", "--scenario", "s1", "--steps", "12", "--log-every", "12", "--no-progress"]
+    assert main([*argv, "--config", str(settings), "--out", str(root / "ip")]) == 0
     return root / "ip"
 
 
@@ -51,7 +54,7 @@ def frames() -> np.ndarray:
     return np.concatenate([np.stack(seen), rng.integers(0, 256, (6, 84, 84, 3), dtype=np.uint8)])
 
 
-def network_of(checkpoint: Path):
+def network_of(checkpoint: Path) -> QNetwork:
     config = TrainConfig.from_dict(json.loads(read_learner_file(checkpoint)["config"]))
     return load_policy_network(checkpoint, config).eval()
 
@@ -60,10 +63,14 @@ def learner_file(run: Path, uav: int) -> Path:
     return run / json.loads((run / "checkpoint.json").read_text())["learners"][uav]
 
 
-def assert_same_policy(policy: torch.jit.ScriptModule, network, frames: np.ndarray) -> None:
+def assert_same_policy(policy: torch.jit.ScriptModule, network: QNetwork, frames: np.ndarray) -> None:
     batch = torch.from_numpy(frames)
     expected = network.q_values(batch)
-    assert torch.equal(policy.q_values(batch), expected)  # bit-identical Q-values, so identical argmax
+    # Bit-identical Q-values, so identical argmax; TorchScript optimises a method after its first calls, per grad mode.
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            for _ in range(3):
+                assert torch.equal(policy.q_values(batch), expected)
     actions = policy(batch)
     assert actions.dtype == torch.int64 and torch.equal(actions, expected.argmax(dim=1))
     for frame, action in zip(batch, actions, strict=True):
@@ -73,7 +80,8 @@ def assert_same_policy(policy: torch.jit.ScriptModule, network, frames: np.ndarr
 
 def test_each_uav_of_an_ip_run_exports_its_own_learners_actions(ip_run, frames, tmp_path, capsys):
     networks = [network_of(learner_file(ip_run, uav)) for uav in range(3)]
-    assert not torch.equal(networks[0].q_values(torch.from_numpy(frames)), networks[1].q_values(torch.from_numpy(frames)))
+    batch = torch.from_numpy(frames)
+    assert not torch.equal(networks[0].q_values(batch), networks[2].q_values(batch))  # each UAV its own learner
     for uav in (0, 2):
         out = tmp_path / f"uav{uav}.pt"
         assert main(["export", str(ip_run), "--uav", str(uav), "--out", str(out)]) == 0
@@ -82,9 +90,9 @@ def test_each_uav_of_an_ip_run_exports_its_own_learners_actions(ip_run, frames, 
         assert printed["uav"] == uav and printed["algo"] == "c51-duel" and printed["updates"] > 0
         assert_same_policy(torch.jit.load(str(out)), networks[uav], frames)
     # A view that is not contiguous (channels moved last) gives the same actions as the contiguous frames.
-    channels_first = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
+    channels_first = batch.permute(0, 3, 1, 2).contiguous()
     policy = torch.jit.load(str(tmp_path / "uav2.pt"))
-    assert torch.equal(policy(channels_first.permute(0, 2, 3, 1)), policy(torch.from_numpy(frames)))
+    assert torch.equal(policy(channels_first.permute(0, 2, 3, 1)), policy(batch))
 
 
 def test_the_agent_flies_the_export_as_it_flies_the_checkpoint(ip_run, frames, tmp_path):
@@ -101,7 +109,8 @@ def test_the_agent_flies_the_export_as_it_flies_the_checkpoint(ip_run, frames, t
 
 @pytest.mark.parametrize("algo", ["dqn", "duel"])
 def test_a_shared_learner_checkpoint_exports_for_any_of_its_uavs(algo, frames, tmp_path, capsys):
-    learner = Learner(make_config(algo, scenario="s1", policy="sp", seed=5, **SMALL), 5, num_streams=3)
+    config = make_config(algo, scenario="s1", policy="sp", seed=5, **SMALL)
+    learner = Learner(config, 5, num_streams=3)
     checkpoint = tmp_path / "learner.pt"
     save_learner(learner, checkpoint, run_dir=tmp_path, frames_dir=Path("replay"), segments=[])
     out = tmp_path / "policy.pt"
@@ -112,6 +121,8 @@ def test_a_shared_learner_checkpoint_exports_for_any_of_its_uavs(algo, frames, t
     assert json.loads(capsys.readouterr().out)["uav"] == 2
     assert main(["export", str(checkpoint), "--uav", "3", "--out", str(out)]) == 2
     assert "UAV 3 is out of range: the shared learner" in capsys.readouterr().err
+    # A shared run folder has its one learner whatever the UAV.
+    assert run_learner(tmp_path, config, {"learners": ["learner.pt"]}, 2) == checkpoint
 
 
 def test_metadata_is_stored_in_the_file_and_shown_by_info(ip_run, tmp_path, capsys):
@@ -184,7 +195,7 @@ def test_bad_sources_give_clear_errors(ip_run, tmp_path, capsys):
         (["export", str(tmp_path / "empty"), *out], "is not a run folder"),
         (["export", str(ip_run), "--uav", "3", *out], "UAV 3 is out of range"),
         (["export", str(ip_run), *out], "one learner per UAV (ip): choose UAV 0..2"),
-        (["export", str(learner_file(ip_run, 1)), "--uav", "0", *out], "the independent learner of UAV 1, not of UAV 0"),
+        (["export", str(learner_file(ip_run, 1)), "--uav", "0", *out], "independent learner of UAV 1, not of UAV 0"),
         (["export", str(truncated), *out], "is truncated or corrupt"),
         (["export", str(ip_run), "--uav", "0"], "--out FILE is required"),
         (["export", str(learner_file(ip_run, 0)), "--info"], "is not an exported policy"),

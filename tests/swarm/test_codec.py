@@ -126,7 +126,7 @@ def test_every_truncation_is_refused():
 def test_envelope_checks():
     data = codec.encode_action(action())
     assert fault_of(codec.decode_action, b"XXXX" + data[4:]) is Fault.MAGIC
-    assert fault_of(codec.decode_action, data[:4] + bytes([2]) + data[5:]) is Fault.VERSION
+    assert fault_of(codec.decode_action, data[:4] + bytes([codec.VERSION + 1]) + data[5:]) is Fault.VERSION
     assert fault_of(codec.decode_observation, data) is Fault.TYPE
     assert fault_of(codec.decode_action, codec.encode_observation(observation())) is Fault.TYPE
     assert fault_of(codec.decode_action, data + b"\0") is Fault.LENGTH
