@@ -11,9 +11,9 @@ import threading
 from pathlib import Path
 
 import pytest
-from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port
 
 from swarm.cli import main
+from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[2]
 

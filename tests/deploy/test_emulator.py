@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from tests.deploy.conftest import FAST_EMULATOR, MAV, near, wait_for
 from pymavlink import mavutil
 
 from deploy.px4 import HOLD, LAND, OFFBOARD
 from deploy.px4_emulator import EmulatorConfig
+from tests.deploy.conftest import FAST_EMULATOR, MAV, near, wait_for
 
 AUTO_FLAGS = MAV.MAV_MODE_FLAG_AUTO_ENABLED | MAV.MAV_MODE_FLAG_STABILIZE_ENABLED | MAV.MAV_MODE_FLAG_GUIDED_ENABLED
 TEMPORARILY_REJECTED = MAV.MAV_RESULT_TEMPORARILY_REJECTED

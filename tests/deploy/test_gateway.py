@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from tests.deploy.conftest import FAST_GATEWAY, MAV, free_udp_port, near, wait_for
 
 from deploy.gateway import ACTION_NAMES, Gateway, GatewayConfig, GatewayError, Telemetry
 from deploy.px4 import HOLD, LAND, OFFBOARD
+from tests.deploy.conftest import FAST_GATEWAY, MAV, free_udp_port, near, wait_for
 
 ALTITUDE = FAST_GATEWAY["mission_altitude_m"]
 ACCEPTED = MAV.MAV_RESULT_ACCEPTED

@@ -9,7 +9,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port, near, wait_for
 
 from deploy.gateway import GatewayConfig, Telemetry
 from deploy.gateway_zenoh import TELEMETRY_KIND, run_gateway
@@ -18,6 +17,7 @@ from swarm.codec import Action, decode_json_message, encode_action, new_stream_i
 from swarm.fabric import open_session
 from swarm.keyspace import action_key, telemetry_key
 from swarm.router import RouterConfig, serve
+from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port, near, wait_for
 
 RUN = "hitl"
 ALTITUDE = FAST_GATEWAY["mission_altitude_m"]

@@ -21,19 +21,6 @@ from contextlib import ExitStack
 import numpy as np
 import pytest
 import zenoh
-from tests.swarm.router_harness import (
-    OUTBOUND,
-    WAIT_S,
-    flush,
-    launch_router,
-    outbound_publisher,
-    probe,
-    probe_tokens,
-    received_keys,
-    subscribe,
-    wait_matched,
-    watch,
-)
 
 from swarm import codec
 from swarm.credentials import Credentials, load_credentials
@@ -47,6 +34,19 @@ from swarm.keyspace import (
     run_keyexpr,
     telemetry_key,
     world_key,
+)
+from tests.swarm.router_harness import (
+    OUTBOUND,
+    WAIT_S,
+    flush,
+    launch_router,
+    outbound_publisher,
+    probe,
+    probe_tokens,
+    received_keys,
+    subscribe,
+    wait_matched,
+    watch,
 )
 
 
