@@ -53,8 +53,6 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def _round_trips(folder: Path, pings: int) -> list[float]:
-    import threading
-
     import numpy as np
     import zenoh
 
@@ -74,9 +72,9 @@ def _round_trips(folder: Path, pings: int) -> list[float]:
         pong = Child("pong", ["bench-pong", "--run", run_name, "--connect", endpoint, "--creds-dir", str(creds)],
                      folder / "pong.log").start()
         pong.wait_ready(30)
-        arrived = threading.Event()
         with open_session("world", run_name, [endpoint], creds) as session:
-            session.declare_subscriber(keyspace.action_key(run_name, 0), lambda sample: arrived.set())
+            # A channel read by this thread: the answer does not have to cross to another thread first.
+            answers = session.declare_subscriber(keyspace.action_key(run_name, 0))
             publisher = session.declare_publisher(
                 keyspace.obs_key(run_name, 0), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
@@ -85,12 +83,11 @@ def _round_trips(folder: Path, pings: int) -> list[float]:
             frame = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
             rtts = []
             for i in range(pings + 50):
-                arrived.clear()
                 start = time.perf_counter()
                 publisher.put(codec.encode_observation(
                     codec.Observation(run_name, 1, 0, i, i + 1, 0.0, False, False, frame, run_step=i)))
-                if not arrived.wait(5.0):
-                    raise RuntimeError("the responder did not answer within 5 s")
+                if answers.recv() is None:
+                    raise RuntimeError("the responder closed")
                 if i >= 50:  # the first round trips warm up both processes
                     rtts.append(time.perf_counter() - start)
         return rtts
