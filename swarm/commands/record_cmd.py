@@ -69,12 +69,22 @@ def _register_record(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
     parser.add_argument("--json", action="store_true", help="print the final report as one JSON object last")
+    parser.add_argument(
+        "--nice", type=int, default=10, help="lower the recorder's CPU priority by this much (0: as it is)"
+    )
     parser.set_defaults(handler=_record)
 
 
 def _record(args: argparse.Namespace) -> int:
+    import os
+
     from swarm.processes import install_stop_handlers
     from swarm.recorder import Recorder, RecorderConfig
+
+    if args.nice:
+        # The recorder is not in the control loop: on a busy machine, the world and the agents go first, and
+        # reliable delivery queues the messages for it meanwhile.
+        os.nice(args.nice)
 
     extra = {}
     if args.chunk_size is not None:
