@@ -7,6 +7,8 @@
   product of the network as it is defined (conv1 over the 80x80 pixels that reach the output): the online
   and target forward passes, the weight gradients of every layer, and the input gradients of every layer
   but the first (frames need none); 2 FLOPs per multiply-add; element-wise work is not counted.
+  ``conv2d_efficiency`` is the same figure for the same update written with ``nn.Conv2d`` layers on
+  (B, 3, 84, 84) frames, the plain formulation the patch products replace.
 - ``bytes_per_transition``: replay memory (all arrays' nbytes) per transition at the paper's capacity,
   against one 84x84x3 frame (21,168 bytes).
 - ``train_steps_per_s``: environment steps per second of in-process C51-Duel-IP training on ``--scenario``
@@ -56,6 +58,10 @@ def run(args: argparse.Namespace) -> dict:
         if batch == 256:
             figures["update_gflop_per_s_batch_256"] = round(flops / seconds / 1e9, 1)
             figures["efficiency"] = round(flops / seconds / matmul_flops, 3)
+            conv_seconds = _conv2d_update_time(torch, batch, args.repeats)
+            figures["conv2d_update_ms_batch_256"] = round(conv_seconds * 1e3, 2)
+            figures["conv2d_efficiency"] = round(flops / conv_seconds / matmul_flops, 3)
+            print(f"update batch {batch} with nn.Conv2d: {conv_seconds * 1e3:.2f} ms", flush=True)
     figures["bytes_per_transition"] = round(_bytes_per_transition(), 1)
     figures["bytes_per_transition_ratio_to_frame"] = round(figures["bytes_per_transition"] / FRAME_BYTES, 4)
     if not args.skip_train:
@@ -113,6 +119,48 @@ def _update_time(batch: int, repeats: int) -> tuple[float, float]:
             replay.begin_episode(0)
     seconds = _median_seconds(lambda: learner.update(replay.sample(batch, learner.rng)), repeats)
     return seconds, _update_flops(learner.online, batch)
+
+
+def _conv2d_update_time(torch, batch: int, repeats: int) -> float:
+    """A C51-Duel update of the same network written with nn.Conv2d, on random frames."""
+    from torch import nn
+
+    from training.projection import project_distribution
+
+    def network() -> nn.Module:
+        return nn.Sequential(
+            nn.Conv2d(3, 32, 4, stride=4), nn.ReLU(), nn.Conv2d(32, 64, 4, stride=4), nn.ReLU(),
+            nn.Conv2d(64, 64, 5, stride=2), nn.ReLU(), nn.Flatten(),
+            nn.Linear(64, 256), nn.Tanh(), nn.Linear(256, 256), nn.Tanh(), nn.Linear(256, 51 * 8),
+        )  # fmt: skip
+
+    def log_probs(net: nn.Module, frames: torch.Tensor) -> torch.Tensor:
+        out = net(frames.permute(0, 3, 1, 2).float() / 255.0)
+        value, advantage = out[:, :51].unsqueeze(1), out[:, 51:].view(-1, 7, 51)
+        return torch.log_softmax(value + advantage - advantage.mean(1, keepdim=True), dim=-1)
+
+    online, target = network(), network()
+    target.requires_grad_(False)
+    optimizer = torch.optim.Adam(online.parameters(), lr=1e-4, eps=0.01 / batch)
+    support = torch.linspace(-10.0, 10.0, 51)
+    generator = torch.Generator().manual_seed(0)
+    shape = (batch, 84, 84, 3)
+    frames = torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator)
+    next_frames = torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator)
+    actions, rows = torch.randint(0, 7, (batch,), generator=generator), torch.arange(batch)
+    returns, discounts = torch.randn(batch, generator=generator), torch.full((batch,), 0.985)
+
+    def update() -> None:
+        with torch.no_grad():
+            next_probs = log_probs(target, next_frames).exp()
+            best = (next_probs * support).sum(-1).argmax(1)
+            projected = project_distribution(next_probs[rows, best], returns, discounts, support)
+        loss = -(projected * log_probs(online, frames)[rows, actions]).sum(-1).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return _median_seconds(update, max(3, repeats // 3))
 
 
 def _bytes_per_transition() -> float:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import uuid
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -27,15 +27,16 @@ from training.networks import QNetwork
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """Call ``write(temp)`` on a temporary file next to ``path``, then rename it over ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
+    # Created with open() rather than mkstemp so that the file gets the usual permissions (umask), not 0600.
+    temp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+    temp.open("xb").close()
     try:
-        write(Path(temp))
+        write(temp)
         with open(temp, "rb+") as stream:
             os.fsync(stream.fileno())
         os.replace(temp, path)
     except BaseException:
-        Path(temp).unlink(missing_ok=True)
+        temp.unlink(missing_ok=True)
         raise
 
 
