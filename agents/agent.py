@@ -10,7 +10,6 @@ every UAV's observations and answers for each of them with one learner, in UAV o
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import queue
 import threading
@@ -348,18 +347,3 @@ def _wait_matched(publisher: Any, stop: threading.Event, timeout_s: float = 5.0)
         if getattr(status, "matching", status):
             return
         time.sleep(0.001)
-
-
-def agent_config_from(**values: Any) -> AgentConfig:
-    """An AgentConfig from keyword values, paths and tuples coerced."""
-    fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
-    out = {}
-    for key, value in values.items():
-        if key not in fields:
-            raise ValueError(f"unknown agent config field {key!r}")
-        if key in ("train_config", "policy", "checkpoint_dir", "creds_dir") and value is not None:
-            value = Path(value)
-        if key == "connect" and isinstance(value, list | str):
-            value = (value,) if isinstance(value, str) else tuple(value)
-        out[key] = value
-    return AgentConfig(**out)

@@ -7,7 +7,6 @@ process it started, by PID, at the end of the run or on Ctrl-C.
 
 from __future__ import annotations
 
-import dataclasses
 import socket
 import threading
 import time
@@ -334,7 +333,7 @@ class Launcher:
                     self.status = msg.body
                 elif msg.body.get("event") == "episode_end":
                     self.episodes.append(msg.body)
-                    self.say(_episode_line(msg.body, len(self.episodes)))
+                    self.say(_episode_line(msg.body))
 
         return on_sample
 
@@ -382,15 +381,7 @@ def _status_line(status: dict[str, Any]) -> str:
     )
 
 
-def _episode_line(body: dict[str, Any], count: int) -> str:
+def _episode_line(body: dict[str, Any]) -> str:
     outcomes = ", ".join(f"{k}={v}" for k, v in sorted(body.get("outcomes", {}).items()))
     verdict = "success" if body.get("success") else "failure"
     return f"episode {body.get('episode')}: {verdict} in {body.get('steps')} steps ({outcomes})"
-
-
-def launch_config_from(**values: Any) -> LaunchConfig:
-    known = {f.name for f in dataclasses.fields(LaunchConfig)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"unknown launch option(s) {unknown}")
-    return LaunchConfig(**values)
