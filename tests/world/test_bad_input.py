@@ -34,7 +34,8 @@ def test_bad_actions(env, action, message):
 
 def test_numpy_integers_are_fine(env):
     env.reset(seed=0)
-    env.step({"uav_0": np.int64(6), "uav_1": np.array(6), "uav_2": 6})
+    _, rewards, *_ = env.step({"uav_0": np.int64(2), "uav_1": np.array(6), "uav_2": 6})
+    assert set(rewards) == {"uav_0", "uav_1", "uav_2"} and rewards["uav_0"] > 0  # front: toward the target
 
 
 def test_action_for_an_unknown_uav(env):
