@@ -288,9 +288,7 @@ class Launcher:
             for uav in uavs:
                 agent = self._start(self._agent(uav, train_toml), 60.0)
                 self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
-            world = self._start(self._world(steps), 60.0)
-            self.say(f"world (pid {world.pid}): {world.ready_line}")
-            self._watch(world)
+            self._watch(lambda: self._start(self._world(steps), 60.0))
         finally:
             self._stop_all()
         return {
@@ -307,7 +305,11 @@ class Launcher:
         child.wait_ready(ready_s)
         return child
 
-    def _watch(self, world: Child) -> None:
+    def _watch(self, start_world: Callable[[], Child]) -> None:
+        """Listen to the world's status and events (as the read-only recorder role), then start it and supervise.
+
+        The subscriptions come first, so that not even the first episode's end is missed.
+        """
         from swarm import codec, keyspace
         from swarm.fabric import open_session
 
@@ -317,6 +319,8 @@ class Launcher:
                 session.declare_subscriber(keyspace.world_key(self.cfg.run, "events"), self._on_json(codec)),
             ]
             try:
+                world = start_world()
+                self.say(f"world (pid {world.pid}): {world.ready_line}")
                 self._supervise(world)
             finally:
                 for sub in subs:
