@@ -10,8 +10,6 @@ import numpy as np
 from world.city import City
 from world.env import UavCityEnv
 
-KIND_LABEL = {"tall": "tall building (above ceiling)", "wall": "thin wall (above ceiling)", "villa": "villa"}
-
 
 def draw_map(
     city: City,
@@ -53,17 +51,8 @@ def draw_map(
         )
     sm = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
     bar = fig.colorbar(sm, ax=ax, fraction=0.046, pad=0.04)
-    bar.set_label("building height (m)")
+    bar.set_label(f"building height (m); red line: the ceiling, {city.ceiling_m:g} m")
     bar.ax.axhline(city.ceiling_m, color="red", linewidth=2)
-    bar.ax.text(
-        1.5,
-        city.ceiling_m,
-        f" ceiling {city.ceiling_m:g} m",
-        color="red",
-        va="center",
-        transform=bar.ax.get_yaxis_transform(),
-        fontsize=8,
-    )
     if target_trail is not None and len(target_trail):
         ax.plot(target_trail[:, 0], target_trail[:, 1], color="red", linewidth=1, alpha=0.6, zorder=3)
     colours = ["#ffd900", "#00e5ff", "#ff4de6", "#ffffff"]
@@ -91,6 +80,8 @@ def draw_map(
         zorder=5,
         label="target (moves along the zone)",
     )
+    ax.add_patch(Rectangle((0, 0), 0, 0, facecolor="none", edgecolor="black", hatch="//",
+                           label="villa (below the ceiling: can be overflown)"))
     ax.set_xlim(-2, sx + 2)
     ax.set_ylim(-2, sy + 2)
     ax.set_aspect("equal")
