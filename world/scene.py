@@ -22,6 +22,9 @@ UAV_RGBA = ((1.0, 0.85, 0.0, 1.0), (0.0, 0.9, 1.0, 1.0), (1.0, 0.3, 0.9, 1.0), (
 CAMERA_AHEAD_M = 0.75
 """The camera sits this far ahead of the UAV's centre, beyond its own rotors, looking forward (+x)."""
 NEAR_M, FAR_M = 0.05, 400.0
+LIGHT_DIRECTION = (-1.0, 0.4, 1.2)
+"""Towards the sun: west, a little north, high. Given explicitly, because TinyRenderer's default light is
+kept between calls and drifts, so that the same scene rendered twice could differ by a grey level."""
 
 
 class Scene:
@@ -117,7 +120,7 @@ class Scene:
         return self.render(view)
 
     def render(self, view: list[float], *, fast: bool = True) -> np.ndarray:
-        """RGB frame for a view matrix. `fast=False` is PyBullet's default call (shadows and segmentation on)."""
+        """RGB frame for a view matrix. `fast=False` is PyBullet's default call (shadows and segmentation mask on)."""
         size = self.config.image_size
         if fast:
             _, _, rgba, _, _ = pb.getCameraImage(
@@ -126,12 +129,16 @@ class Scene:
                 view,
                 self._projection,
                 shadow=0,
+                lightDirection=list(LIGHT_DIRECTION),
                 flags=pb.ER_NO_SEGMENTATION_MASK,
                 renderer=self._renderer,
                 physicsClientId=self.client,
             )
         else:
-            _, _, rgba, _, _ = pb.getCameraImage(size, size, view, self._projection, physicsClientId=self.client)
+            # shadow=1 said explicitly: left out, PyBullet keeps the shadow setting of the previous call.
+            _, _, rgba, _, _ = pb.getCameraImage(
+                size, size, view, self._projection, shadow=1, physicsClientId=self.client
+            )
         return np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[:, :, :3])
 
     def close(self) -> None:
