@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from swarm.fabric import DEFAULT_ENDPOINT
+
 MODES = ("train", "fly")
 EXIT_WORLD_SILENT = 3
 """Exit status when no observation came from the world for ``world_timeout_s``."""
@@ -51,7 +53,7 @@ class AgentConfig:
     """Act for every UAV with one learner (the shared-policy baseline), as role 'central'."""
     num_uavs: int = 1
     """Central agent: how many UAVs it answers for."""
-    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     """Router endpoints."""
     creds_dir: Path = Path("runs/default/creds")
     """Folder of the run's credentials."""
@@ -253,6 +255,8 @@ class Agent:
         return self.stats
 
     def _loop(self, pubs, stream_id: int, seq: int, codec) -> None:
+        from swarm.fabric import wait_matched
+
         cfg = self.cfg
         last_seen = time.monotonic()
         slots = {i: k for k, i in enumerate(sorted(pubs))}
@@ -282,7 +286,7 @@ class Agent:
                 if action is None:
                     continue
                 seq += 1
-                _wait_matched(pubs[uav], self._stop)
+                wait_matched(pubs[uav], 5.0, self._stop.is_set)
                 pubs[uav].put(
                     codec.encode_action(codec.Action(cfg.run, stream_id, msg.episode, msg.step, seq, action))
                 )
@@ -337,13 +341,3 @@ class StepGather:
         self._since.pop(key, None)
         self._expected.pop(key, None)
         return sorted(msgs.items())
-
-
-def _wait_matched(publisher: Any, stop: threading.Event, timeout_s: float = 5.0) -> None:
-    """Wait until the world's subscription to this action key is known: a put before that is dropped."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not stop.is_set():
-        status = publisher.matching_status
-        if getattr(status, "matching", status):
-            return
-        time.sleep(0.001)

@@ -57,7 +57,7 @@ def _round_trips(folder: Path, pings: int) -> list[float]:
     import zenoh
 
     from swarm import codec, keyspace
-    from swarm.fabric import open_session
+    from swarm.fabric import open_session, wait_matched
     from swarm.launcher import free_port
     from swarm.processes import Child
 
@@ -78,8 +78,8 @@ def _round_trips(folder: Path, pings: int) -> list[float]:
             publisher = session.declare_publisher(
                 keyspace.obs_key(run_name, 0), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
-            while not getattr(publisher.matching_status, "matching", publisher.matching_status):
-                time.sleep(0.001)
+            if not wait_matched(publisher, 30.0):
+                raise RuntimeError("the responder's subscription never reached the router")
             frame = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
             rtts = []
             for i in range(pings + 50):

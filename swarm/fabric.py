@@ -7,7 +7,8 @@ meets another process directly, so all its traffic passes the router's access co
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -83,3 +84,16 @@ def open_session(role: str, run: str, connect: Sequence[str], creds_dir: Path) -
     """
     credentials = load_credentials(creds_dir, role, run)
     return open_client(client_config(connect=connect, credentials=credentials))
+
+
+def wait_matched(publisher: zenoh.Publisher, timeout_s: float, stop: Callable[[], bool] = lambda: False) -> bool:
+    """Wait until a declared publisher knows a subscriber of its key: what it puts before that is dropped.
+
+    Returns whether it matched within ``timeout_s`` (or before ``stop()`` turned true).
+    """
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() > deadline or stop():
+            return False
+        time.sleep(0.001)
+    return True

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from swarm.fabric import DEFAULT_ENDPOINT
 from world.env import UavCityEnv, episode_seed, make_env
 from world.motion import HOVER
 
@@ -47,7 +48,7 @@ class ServerConfig:
     """Longest wait at start for every agent to be present; then it starts with those present."""
     status_every_s: float = 0.5
     """Period of the status message on swarm/<run>/world/status."""
-    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     """Router endpoints."""
     creds_dir: Path = Path("runs/default/creds")
     """Folder of the run's credentials (the world role's file)."""
@@ -199,7 +200,7 @@ class WorldServer:
         """
         with self._present_lock:
             tokens = set(self._present)
-        return {i for i in tokens if i < len(self._obs_pubs) and _matched(self._obs_pubs[i])}
+        return {i for i in tokens if i < len(self._obs_pubs) and self._obs_pubs[i].matching_status.matching}
 
     def _on_presence(self, uav: int, alive: bool) -> None:
         with self._present_lock:
@@ -439,11 +440,6 @@ class WorldServer:
             last = self._last_obs.get(i)
             if last is not None:
                 publish_obs(i, last.episode, last.step, last.reward, last.terminated, last.truncated, last.frame)
-
-
-def _matched(publisher: Any) -> bool:
-    status = publisher.matching_status
-    return bool(getattr(status, "matching", status))
 
 
 def _outcome(info: dict[str, Any]) -> dict[str, Any]:

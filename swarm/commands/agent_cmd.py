@@ -47,6 +47,7 @@ def _agent(args: argparse.Namespace) -> int:
     import sys
 
     from agents.agent import EXIT_WORLD_SILENT, Agent, AgentConfig, WorldSilent
+    from swarm.fabric import DEFAULT_ENDPOINT
     from swarm.processes import install_stop_handlers
 
     cfg = AgentConfig(
@@ -60,7 +61,7 @@ def _agent(args: argparse.Namespace) -> int:
         world_timeout_s=args.world_timeout_s,
         central=args.central,
         num_uavs=args.num_uavs,
-        connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
+        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
         creds_dir=args.creds_dir,
     )
     agent = Agent(cfg, announce=lambda line: print(line, flush=True))

@@ -87,6 +87,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from swarm.fabric import DEFAULT_ENDPOINT
     from swarm.processes import install_stop_handlers
     from world.server import ServerConfig, WorldServer
 
@@ -99,7 +100,7 @@ def _serve(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=args.rate,
         wait_agents_s=args.wait_agents_s,
-        connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
+        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
         creds_dir=args.creds_dir,
         trace=args.trace,
         pose_source=args.pose_source,
