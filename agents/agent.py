@@ -22,8 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from swarm.fabric import DEFAULT_ENDPOINT
-
 MODES = ("train", "fly")
 EXIT_WORLD_SILENT = 3
 """Exit status when no observation came from the world for ``world_timeout_s``."""
@@ -53,7 +51,7 @@ class AgentConfig:
     """Act for every UAV with one learner (the shared-policy baseline), as role 'central'."""
     num_uavs: int = 1
     """Central agent: how many UAVs it answers for."""
-    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     """Router endpoints."""
     creds_dir: Path = Path("runs/default/creds")
     """Folder of the run's credentials."""
