@@ -151,6 +151,49 @@ def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names:
     return info
 
 
+MANIFEST_FILE = "manifest.json"
+
+
+def export_run(
+    run_dir: Path, out_dir: Path, *, action_names: Sequence[str], evaluation: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Export every policy of a run folder into ``out_dir`` and write its manifest; returns the manifest.
+
+    An ip run gives ``uav<i>.pt`` per UAV, an sp run ``central.pt``: the names ``swarm launch --mode fly
+    --policy-dir`` looks for. The manifest names the run, its config, its step count and the files, and holds
+    ``evaluation`` (a ``swarm eval`` summary) when given.
+    """
+    from training.trainer import read_run
+
+    config, record = read_run(run_dir)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    uavs: list[int | None] = [None] if config.policy == "sp" else list(range(len(record["learners"])))
+    names = []
+    for uav in uavs:
+        name = "central.pt" if uav is None else f"uav{uav}.pt"
+        export_policy(run_learner(run_dir, config, record, uav), out_dir / name, uav=uav, action_names=action_names)
+        names.append(name)
+    manifest = {
+        "format": POLICY_FORMAT,
+        "run": Path(run_dir).name,
+        "algo": config.algo,
+        "policy": config.policy,
+        "scenario": config.scenario,
+        "preset": config.preset,
+        "seed": config.seed,
+        "steps": int(record["step"]),
+        "policies": names,
+        "config": config.to_dict(),
+        "software_version": __version__,
+    }
+    if evaluation is not None:
+        manifest["evaluation"] = evaluation
+    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    atomic_write(out_dir / MANIFEST_FILE, lambda temp: temp.write_text(text))
+    return manifest
+
+
 def read_policy_info(path: Path) -> dict[str, Any]:
     """The metadata of an exported policy, or a clear error if ``path`` is not one."""
     path = Path(path)

@@ -48,7 +48,8 @@ class LaunchConfig:
     out: Path = Path("runs/swarm")
     """Run folder: credentials, configs, agent checkpoints, logs."""
     policy_dir: Path | None = None
-    """Fly mode: folder with uav<i>.pt (or learner checkpoints) for each UAV."""
+    """Fly mode: folder with uav<i>.pt (exported policies or learner checkpoints) for each UAV, or central.pt
+    with --policy sp; None: the policies shipped for the scenario (agents/policies)."""
     port: int | None = None
     """Router port on 127.0.0.1; None picks a free one."""
     listen: str | None = None
@@ -84,8 +85,8 @@ class LaunchConfig:
             raise ValueError(f"mode={self.mode!r} is unknown: one of {', '.join(MODES)} is allowed")
         if self.agents < 1:
             raise ValueError(f"agents={self.agents!r} is out of range: >= 1 is allowed")
-        if self.mode == "fly" and self.policy_dir is None:
-            raise ValueError("fly mode needs policy_dir, a folder with each UAV's policy (uav<i>.pt)")
+        if self.mode == "fly" and self.policy_dir is None and self.policy == "sp":
+            raise ValueError("fly mode with --policy sp needs policy_dir, a folder with central.pt")
         if self.hitl:
             if self.mode != "fly":
                 raise ValueError("--hitl flies trained policies: it needs --mode fly")
@@ -211,7 +212,12 @@ class Launcher:
         return Child(name, args, self.logs / f"{name}.log")
 
     def _policy_file(self, uav: int | None) -> Path:
-        folder = Path(self.cfg.policy_dir)
+        if self.cfg.policy_dir is None:
+            from agents.policies import policy_dir
+
+            folder = policy_dir(str(self.cfg.scenario))
+        else:
+            folder = Path(self.cfg.policy_dir)
         name = "central.pt" if uav is None else f"uav{uav}.pt"
         path = folder / name
         if not path.exists():
@@ -271,6 +277,10 @@ class Launcher:
                 f"{self.out} already holds a training session (its agents' checkpoints): "
                 "choose another --run or --out, or remove that folder"
             )
+        uavs = [None] if self.cfg.policy == "sp" else list(range(self.cfg.agents))
+        if self.cfg.mode == "fly":
+            for uav in uavs:
+                self._policy_file(uav)  # a missing policy is an error before any process starts
         self.out.mkdir(parents=True, exist_ok=True)
         train_toml, steps = self._train_config()
         started = time.monotonic()
@@ -284,7 +294,6 @@ class Launcher:
                 for child in self._vehicles():
                     self._start(child, 90.0)
                     self.say(f"{child.name} (pid {child.pid}): {child.ready_line}")
-            uavs = [None] if self.cfg.policy == "sp" else list(range(self.cfg.agents))
             for uav in uavs:
                 agent = self._start(self._agent(uav, train_toml), 60.0)
                 self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")

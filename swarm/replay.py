@@ -247,13 +247,30 @@ def write_video(path: Path, out: Path, *, fps: float = 10.0, scale: int = 4) -> 
     }
 
 
-def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> dict[str, Any]:
-    """One episode's trails on the city map (the last ended episode unless ``episode`` is given)."""
-    from world import generate_city
-    from world.show import draw_map
+@dataclass(frozen=True)
+class EpisodePaths:
+    """The recorded trails of one episode: each UAV's xy positions, step by step, and the target's."""
 
+    run: str
+    episode: int
+    trails: dict[int, np.ndarray]
+    """UAV index -> (steps + 1, 2) positions, the start included."""
+    target: np.ndarray
+    """(steps, 2) target positions."""
+    end: dict[str, Any] | None
+    """The episode_end event (success, outcomes, steps), or None if the recording stops before the end."""
+
+    @property
+    def verdict(self) -> str:
+        return "not ended" if self.end is None else ("success" if self.end.get("success") else "failure")
+
+    def outcome(self, uav: int) -> str:
+        return "" if self.end is None else str(self.end.get("outcomes", {}).get(f"uav_{uav}", ""))
+
+
+def episode_paths(path: Path, *, episode: int | None = None) -> EpisodePaths:
+    """The trails of one recorded episode (the last one that ended unless ``episode`` is given)."""
     meta = require_recording(path)
-    config = recorded_world_config(path)
     trails: dict[int, dict[int, list]] = {}
     targets: dict[int, list] = {}
     ends: dict[int, dict[str, Any]] = {}
@@ -264,28 +281,73 @@ def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> d
     if not trails:
         raise ValueError(f"{path} holds no UAV poses: no trails to draw")
     if episode is None:
-        episode = max(ends) if ends else max(trails)
+        ended = [k for k in ends if k in trails]
+        episode = max(ended) if ended else max(trails)
     if episode not in trails:
         raise ValueError(f"episode {episode} has no poses in {path}; episodes with poses: {sorted(trails)}")
-    end = ends.get(episode)
-    verdict = "not ended" if end is None else ("success" if end.get("success") else "failure")
+    return EpisodePaths(
+        run=meta["run"],
+        episode=episode,
+        trails={i: np.array(points) for i, points in sorted(trails[episode].items())},
+        target=np.array(targets[episode]),
+        end=ends.get(episode),
+    )
+
+
+def waypoints(points: np.ndarray) -> np.ndarray:
+    """The corners of a path: its start, each point where the direction of travel changes, and its end.
+
+    Steps that do not move (hover, or a vertical move seen from above) are dropped first.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < 2:
+        return points
+    moves = np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-6
+    kept = points[np.concatenate([[True], moves])]
+    if len(kept) < 3:
+        return kept
+    steps = np.diff(kept, axis=0)
+    headings = steps / np.linalg.norm(steps, axis=1, keepdims=True)
+    turns = np.flatnonzero(np.linalg.norm(np.diff(headings, axis=0), axis=1) > 1e-6) + 1
+    return kept[np.concatenate([[0], turns, [len(kept) - 1]])]
+
+
+def path_lines(paths: EpisodePaths) -> list[str]:
+    """One line per UAV: outcome, length flown (horizontal) and the path's corners."""
+    lines = []
+    for uav, points in paths.trails.items():
+        length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
+        corners = " -> ".join(f"({x:.0f},{y:.0f})" for x, y in waypoints(points))
+        outcome = paths.outcome(uav) or "flying"
+        lines.append(f"uav_{uav}: {outcome} after {len(points) - 1} steps, {length:.0f} m: {corners}")
+    return lines
+
+
+def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> dict[str, Any]:
+    """One episode's trails on the city map (the last ended episode unless ``episode`` is given)."""
+    from world import generate_city
+    from world.show import draw_map
+
+    paths = episode_paths(path, episode=episode)
+    config = recorded_world_config(path)
+    end = paths.end
     outcomes = "" if end is None else ", ".join(f"{k}={v}" for k, v in sorted(end.get("outcomes", {}).items()))
-    title = f"run {meta['run']} episode {episode}: {verdict}" + (f"\n{outcomes}" if outcomes else "")
-    target = np.array(targets[episode])
+    title = f"run {paths.run} episode {paths.episode}: {paths.verdict}" + (f"\n{outcomes}" if outcomes else "")
     draw_map(
         generate_city(config),
         np.array(config.starts),
-        target[-1],
+        paths.target[-1],
         out,
         title,
-        trails={f"uav_{i}": np.array(points) for i, points in sorted(trails[episode].items())},
-        target_trail=target,
+        trails={f"uav_{i}": points for i, points in paths.trails.items()},
+        target_trail=paths.target,
     )
     return {
         "png": str(out),
-        "episode": episode,
-        "outcome": verdict,
-        "steps": max(len(points) for points in trails[episode].values()),
+        "episode": paths.episode,
+        "outcome": paths.verdict,
+        "steps": max(len(points) for points in paths.trails.values()),
+        "paths": path_lines(paths),
     }
 
 

@@ -34,6 +34,8 @@ from typing import Any
 ALGOS = ("dqn", "duel", "c51-duel")
 POLICIES = ("ip", "sp")
 PRESETS = ("cpu", "paper")
+# Scale of the rewards the learners store, in both presets (see TrainConfig.reward_scale).
+DEFAULT_REWARD_SCALE = 0.05
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,13 @@ class TrainConfig:
     """Lowest value of the C51 support."""
     v_max: float = 10.0
     """Highest value of the C51 support."""
+    reward_scale: float = 1.0
+    """Factor the learner applies to each world reward before storing it (the world's rewards, and the
+    metrics, stay as they are). The paper's rewards (+-20 at the end, up to 4 per step on the way) give
+    returns near 190 on a 180 m route, far outside the C51 support [-10, 10]: every return is clipped to
+    the top atom and the actions' values become equal. 0.05 maps arrival to +1 and a route's return into
+    the support; ``make_config`` uses it for every algorithm (a departure from the paper, stated in
+    docs/results.md)."""
     torch_threads: int = 1
     """Threads torch uses; fixed so that the same seed gives bit-identical runs (results depend on it)."""
 
@@ -181,6 +190,7 @@ _FLOAT_RANGES = (
     ("epsilon_final", 0.0, 1.0, False),
     ("v_min", -1e6, 1e6, False),
     ("v_max", -1e6, 1e6, False),
+    ("reward_scale", 0.0, 1e6, True),
 )
 
 
@@ -188,7 +198,12 @@ def make_config(algo: str = "c51-duel", preset: str = "cpu", **overrides: Any) -
     """The config of ``preset`` for ``algo`` (n-step 3 for C51, 1 otherwise), with ``overrides`` applied."""
     _check_choice("algo", algo, ALGOS)
     _check_choice("preset", preset, PRESETS)
-    values: dict[str, Any] = {"algo": algo, "preset": preset, "n_step": 3 if algo == "c51-duel" else 1}
+    values: dict[str, Any] = {
+        "algo": algo,
+        "preset": preset,
+        "n_step": 3 if algo == "c51-duel" else 1,
+        "reward_scale": DEFAULT_REWARD_SCALE,
+    }
     if preset == "paper":
         values.update(batch_size=1024, train_every=1, adam_eps=0.01 / 1024)
     else:

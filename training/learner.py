@@ -201,7 +201,8 @@ class UavStream:
         else:
             if not self.in_episode:
                 raise ValueError(f"stream {stream}: an outcome arrived outside an episode (first frame missing)")
-            replay.record_outcome(stream, float(reward), bool(terminated), bool(truncated))
+            scaled = float(reward) * learner.config.reward_scale
+            replay.record_outcome(stream, scaled, bool(terminated), bool(truncated))
             if truncated and not terminated:
                 replay.add_final_frame(stream, pack_frames(frame))
             if terminated or truncated:

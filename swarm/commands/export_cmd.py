@@ -28,6 +28,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     export.add_argument("--out", type=Path, metavar="FILE", help="TorchScript file to write, e.g. policy.pt")
     export.add_argument("--info", action="store_true", help="print the metadata of an exported policy and exit")
+    export.add_argument(
+        "--all",
+        type=Path,
+        metavar="DIR",
+        help="export every policy of a run folder into DIR (uav<i>.pt, or central.pt for sp) with a manifest.json, "
+        "the folder `swarm launch --mode fly --policy-dir DIR` flies",
+    )
+    export.add_argument(
+        "--eval",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with --all: also fly N greedy evaluation episodes and keep the summary in the manifest",
+    )
     export.set_defaults(handler=_export)
 
 
@@ -39,8 +53,12 @@ def _export(args: argparse.Namespace) -> int:
             raise ValueError("--info reads an exported policy: it takes no --out or --uav")
         print(json.dumps(read_policy_info(args.source), sort_keys=True))
         return 0
+    if args.all is not None:
+        return _export_all(args)
+    if args.eval:
+        raise ValueError("--eval goes with --all")
     if args.out is None:
-        raise ValueError("--out FILE is required (or --info to show an exported policy)")
+        raise ValueError("--out FILE is required (or --all DIR for every policy of a run, or --info)")
     if not args.source.exists():
         raise FileNotFoundError(f"{args.source} does not exist: give a run folder or a learner checkpoint")
     from world import ACTION_NAMES
@@ -52,4 +70,24 @@ def _export(args: argparse.Namespace) -> int:
         config, record = read_run(args.source)
         checkpoint = run_learner(args.source, config, record, args.uav)
     print(json.dumps(export_policy(checkpoint, args.out, uav=args.uav, action_names=ACTION_NAMES), sort_keys=True))
+    return 0
+
+
+def _export_all(args: argparse.Namespace) -> int:
+    from deploy.export import export_run
+    from world import ACTION_NAMES
+
+    if args.out is not None or args.uav is not None:
+        raise ValueError("--all DIR exports every UAV of a run: it takes no --out or --uav")
+    if not args.source.is_dir():
+        raise ValueError(f"--all needs a run folder, and {args.source} is not a folder")
+    if args.eval < 0:
+        raise ValueError(f"--eval {args.eval} is out of range: 0 or more episodes")
+    evaluation = None
+    if args.eval:
+        from training.evaluate import evaluate
+
+        evaluation = evaluate(args.source, episodes=args.eval)
+    print(json.dumps(export_run(args.source, args.all, action_names=ACTION_NAMES, evaluation=evaluation),
+                     sort_keys=True))
     return 0

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+# Episodes a fly session runs when neither --steps nor --episodes is given.
+FLY_EPISODES = 20
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -14,7 +17,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Start a Zenoh router with per-role access control, the world server, and one agent process per UAV "
             "(or one central agent with --policy sp), each as its own OS process. Shows one progress line fed by "
             "the world's status, restarts an agent that dies from its last checkpoint, and stops every process "
-            "it started at the end of the run or on Ctrl-C. Logs go to OUT/logs/."
+            "it started at the end of the run or on Ctrl-C. Logs go to OUT/logs/. With --mode fly and no "
+            "--policy-dir it flies the C51-Duel-IP policies shipped for the scenario (s1, s2), for 20 episodes "
+            "unless --steps or --episodes say otherwise, records the session to OUT/session.mcap and, at the "
+            "end, draws the last episode's paths to OUT/paths.png and prints them."
         ),
     )
     parser.add_argument("--scenario", default="s1", help="scenario name or .toml path (default: s1)")
@@ -33,14 +39,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run", default="swarm", help="run name: key prefix")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/RUN)")
-    parser.add_argument("--policy-dir", type=Path, default=None, help="fly mode: folder with uav<i>.pt")
+    parser.add_argument("--policy-dir", type=Path, default=None,
+                        help="fly mode: folder with uav<i>.pt (default: the policies shipped for the scenario)")
     parser.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--listen", default=None, help="router endpoint for other hosts, e.g. tcp/0.0.0.0:7447")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
     parser.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
-                        help="record the whole session to an MCAP file (a recorder process, read-only role)")
+                        help="record the whole session to an MCAP file (a recorder process, read-only role); "
+                        "fly mode records to OUT/session.mcap unless --no-record")
+    parser.add_argument("--no-record", action="store_true", help="fly mode: no session recording")
     parser.add_argument("--hitl", action="store_true",
                         help="hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4; the world "
                         "runs in real time (--rate, default 1 Hz) and renders where each autopilot flew")
@@ -63,7 +72,20 @@ def _launch(args: argparse.Namespace) -> int:
             raise ValueError(f"--mavlink {item!r} is not of the form uav_I=URL")
         mavlink[int(name[4:])] = url
     rate = args.rate if args.rate is not None else (1.0 if args.hitl else None)
-    episodes = args.episodes if args.episodes is not None else (1 if args.hitl else None)
+    if args.episodes is not None:
+        episodes = args.episodes
+    elif args.hitl:
+        episodes = 1
+    elif args.mode == "fly" and args.steps is None:
+        episodes = FLY_EPISODES
+    else:
+        episodes = None
+    out = args.out or Path("runs") / args.run
+    if args.record is not None and args.no_record:
+        raise ValueError("--record and --no-record contradict each other: give one")
+    record = args.record
+    if record is None and args.mode == "fly" and not args.no_record:
+        record = out / "session.mcap"
     cfg = LaunchConfig(
         scenario=args.scenario,
         agents=args.agents,
@@ -75,14 +97,14 @@ def _launch(args: argparse.Namespace) -> int:
         episodes=episodes,
         seed=args.seed,
         run=args.run,
-        out=args.out or Path("runs") / args.run,
+        out=out,
         policy_dir=args.policy_dir,
         port=args.port,
         listen=args.listen,
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=rate,
         checkpoint_every=args.checkpoint_every,
-        record=args.record,
+        record=record,
         hitl=args.hitl,
         emulate=args.emulate,
         mavlink=mavlink,
@@ -94,4 +116,21 @@ def _launch(args: argparse.Namespace) -> int:
         f"launch: {summary['episodes']} episodes, {summary['successes']} successes, "
         f"{summary['restarts']} agent restarts, {summary['wall_s']} s; logs in {cfg.out / 'logs'}"
     )
+    if record is not None and record.exists():
+        print(f"recording {record} (swarm inspect {record}; swarm replay {record} --video FILE.mp4)")
+        if args.mode == "fly" and summary["episodes"]:
+            _draw_paths(record, cfg.out / "paths.png")
     return 0
+
+
+def _draw_paths(record: Path, png: Path) -> None:
+    from swarm.replay import write_summary_png
+
+    try:
+        done = write_summary_png(record, png)
+    except ValueError as exc:
+        print(f"no paths picture: {exc}")
+        return
+    print(f"paths of episode {done['episode']} ({done['outcome']}) drawn in {done['png']}:")
+    for line in done["paths"]:
+        print(f"  {line}")

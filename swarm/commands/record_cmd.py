@@ -192,6 +192,8 @@ def _replay(args: argparse.Namespace) -> int:
     if args.png:
         done = write_summary_png(args.file, args.png, episode=args.episode)
         print(f"picture {done['png']}: episode {done['episode']} ({done['outcome']}, {done['steps']} steps)")
+        for line in done["paths"]:
+            print(f"  {line}")
     if args.republish:
         return _republish(args)
     return 0

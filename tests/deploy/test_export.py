@@ -204,3 +204,27 @@ def test_bad_sources_give_clear_errors(ip_run, tmp_path, capsys):
         assert main(argv) == 2, argv
         assert message in capsys.readouterr().err, argv
     assert not (tmp_path / "policy.pt").exists()
+
+
+def test_all_exports_every_uav_with_a_manifest_the_launcher_can_fly(ip_run, frames, tmp_path, capsys):
+    out = tmp_path / "policies"
+    assert main(["export", str(ip_run), "--all", str(out), "--eval", "1"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == manifest
+    assert manifest["policies"] == ["uav0.pt", "uav1.pt", "uav2.pt"]
+    described = (manifest["algo"], manifest["policy"], manifest["scenario"], manifest["steps"])
+    assert described == ("c51-duel", "ip", "s1", 12)
+    assert manifest["evaluation"]["episodes"] == 1 and 0.0 <= manifest["evaluation"]["success_rate"] <= 1.0
+    for uav in range(3):
+        policy = torch.jit.load(str(out / f"uav{uav}.pt"))
+        assert read_policy_info(out / f"uav{uav}.pt")["uav"] == uav
+        assert_same_policy(policy, network_of(learner_file(ip_run, uav)), frames)
+
+
+def test_all_refuses_what_it_cannot_do(ip_run, tmp_path, capsys):
+    assert main(["export", str(ip_run), "--all", str(tmp_path / "a"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "takes no --out" in capsys.readouterr().err
+    assert main(["export", str(learner_file(ip_run, 0)), "--all", str(tmp_path / "b")]) == 2
+    assert "needs a run folder" in capsys.readouterr().err
+    assert main(["export", str(ip_run), "--out", str(tmp_path / "y.pt"), "--uav", "0", "--eval", "3"]) == 2
+    assert "--eval goes with --all" in capsys.readouterr().err
