@@ -29,9 +29,30 @@ def load_policies(run_dir: Path) -> tuple[list[QNetwork], str]:
     return [load_policy_network(Path(run_dir) / name, config) for name in record["learners"]], config.scenario
 
 
-def greedy_action(network: QNetwork, frame: np.ndarray) -> int:
+def greedy_action(network: QNetwork, frame: np.ndarray, values: list | None = None) -> int:
+    """The action of highest Q; with ``values``, also appends (Q of it, its lead over the next action, the
+    probability its C51 distribution puts on the top atom of the support, NaN for the other heads)."""
     with torch.no_grad():
-        return int(network.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0)).argmax(1).item())
+        out = network(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        q = network.expected_q(out) if network.distributional else out
+        action = int(q.argmax(1).item())
+        if values is not None:
+            ranked = torch.sort(q[0], descending=True).values
+            top = float(out[0, action, -1].exp()) if network.distributional else float("nan")
+            values.append((float(ranked[0]), float(ranked[0] - ranked[1]), top))
+    return action
+
+
+def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
+    """What the greedy decisions' values looked like: a collapsed C51 distribution (all its mass on the top
+    atom, every action worth the same) shows as a tiny lead and a top-atom mass near 1."""
+    array = np.array(values, dtype=np.float64).reshape(-1, 3)
+    if not len(array):
+        return {}
+    summary = {"q_mean": float(array[:, 0].mean()), "q_lead_median": float(np.median(array[:, 1]))}
+    if not np.isnan(array[:, 2]).all():
+        summary["top_atom_mass_mean"] = float(array[:, 2].mean())
+    return summary
 
 
 def evaluate(run_dir: Path, *, episodes: int = 100, scenario: str | None = None, seed: int = DEFAULT_EVAL_SEED) -> dict:
@@ -45,11 +66,17 @@ def evaluate(run_dir: Path, *, episodes: int = 100, scenario: str | None = None,
         networks = networks * len(agents)
     elif len(networks) != len(agents):
         raise ValueError(f"{run_dir} has {len(networks)} independent learners but the scenario has {len(agents)} UAVs")
-    actors = {agent: functools.partial(greedy_action, network) for agent, network in zip(agents, networks, strict=True)}
+    values: list[tuple[float, float, float]] = []
+    actors = {
+        agent: functools.partial(greedy_action, network, values=values)
+        for agent, network in zip(agents, networks, strict=True)
+    }
     try:
-        return run_episodes(env, actors, episodes=episodes, seed=seed)
+        result = run_episodes(env, actors, episodes=episodes, seed=seed)
     finally:
         env.close()
+    result["values"] = value_summary(values)
+    return result
 
 
 def run_episodes(env: Any, actors: dict[str, Callable[[np.ndarray], int]], *, episodes: int, seed: int) -> dict:

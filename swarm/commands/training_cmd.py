@@ -37,7 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval",
         help="fly greedy episodes with a run's policies: success rate with its 95%% interval",
         description="Greedy evaluation of a run's latest checkpoint: success rate (every UAV arrived) with its "
-        "95% Wilson interval, outcomes, collisions by kind, mean path length.",
+        "95% Wilson interval, outcomes, collisions by kind, mean path length, and what the greedy values looked "
+        "like (mean Q, the chosen action's lead over the next one, C51 mass on the top atom of the support).",
     )
     evaluate.add_argument("run", type=Path, help="run folder")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly (default 100)")
@@ -118,6 +119,13 @@ def _eval(args: argparse.Namespace) -> int:
     print(f"collisions by kind:  {_counts(result['collisions_by_kind'])}")
     print(f"mean path length:    {_number(result['mean_path_length_m'])} m")
     print(f"mean steps to arrive: {_number(result['mean_steps_to_arrival'])}")
+    values = result["values"]
+    if values:
+        line = f"greedy values:       mean Q {values['q_mean']:.2f}, median lead over the next action "
+        line += f"{values['q_lead_median']:.3f}"
+        if "top_atom_mass_mean" in values:
+            line += f", mass on the top atom {values['top_atom_mass_mean']:.2f}"
+        print(line)
     return 0
 
 
