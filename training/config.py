@@ -34,8 +34,10 @@ from typing import Any
 ALGOS = ("dqn", "duel", "c51-duel")
 POLICIES = ("ip", "sp")
 PRESETS = ("cpu", "paper")
-# Scale of the rewards the learners store, in both presets (see TrainConfig.reward_scale).
+# What the learners store of each world reward, in both presets: (reward - step cost) x scale (see
+# TrainConfig.reward_scale and TrainConfig.step_cost, and docs/results.md for what each did).
 DEFAULT_REWARD_SCALE = 0.05
+DEFAULT_STEP_COST = 1.0
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,13 @@ class TrainConfig:
     returns near 190 on a 180 m route, far outside the C51 support [-10, 10]: every return is clipped to
     the top atom and the actions' values become equal. 0.05 maps arrival to +1 and a route's return into
     the support; ``make_config`` uses it for every algorithm (a departure from the paper, stated in
-    docs/results.md)."""
+    docs/results.md with the step cost below)."""
+    step_cost: float = 0.0
+    """Subtracted from every world reward before scaling, in the world's units (a departure from the paper
+    when not 0; the world's rewards and the metrics stay the paper's). The paper's reward pays nothing for
+    time: hovering costs only discounting, a Q lead of (1 - gamma) x Q over the best move, about 0.005 near
+    the target, which the learners do not resolve (their UAVs stall and hover until the time limit).
+    ``make_config`` uses 1.0 for every algorithm: a hover then costs 0.05 after scaling."""
     torch_threads: int = 1
     """Threads torch uses; fixed so that the same seed gives bit-identical runs (results depend on it)."""
 
@@ -191,6 +199,7 @@ _FLOAT_RANGES = (
     ("v_min", -1e6, 1e6, False),
     ("v_max", -1e6, 1e6, False),
     ("reward_scale", 0.0, 1e6, True),
+    ("step_cost", 0.0, 1e6, False),
 )
 
 
@@ -203,6 +212,7 @@ def make_config(algo: str = "c51-duel", preset: str = "cpu", **overrides: Any) -
         "preset": preset,
         "n_step": 3 if algo == "c51-duel" else 1,
         "reward_scale": DEFAULT_REWARD_SCALE,
+        "step_cost": DEFAULT_STEP_COST,
     }
     if preset == "paper":
         values.update(batch_size=1024, train_every=1, adam_eps=0.01 / 1024)

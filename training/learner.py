@@ -201,7 +201,7 @@ class UavStream:
         else:
             if not self.in_episode:
                 raise ValueError(f"stream {stream}: an outcome arrived outside an episode (first frame missing)")
-            scaled = float(reward) * learner.config.reward_scale
+            scaled = (float(reward) - learner.config.step_cost) * learner.config.reward_scale
             replay.record_outcome(stream, scaled, bool(terminated), bool(truncated))
             if truncated and not terminated:
                 replay.add_final_frame(stream, pack_frames(frame))

@@ -105,18 +105,21 @@ def test_wilson_interval_known_values():
     assert (low, high) == (pytest.approx(0.7112, abs=1e-4), pytest.approx(0.8666, abs=1e-4))
 
 
-def test_presets_scale_rewards_into_the_c51_support_and_old_configs_keep_the_paper_scale(tmp_path):
-    from training.config import DEFAULT_REWARD_SCALE, TrainConfig, make_config
+def test_presets_cost_time_and_scale_rewards_into_the_c51_support_and_old_configs_keep_the_paper_reward(tmp_path):
+    from training.config import DEFAULT_REWARD_SCALE, DEFAULT_STEP_COST, TrainConfig, make_config
 
     for algo in ("dqn", "duel", "c51-duel"):
         for preset in ("cpu", "paper"):
-            assert make_config(algo, preset).reward_scale == DEFAULT_REWARD_SCALE
+            config = make_config(algo, preset)
+            assert (config.reward_scale, config.step_cost) == (DEFAULT_REWARD_SCALE, DEFAULT_STEP_COST)
     # A route's best return (about 180 m of progress at up to 4 per step, then +20) fits the support once scaled.
     config = make_config("c51-duel")
     assert 200 * config.reward_scale <= config.v_max
     # A run folder written before the field existed has no reward_scale line: it reads as unscaled.
     old = tmp_path / "old.toml"
     old.write_text('algo = "c51-duel"\nsteps = 10\n')
-    assert TrainConfig.from_toml(old).reward_scale == 1.0
+    assert (TrainConfig.from_toml(old).reward_scale, TrainConfig.from_toml(old).step_cost) == (1.0, 0.0)
     with pytest.raises(ValueError, match="reward_scale"):
         make_config("dqn", reward_scale=0.0)
+    with pytest.raises(ValueError, match="step_cost"):
+        make_config("dqn", step_cost=-1.0)

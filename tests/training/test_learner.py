@@ -176,15 +176,16 @@ def test_a_learner_catches_up_on_steps_its_uav_missed():
     assert learner.epsilon == learner.epsilon_at(501)
 
 
-def test_the_stream_stores_rewards_scaled_by_reward_scale():
+def test_the_stream_stores_rewards_less_the_step_cost_and_scaled():
     frame = np.zeros((84, 84, 3), np.uint8)
     stored = {}
-    for scale in (1.0, 0.05):
-        learner = Learner(small_config(reward_scale=scale), seed=0)
+    for scale, cost in ((1.0, 0.0), (0.05, 0.0), (0.05, 1.0)):
+        learner = Learner(small_config(reward_scale=scale, step_cost=cost), seed=0)
         stream = learner.streams[0]
         stream.step(frame, 0.0, False, False, True, env_step=0)
         stream.step(frame, 4.0, False, False, False, env_step=1)
         stream.step(frame, 20.0, True, False, False, env_step=2)
-        stored[scale] = learner.replay.rewards[: learner.replay.write_count].copy()
-    assert stored[1.0].tolist() == [4.0, 20.0]
-    assert np.allclose(stored[0.05], [0.2, 1.0])
+        stored[scale, cost] = learner.replay.rewards[: learner.replay.write_count].copy()
+    assert stored[1.0, 0.0].tolist() == [4.0, 20.0]
+    assert np.allclose(stored[0.05, 0.0], [0.2, 1.0])
+    assert np.allclose(stored[0.05, 1.0], [0.15, 0.95])
