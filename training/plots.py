@@ -8,8 +8,11 @@ from training.metrics import read_metrics
 from training.trainer import METRICS_FILE, read_run
 
 
-def plot_runs(run_dirs: list[Path], out: Path) -> Path:
-    """Draw every run's success rate and mean reward against environment steps into ``out`` (PNG)."""
+def plot_runs(run_dirs: list[Path], out: Path, labels: list[str] | None = None, title: str | None = None) -> Path:
+    """Draw every run's success rate and mean reward against environment steps into ``out`` (PNG).
+
+    ``labels``: the legend text of each run (default: its folder's name with its algorithm and scenario).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -17,11 +20,13 @@ def plot_runs(run_dirs: list[Path], out: Path) -> Path:
 
     if not run_dirs:
         raise ValueError("no run folder given to plot")
+    if labels is not None and len(labels) != len(run_dirs):
+        raise ValueError(f"{len(labels)} labels for {len(run_dirs)} runs: give one --label per run")
     curves = []
-    for run_dir in map(Path, run_dirs):
+    for k, run_dir in enumerate(map(Path, run_dirs)):
         config, _ = read_run(run_dir)
         rows = read_metrics(run_dir / METRICS_FILE)
-        label = f"{run_dir.name} ({config.algo}-{config.policy}, {config.scenario})"
+        label = labels[k] if labels else f"{run_dir.name} ({config.algo}-{config.policy}, {config.scenario})"
         curves.append((label, rows))
     figure, (success_axis, reward_axis) = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
     for label, rows in curves:
@@ -33,6 +38,8 @@ def plot_runs(run_dirs: list[Path], out: Path) -> Path:
     for axis in (success_axis, reward_axis):
         axis.grid(alpha=0.3)
     success_axis.legend(fontsize="small")
+    if title:
+        figure.suptitle(title)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=120)

@@ -54,6 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     plot.add_argument("runs", type=Path, nargs="+", help="run folders")
     plot.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    plot.add_argument("--label", action="append", default=None, metavar="TEXT",
+                      help="legend text of each run, in order (once per run; default: the run folder's name)")
+    plot.add_argument("--title", default=None, help="figure title")
     plot.set_defaults(handler=_plot)
 
 
@@ -132,7 +135,7 @@ def _eval(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from training.plots import plot_runs
 
-    print(plot_runs(args.runs, args.out))
+    print(plot_runs(args.runs, args.out, labels=args.label, title=args.title))
     return 0
 
 

@@ -70,6 +70,12 @@ def test_plot(runs, tmp_path, capsys):
     out = tmp_path / "fig" / "curves.png"
     assert main(["plot", str(runs / "c51-duel"), str(runs / "dqn"), "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    labelled = tmp_path / "fig" / "labelled.png"
+    argv = ["plot", str(runs / "c51-duel"), str(runs / "dqn"), "--out", str(labelled), "--title", "T"]
+    assert main([*argv, "--label", "C51-Duel-IP", "--label", "DQN-IP"]) == 0
+    assert labelled.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main([*argv, "--label", "only one"]) == 2
+    assert "1 labels for 2 runs" in capsys.readouterr().err
 
 
 def test_unknown_algo_or_preset(capsys, tmp_path):
