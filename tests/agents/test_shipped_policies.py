@@ -1,0 +1,41 @@
+"""The C51-Duel-IP policies shipped in the package fly their scenario: a few greedy episodes in-process succeed
+far more often than the random policy does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.agent import load_greedy_policy
+from agents.policies import manifest, policy_files, shipped_scenarios
+from training.evaluate import DEFAULT_EVAL_SEED, run_episodes
+from world import ACTION_NAMES, make_env
+
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+
+EPISODES = 6
+
+
+def test_both_scenarios_ship_c51_duel_ip_policies_for_every_uav():
+    assert {"s1", "s2"} <= set(shipped_scenarios())
+    for scenario in ("s1", "s2"):
+        shipped = manifest(scenario)
+        assert (shipped["algo"], shipped["policy"], shipped["scenario"]) == ("c51-duel", "ip", scenario)
+        assert len(policy_files(scenario)) == make_env(scenario).config.n_uavs
+
+
+@pytest.mark.parametrize("scenario", ["s1", "s2"])
+def test_shipped_policies_fly_far_better_than_random(scenario):
+    env = make_env(scenario)
+    try:
+        trained = {agent: load_greedy_policy(path) for agent, path in zip(env.possible_agents, policy_files(scenario),
+                                                                          strict=True)}
+        rng = np.random.default_rng(0)
+        random = {agent: (lambda frame: int(rng.integers(len(ACTION_NAMES)))) for agent in env.possible_agents}
+        # Seeds apart from both training's and `swarm eval`'s default.
+        flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
+        chance = run_episodes(env, random, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
+    finally:
+        env.close()
+    assert flown["success_rate"] >= 0.5, flown
+    assert flown["success_rate"] - chance["success_rate"] >= 0.5, (flown, chance)
