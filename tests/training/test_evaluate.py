@@ -26,7 +26,8 @@ def test_greedy_action_records_what_it_chose_from(algo):
     frame = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
     values: list = []
     action = greedy_action(network, frame, values)
-    q = network.q_values(torch.from_numpy(frame).unsqueeze(0))[0]
+    with torch.no_grad():
+        q = network.q_values(torch.from_numpy(frame).unsqueeze(0))[0]
     assert action == int(q.argmax())
     best, lead, top = values[0]
     ranked = torch.sort(q, descending=True).values
@@ -34,7 +35,9 @@ def test_greedy_action_records_what_it_chose_from(algo):
     if algo == "dqn":
         assert math.isnan(top)
     else:
-        assert top == pytest.approx(float(network(torch.from_numpy(frame).unsqueeze(0))[0, action, -1].exp()))
+        with torch.no_grad():
+            expected = float(network(torch.from_numpy(frame).unsqueeze(0))[0, action, -1].exp())
+        assert top == pytest.approx(expected)
 
 
 def test_a_distribution_collapsed_on_the_top_atom_shows_as_such():
