@@ -76,3 +76,10 @@ def test_a_scenario_without_shipped_policies_is_refused_before_anything_starts(t
     assert done.returncode == 2
     assert "no shipped policies for scenario 'tiny'" in done.stderr
     assert "(pid" not in done.stdout + done.stderr
+
+
+def test_record_and_no_record_together_are_refused(tmp_path):
+    done = fly(tmp_path, "--record", str(tmp_path / "x.mcap"), "--no-record", timeout=60)
+    assert done.returncode == 2
+    assert "--record and --no-record contradict each other" in done.stderr
+    assert "(pid" not in done.stdout + done.stderr
