@@ -115,10 +115,12 @@ def test_presets_cost_time_and_scale_rewards_into_the_c51_support_and_old_config
     # A route's best return (about 180 m of progress at up to 4 per step, then +20) fits the support once scaled.
     config = make_config("c51-duel")
     assert 200 * config.reward_scale <= config.v_max
-    # A run folder written before the field existed has no reward_scale line: it reads as unscaled.
+    # A run folder written before the fields existed has no reward_scale or step_cost line: it reads as the
+    # paper's reward, unscaled and with no step cost.
     old = tmp_path / "old.toml"
     old.write_text('algo = "c51-duel"\nsteps = 10\n')
-    assert (TrainConfig.from_toml(old).reward_scale, TrainConfig.from_toml(old).step_cost) == (1.0, 0.0)
+    old_config = TrainConfig.from_toml(old)
+    assert (old_config.reward_scale, old_config.step_cost) == (1.0, 0.0)
     with pytest.raises(ValueError, match="reward_scale"):
         make_config("dqn", reward_scale=0.0)
     with pytest.raises(ValueError, match="step_cost"):
