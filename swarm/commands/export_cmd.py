@@ -10,7 +10,8 @@ from pathlib import Path
 def register(subparsers: argparse._SubParsersAction) -> None:
     export = subparsers.add_parser(
         "export",
-        help="write one UAV's greedy policy as a self-contained TorchScript file (frames in, actions out)",
+        help="write a UAV's greedy policy as a self-contained TorchScript file (frames in, actions out), or with "
+        "--all every UAV's into a policy folder that swarm launch --mode fly flies",
         description=(
             "Exports the greedy policy of a run's latest checkpoint (or of one learner checkpoint file) as a "
             "TorchScript file that `swarm agent --mode fly --policy FILE` or any torch.jit.load flies without the "
