@@ -214,8 +214,7 @@ class Agent:
     def run(self) -> AgentStats:
         import zenoh
 
-        from swarm import codec, keyspace
-        from swarm.fabric import open_session
+        from swarm.fabric import codec, keyspace, open_session
 
         cfg = self.cfg
         uavs = list(range(cfg.num_uavs)) if cfg.central else [cfg.uav]

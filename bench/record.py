@@ -159,6 +159,6 @@ def _cpu_s(child: Any) -> float:
 
 
 def _inspect(path: Path) -> dict[str, Any]:
-    from swarm.inspection import inspect_recording
+    from swarm.recording.inspection import inspect_recording
 
     return inspect_recording(path).to_dict()

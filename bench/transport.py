@@ -56,8 +56,7 @@ def _round_trips(folder: Path, pings: int) -> list[float]:
     import numpy as np
     import zenoh
 
-    from swarm import codec, keyspace
-    from swarm.fabric import open_session, wait_matched
+    from swarm.fabric import codec, keyspace, open_session, wait_matched
     from swarm.launcher import free_port
     from swarm.processes import Child
 

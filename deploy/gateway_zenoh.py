@@ -1,7 +1,7 @@
 """The gateway's Zenoh side: UAV i's actions in from ``swarm/<run>/uav/<i>/action``, its telemetry out on
 ``swarm/<run>/uav/<i>/telemetry``, as the router identity ``gateway<i>`` (which may do nothing else).
 
-Actions are decoded by the project's codec (``swarm.codec.action_intake``): malformed and stale messages are
+Actions are decoded by the project's codec (``swarm.fabric.codec.action_intake``): malformed and stale messages are
 dropped and counted there, out-of-range ones by the Gateway. Telemetry is a JSON message of kind ``telemetry``
 whose body is ``Telemetry.to_dict()`` plus the intake's counts under ``action_intake``.
 """
@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from deploy.gateway import Gateway, GatewayConfig, Telemetry
-from swarm.acl import gateway_role
-from swarm.codec import Action, Intake, action_intake, encode_json_message
 from swarm.fabric import open_session
-from swarm.keyspace import action_key, telemetry_key
+from swarm.fabric.acl import gateway_role
+from swarm.fabric.codec import Action, Intake, action_intake, encode_json_message
+from swarm.fabric.keyspace import action_key, telemetry_key
 
 TELEMETRY_KIND = "telemetry"
 

@@ -319,8 +319,7 @@ class Launcher:
 
         The subscriptions come first, so that not even the first episode's end is missed.
         """
-        from swarm import codec, keyspace
-        from swarm.fabric import open_session
+        from swarm.fabric import codec, keyspace, open_session
 
         with open_session("recorder", self.cfg.run, [self.connect], self.creds) as session:
             subs = [

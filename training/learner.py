@@ -26,8 +26,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from swarm.fabric.actions import N_ACTIONS
 from training.config import TrainConfig
-from training.networks import NUM_ACTIONS, PACKED_FRAME_BYTES, QNetwork, pack_frames
+from training.networks import PACKED_FRAME_BYTES, QNetwork, pack_frames
 from training.projection import project_distribution
 from training.replay import Batch, ReplayBuffer
 from training.schedules import linear_epsilon
@@ -90,7 +91,7 @@ class Learner:
     def explore_or_exploit(self, frame: np.ndarray, env_step: int) -> int:
         """An epsilon-greedy action at ``env_step``; one uniform draw always, a second only when exploring."""
         if self.rng.random() < self.epsilon_at(max(env_step, self.clock)):
-            return int(self.rng.integers(NUM_ACTIONS))
+            return int(self.rng.integers(N_ACTIONS))
         return self.greedy_action(frame)
 
     def advance_clock(self, env_steps_done: int) -> None:

@@ -29,8 +29,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from swarm.fabric.actions import N_ACTIONS
+
 FRAME_SHAPE = (84, 84, 3)
-NUM_ACTIONS = 7
 CHANNELS = (32, 64, 64)
 HIDDEN = 256
 # Frame pixels the torso reads: conv2 uses 5 patches of 4 conv1 outputs of 4 pixels = 80 per side.
@@ -153,7 +154,7 @@ class QNetwork(nn.Module):
         self,
         algo: str,
         *,
-        num_actions: int = NUM_ACTIONS,
+        num_actions: int = N_ACTIONS,
         num_atoms: int = 51,
         v_min: float = -10.0,
         v_max: float = 10.0,

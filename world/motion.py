@@ -12,18 +12,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarm.fabric import actions
+from swarm.fabric.actions import ACTION_NAMES, HOVER, N_ACTIONS
 from world.city import City
 from world.config import WorldConfig
 
-ACTION_NAMES = ("up", "down", "front", "back", "left", "right", "hover")
-HOVER = ACTION_NAMES.index("hover")
-N_ACTIONS = len(ACTION_NAMES)
+__all__ = ["ACTION_NAMES", "HOVER", "N_ACTIONS", "action_deltas"]
 
 
 def action_deltas(config: WorldConfig) -> np.ndarray:
-    """(7, 3) displacement of each action in one step; front is +x, left is +y, up is +z."""
-    h, v = config.step_horizontal_m, config.step_vertical_m
-    return np.array([[0, 0, v], [0, 0, -v], [h, 0, 0], [-h, 0, 0], [0, h, 0], [0, -h, 0], [0, 0, 0]], dtype=np.float64)
+    """(N_ACTIONS, 3) displacement of each action in one step; front is +x, left is +y, up is +z."""
+    deltas = actions.action_deltas(config.step_horizontal_m, config.step_vertical_m)
+    return np.array(deltas, dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -217,8 +217,7 @@ class WorldServer:
     def run(self) -> ServerStats:
         import zenoh
 
-        from swarm import codec, keyspace
-        from swarm.fabric import open_session
+        from swarm.fabric import codec, keyspace, open_session
 
         cfg = self.config
         n = self.env.config.n_uavs

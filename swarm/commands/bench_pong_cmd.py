@@ -24,8 +24,7 @@ def _pong(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from swarm import codec, keyspace
-    from swarm.fabric import open_session
+    from swarm.fabric import codec, keyspace, open_session
     from swarm.processes import install_stop_handlers
 
     stop = threading.Event()

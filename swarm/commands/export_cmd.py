@@ -62,7 +62,7 @@ def _export(args: argparse.Namespace) -> int:
         raise ValueError("--out FILE is required (or --all DIR for every policy of a run, or --info)")
     if not args.source.exists():
         raise FileNotFoundError(f"{args.source} does not exist: give a run folder or a learner checkpoint")
-    from world import ACTION_NAMES
+    from swarm.fabric.actions import ACTION_NAMES
 
     checkpoint = args.source
     if args.source.is_dir():
@@ -76,7 +76,7 @@ def _export(args: argparse.Namespace) -> int:
 
 def _export_all(args: argparse.Namespace) -> int:
     from deploy.export import export_run
-    from world import ACTION_NAMES
+    from swarm.fabric.actions import ACTION_NAMES
 
     if args.out is not None or args.uav is not None:
         raise ValueError("--all DIR exports every UAV of a run: it takes no --out or --uav")

@@ -124,7 +124,7 @@ def _launch(args: argparse.Namespace) -> int:
 
 
 def _draw_paths(record: Path, png: Path) -> None:
-    from swarm.replay import write_summary_png
+    from swarm.recording.render import write_summary_png
 
     try:
         done = write_summary_png(record, png)

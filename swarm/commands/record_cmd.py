@@ -79,7 +79,7 @@ def _record(args: argparse.Namespace) -> int:
     import os
 
     from swarm.processes import install_stop_handlers
-    from swarm.recorder import Recorder, RecorderConfig
+    from swarm.recording.process import Recorder, RecorderConfig
 
     if args.nice:
         # The recorder is not in the control loop: on a busy machine, the world and the agents go first, and
@@ -131,7 +131,7 @@ def _register_inspect(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from swarm.inspection import inspect_recording
+    from swarm.recording.inspection import inspect_recording
 
     found = inspect_recording(args.file)
     print(json.dumps(found.to_dict(), sort_keys=True) if args.json else found.text())
@@ -174,7 +174,7 @@ def _register_replay(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from swarm.replay import write_summary_png, write_video
+    from swarm.recording.render import write_summary_png, write_video
 
     if not (args.video or args.png or args.republish):
         raise ValueError("nothing to do: give --video, --png and/or --republish")
@@ -202,9 +202,9 @@ def _replay(args: argparse.Namespace) -> int:
 def _republish(args: argparse.Namespace) -> int:
     import threading
 
-    from swarm.inspection import require_recording
     from swarm.processes import install_stop_handlers
-    from swarm.replay import RepublishConfig, republish
+    from swarm.recording.inspection import require_recording
+    from swarm.recording.playback import RepublishConfig, republish
 
     run = args.run or require_recording(args.file)["run"]
     cfg = RepublishConfig(

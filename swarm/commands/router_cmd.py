@@ -47,7 +47,7 @@ def _handle(args: argparse.Namespace) -> int:
     signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     import zenoh
 
-    from swarm.router import RouterConfig, serve
+    from swarm.fabric.router import RouterConfig, serve
 
     cfg = RouterConfig(
         run=args.run,
@@ -66,7 +66,7 @@ def _handle(args: argparse.Namespace) -> int:
 
 
 def _print_acl(args: argparse.Namespace) -> int:
-    from swarm.acl import access_matrix, format_table, matrix_keys, run_grants
+    from swarm.fabric.acl import access_matrix, format_table, matrix_keys, run_grants
 
     run = args.run or "RUN"
     grants = run_grants(run, args.agents, gateways=args.gateways, central=args.central)

@@ -10,8 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from swarm import codec, keyspace
-from swarm.fabric import open_session
+from swarm.fabric import codec, keyspace, open_session
 from swarm.launcher import LaunchConfig, Launcher, free_port
 from swarm.processes import Child
 from training.config import make_config

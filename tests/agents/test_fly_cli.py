@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from swarm.inspection import inspect_recording
+from swarm.recording.inspection import inspect_recording
 from tests.agents.test_launch_cli import gone, pids_in
 
 

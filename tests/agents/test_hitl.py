@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from swarm import codec
+from swarm.fabric import codec
 from swarm.launcher import LaunchConfig, Launcher
 from training.checkpoint import save_learner
 from training.config import make_config

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from deploy.gateway import ACTION_NAMES, Gateway, GatewayConfig, GatewayError, Telemetry
+from deploy.gateway import Gateway, GatewayConfig, GatewayError, Telemetry
 from deploy.px4 import HOLD, LAND, OFFBOARD
+from swarm.fabric.actions import ACTION_NAMES
 from tests.deploy.conftest import FAST_GATEWAY, MAV, free_udp_port, near, wait_for
 
 ALTITUDE = FAST_GATEWAY["mission_altitude_m"]

@@ -13,10 +13,10 @@ import pytest
 from deploy.gateway import GatewayConfig, Telemetry
 from deploy.gateway_zenoh import TELEMETRY_KIND, run_gateway
 from deploy.px4_emulator import EmulatorConfig, Px4Emulator
-from swarm.codec import Action, decode_json_message, encode_action, new_stream_id
 from swarm.fabric import open_session
-from swarm.keyspace import action_key, telemetry_key
-from swarm.router import RouterConfig, serve
+from swarm.fabric.codec import Action, decode_json_message, encode_action, new_stream_id
+from swarm.fabric.keyspace import action_key, telemetry_key
+from swarm.fabric.router import RouterConfig, serve
 from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port, near, wait_for
 
 RUN = "hitl"

@@ -12,8 +12,9 @@ import numpy as np
 from pymavlink import mavutil
 
 from deploy import px4
-from deploy.gateway import ACTION_NAMES, GatewayConfig, action_deltas_world, ned_to_world, world_to_ned
+from deploy.gateway_config import GatewayConfig, action_deltas_world, ned_to_world, world_to_ned
 from deploy.px4 import HOLD, LAND, OFFBOARD, Px4Mode
+from swarm.fabric.actions import ACTION_NAMES
 
 MAV = mavutil.mavlink
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"

@@ -6,9 +6,10 @@ import cv2
 import numpy as np
 
 from swarm.cli import main
-from swarm.mcap_io import McapFileWriter
-from swarm.recorder import LIBRARY, SessionRecorder
-from tests.swarm.recording_support import synthetic_episodes
+from swarm.recording.mcap_io import McapFileWriter
+from swarm.recording.recorder import SessionRecorder
+from swarm.recording.schemas import LIBRARY
+from tests.recording.recording_support import synthetic_episodes
 
 RUN = "r1"
 STEPS = 6

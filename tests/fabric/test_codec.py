@@ -9,8 +9,8 @@ import zlib
 import numpy as np
 import pytest
 
-from swarm import codec
-from swarm.codec import Action, DecodeError, Fault, Observation
+from swarm.fabric import codec
+from swarm.fabric.codec import Action, DecodeError, Fault, Observation
 
 RUN = "r1"
 
@@ -58,7 +58,7 @@ def test_non_contiguous_and_other_shapes_encode():
 
 
 def test_action_round_trip():
-    for value in range(codec.ACTION_COUNT):
+    for value in range(codec.N_ACTIONS):
         assert codec.decode_action(codec.encode_action(action(action=value)), run=RUN) == action(action=value)
 
 

@@ -6,8 +6,9 @@ import pytest
 from mcap.writer import Writer
 
 from swarm.cli import main
-from swarm.mcap_io import McapFileWriter
-from swarm.recorder import LIBRARY, SessionRecorder
+from swarm.recording.mcap_io import McapFileWriter
+from swarm.recording.recorder import SessionRecorder
+from swarm.recording.schemas import LIBRARY
 
 
 def other_programs_mcap(path):
@@ -71,6 +72,6 @@ def test_a_recording_of_another_codec_version_is_refused_where_frames_are_needed
 
 
 def read_header_metadata(recorder: SessionRecorder) -> dict:
-    from swarm.mcap_io import read_header
+    from swarm.recording.mcap_io import read_header
 
     return read_header(recorder.writer.path).metadata["swarm"]

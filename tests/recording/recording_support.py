@@ -14,10 +14,10 @@ from typing import TypeVar
 import numpy as np
 import zenoh
 
-from swarm import codec, keyspace
-from swarm.mcap_io import ReadStatus, RecordedMessage, read_messages
+from swarm.fabric import codec, keyspace
 from swarm.processes import Child
-from tests.swarm.router_harness import WAIT_S, Router, subscribe, wait_matched
+from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_messages
+from tests.fabric.router_harness import WAIT_S, Router, subscribe, wait_matched
 
 T = TypeVar("T")
 RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
@@ -91,7 +91,7 @@ def synthetic_episodes(
 
     def action(uav: int, episode: int, step: int) -> tuple[str, bytes]:
         action_seq[uav] += 1
-        msg = codec.Action(run, 100 + uav, episode, step, action_seq[uav], (step + uav) % codec.ACTION_COUNT)
+        msg = codec.Action(run, 100 + uav, episode, step, action_seq[uav], (step + uav) % codec.N_ACTIONS)
         return keyspace.action_key(run, uav), codec.encode_action(msg)
 
     yield world(

@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from swarm import keyspace
+from swarm.fabric import keyspace
 
 
 def test_keys_of_a_run():

@@ -8,13 +8,15 @@ import signal
 
 import numpy as np
 
-from swarm import __version__, codec, keyspace
+from swarm import __version__
 from swarm.cli import main
-from swarm.foxglove_json import decode_image
-from swarm.inspection import inspect_recording
-from swarm.mcap_io import read_metadata
-from swarm.recorder import camera_topic, reward_topic
-from tests.swarm.recording_support import (
+from swarm.fabric import codec, keyspace
+from swarm.recording.foxglove import decode_image
+from swarm.recording.inspection import inspect_recording
+from swarm.recording.mcap_io import read_metadata
+from swarm.recording.schemas import camera_topic, reward_topic
+from tests.fabric.router_harness import wait_matched
+from tests.recording.recording_support import (
     RELIABLE,
     by_topic,
     end,
@@ -25,7 +27,6 @@ from tests.swarm.recording_support import (
     stopped_at_exit,
     wait_until,
 )
-from tests.swarm.router_harness import wait_matched
 
 STEPS = 12
 

@@ -7,12 +7,20 @@ import signal
 import threading
 from pathlib import Path
 
-from swarm import codec, keyspace
-from swarm.inspection import inspect_recording
+from swarm.fabric import codec, keyspace
 from swarm.processes import Child
-from swarm.replay import RepublishConfig, republish
-from tests.swarm.recording_support import by_topic, collect, end, recorded, recorder_child, stopped_at_exit, wait_until
-from tests.swarm.router_harness import WAIT_S
+from swarm.recording.inspection import inspect_recording
+from swarm.recording.playback import RepublishConfig, republish
+from tests.fabric.router_harness import WAIT_S
+from tests.recording.recording_support import (
+    by_topic,
+    collect,
+    end,
+    recorded,
+    recorder_child,
+    stopped_at_exit,
+    wait_until,
+)
 
 
 def checkpoint(folder: Path) -> Path:

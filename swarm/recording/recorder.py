@@ -1,4 +1,4 @@
-"""The recorder: one run's Zenoh traffic in one MCAP file, written as the read-only ``recorder`` role.
+"""Samples to channels: a run's Zenoh messages, as they come, written to one MCAP file (``SessionRecorder``).
 
 Channels (topic, schema, message encoding); ``<key>`` is the Zenoh key the message came on:
 
@@ -26,225 +26,41 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
-import queue
-import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from swarm import __version__, codec, foxglove_json, keyspace
-from swarm.fabric import DEFAULT_ENDPOINT
-from swarm.mcap_io import DEFAULT_CHUNK_INTERVAL_S, DEFAULT_CHUNK_SIZE, McapFileWriter, SchemaSpec
-
-RECORDING_FORMAT = "uav-swarm-recording"
-"""Value of ``format`` in the file's ``swarm`` metadata: how inspect and replay know a recording of theirs."""
-FORMAT_VERSION = 1
-LIBRARY = f"swarm-recorder/{__version__}"
-CODEC_ENCODING = "swarm-codec"
-"""Message encoding of the lossless channels: the bytes of `swarm.codec` (described by the schema data)."""
-CITY_TOPIC = "/city"
-TARGET_POSE_TOPIC = "/tf/target"
-MALFORMED_TOPIC = "/malformed"
-
-
-def camera_topic(uav: int) -> str:
-    return f"/uav_{uav}/camera"
-
-
-def reward_topic(uav: int) -> str:
-    return f"/uav_{uav}/reward"
-
-
-def action_topic(uav: int) -> str:
-    return f"/uav_{uav}/action"
-
-
-def presence_topic(uav: int) -> str:
-    return f"/uav_{uav}/presence"
-
-
-def pose_topic(uav: int) -> str:
-    return f"/tf/uav_{uav}"
-
-
-def parse_key(key: str, run: str) -> tuple[str, int | None, str] | None:
-    """``('uav', i, channel)`` or ``('world', None, topic)`` for a key of ``run``; None for any other key."""
-    prefix = f"{keyspace.run_prefix(run)}/"
-    if not key.startswith(prefix):
-        return None
-    parts = key[len(prefix) :].split("/")
-    if len(parts) == 3 and parts[0] == "uav" and parts[1].isdecimal() and parts[1] == str(int(parts[1])):
-        return ("uav", int(parts[1]), parts[2])
-    if len(parts) == 2 and parts[0] == "world":
-        return ("world", None, parts[1])
-    return None
-
-
-# --- schemas -----------------------------------------------------------------------------------------------
-
-
-def _json(title: str, description: str, properties: dict[str, Any]) -> SchemaSpec:
-    schema = {"title": title, "description": description, "type": "object", "properties": properties}
-    return SchemaSpec(title, "jsonschema", foxglove_json.schema_bytes(schema))
-
-
-def _envelope(title: str, description: str, kind: str | None, body: dict[str, Any]) -> SchemaSpec:
-    """Schema of a `swarm.codec` JSON message: {schema, kind, run, body}."""
-    kind_schema: dict[str, Any] = {"type": "string"} if kind is None else {"const": kind}
-    return _json(
-        title,
-        description,
-        {
-            "schema": {"type": "integer", "description": "JSON message schema version"},
-            "kind": kind_schema,
-            "run": {"type": "string", "description": "run name"},
-            "body": {"type": "object", "properties": body},
-        },
-    )
-
-
-_INT = {"type": "integer"}
-_NUM = {"type": "number"}
-_BOOL = {"type": "boolean"}
-_STR = {"type": "string"}
-_COUNTERS = {"seq": _INT, "stream": _INT}
-
-OBSERVATION_SCHEMA = SchemaSpec("swarm.Observation", CODEC_ENCODING, (codec.__doc__ or "").encode("utf-8"))
-ACTION_SCHEMA = SchemaSpec("swarm.Action", CODEC_ENCODING, (codec.__doc__ or "").encode("utf-8"))
-IMAGE_SCHEMAS = {
-    "raw": SchemaSpec("foxglove.RawImage", "jsonschema", foxglove_json.schema_bytes(foxglove_json.RAW_IMAGE_SCHEMA)),
-    "png": SchemaSpec(
-        "foxglove.CompressedImage", "jsonschema", foxglove_json.schema_bytes(foxglove_json.COMPRESSED_IMAGE_SCHEMA)
-    ),
-}
-TRANSFORM_SCHEMA = SchemaSpec(
-    "foxglove.FrameTransform", "jsonschema", foxglove_json.schema_bytes(foxglove_json.FRAME_TRANSFORM_SCHEMA)
+from swarm import __version__
+from swarm.fabric import codec, keyspace
+from swarm.recording import foxglove
+from swarm.recording.mcap_io import McapFileWriter, SchemaSpec
+from swarm.recording.schemas import (
+    ACTION_CHOICE_SCHEMA,
+    ACTION_SCHEMA,
+    CITY_TOPIC,
+    CODEC_ENCODING,
+    FORMAT_VERSION,
+    IMAGE_SCHEMAS,
+    MALFORMED_SCHEMA,
+    MALFORMED_TOPIC,
+    OBSERVATION_SCHEMA,
+    OTHER_WORLD_SCHEMA,
+    PRESENCE_SCHEMA,
+    RECORDING_FORMAT,
+    REWARD_SCHEMA,
+    SCENE_SCHEMA,
+    TARGET_POSE_TOPIC,
+    TELEMETRY_SCHEMA,
+    TRANSFORM_SCHEMA,
+    WORLD_SCHEMAS,
+    action_topic,
+    camera_topic,
+    parse_key,
+    pose_topic,
+    presence_topic,
+    reward_topic,
 )
-SCENE_SCHEMA = SchemaSpec(
-    "foxglove.SceneUpdate", "jsonschema", foxglove_json.schema_bytes(foxglove_json.SCENE_UPDATE_SCHEMA)
-)
-REWARD_SCHEMA = _json(
-    "swarm.Reward",
-    "Reward and end flags of one UAV's last step, from its observation",
-    {
-        "episode": _INT,
-        "step": _INT,
-        "seq": _INT,
-        "stream": _INT,
-        "reward": _NUM,
-        "terminated": _BOOL,
-        "truncated": _BOOL,
-        "run_step": {"type": "integer", "description": "world steps of the run before this observation"},
-    },
-)
-ACTION_CHOICE_SCHEMA = _json(
-    "swarm.ActionChoice",
-    "The action an agent chose for (episode, step)",
-    {
-        "episode": _INT,
-        "step": _INT,
-        "seq": _INT,
-        "stream": _INT,
-        "action": _INT,
-        "name": _STR,
-    },
-)
-PRESENCE_SCHEMA = _json(
-    "swarm.Presence", "An agent's liveliness token appeared or went away", {"uav": _INT, "present": _BOOL}
-)
-MALFORMED_SCHEMA = _json(
-    "swarm.Malformed",
-    "A message that did not decode, kept as base64",
-    {
-        "key": _STR,
-        "fault": _STR,
-        "detail": _STR,
-        "data": {"type": "string", "contentEncoding": "base64"},
-    },
-)
-TELEMETRY_SCHEMA = _envelope(
-    "swarm.Telemetry",
-    "What a MAVLink gateway reports of its vehicle",
-    None,
-    {
-        "uav": _INT,
-        "status": _STR,
-        "armed": _BOOL,
-        "mode": _STR,
-        "position_ned_m": {},
-        "offset_world_m": {},
-        "last_step": {},
-        "counters": {"type": "object"},
-        "error": {},
-    },
-)
-WORLD_SCHEMAS = {
-    "events": _envelope(
-        "swarm.WorldEvents",
-        "World events: world_start, uav_done, episode_end",
-        "events",
-        {
-            "event": {"enum": ["world_start", "uav_done", "episode_end"]},
-            "episode": _INT,
-            "step": _INT,
-            "steps": _INT,
-            "uav": _INT,
-            "outcome": _STR,
-            "outcomes": {"type": "object"},
-            "success": _BOOL,
-            "reward": _NUM,
-            "path_length_m": _NUM,
-            "scenario": _STR,
-            "world_config": {"type": "object"},
-            "server_config": {"type": "object"},
-            **_COUNTERS,
-        },
-    ),
-    "poses": _envelope(
-        "swarm.WorldPoses",
-        "Positions (x east, y north, z up; m) of the UAVs that flew",
-        "poses",
-        {
-            "episode": _INT,
-            "step": _INT,
-            "uavs": {"type": "object", "additionalProperties": {"type": "array"}},
-            **_COUNTERS,
-        },
-    ),
-    "target": _envelope(
-        "swarm.WorldTarget",
-        "Position of the moving target",
-        "target",
-        {
-            "episode": _INT,
-            "step": _INT,
-            "xy": {"type": "array", "items": _NUM},
-            **_COUNTERS,
-        },
-    ),
-    "status": _envelope(
-        "swarm.WorldStatus",
-        "Counters of the world server",
-        "status",
-        {
-            "episode": _INT,
-            "step": _INT,
-            "total_steps": _INT,
-            "episodes_done": _INT,
-            "successes": _INT,
-            "success_rate": {},
-            "missed_actions": _INT,
-            "dropped": _INT,
-            "steps_per_s": _NUM,
-            "state": _STR,
-            **_COUNTERS,
-        },
-    ),
-}
-OTHER_WORLD_SCHEMA = _envelope("swarm.WorldMessage", "A world JSON message of another kind", None, {})
-
 
 # --- sequence accounting -----------------------------------------------------------------------------------
 
@@ -340,14 +156,14 @@ class SessionRecorder:
     def __init__(
         self, writer: McapFileWriter, run: str, *, image_format: str = "raw", config: Mapping[str, Any] | None = None
     ) -> None:
-        if image_format not in foxglove_json.IMAGE_FORMATS:
+        if image_format not in foxglove.IMAGE_FORMATS:
             raise ValueError(
-                f"image_format={image_format!r} is unknown: one of {', '.join(foxglove_json.IMAGE_FORMATS)} is allowed"
+                f"image_format={image_format!r} is unknown: one of {', '.join(foxglove.IMAGE_FORMATS)} is allowed"
             )
         self.writer = writer
         self.run = keyspace.validate_run_name(run)
         self.image_format = image_format
-        self._image = foxglove_json.raw_image if image_format == "raw" else foxglove_json.png_image
+        self._image = foxglove.raw_image if image_format == "raw" else foxglove.png_image
         self.sequences = SequenceTracker()
         self.malformed: dict[str, int] = {}
         self.uavs: set[int] = set()
@@ -358,7 +174,7 @@ class SessionRecorder:
         """Episode of the last observation."""
         self._city_episode: int | None = None
         """Episode during which the city was last written."""
-        from world.motion import ACTION_NAMES
+        from swarm.fabric.actions import ACTION_NAMES
 
         self._action_names = ACTION_NAMES
         writer.metadata(
@@ -405,7 +221,7 @@ class SessionRecorder:
             PRESENCE_SCHEMA,
             "json",
             log_time_ns,
-            foxglove_json.encode(body),
+            foxglove.encode(body),
             self._next_count(presence_topic(uav)),
         )
 
@@ -445,9 +261,9 @@ class SessionRecorder:
             return
         self._write(key, OBSERVATION_SCHEMA, CODEC_ENCODING, t, payload, msg.seq, {"uav": str(uav)})
         self.sequences.see(key, msg.stream, msg.seq)
-        image = self._image(msg.frame, foxglove_json.uav_frame(uav), t)
+        image = self._image(msg.frame, foxglove.uav_frame(uav), t)
         self._write(
-            camera_topic(uav), IMAGE_SCHEMAS[self.image_format], "json", t, foxglove_json.encode(image), msg.seq
+            camera_topic(uav), IMAGE_SCHEMAS[self.image_format], "json", t, foxglove.encode(image), msg.seq
         )
         reward = {
             "episode": msg.episode,
@@ -459,7 +275,7 @@ class SessionRecorder:
             "truncated": msg.truncated,
             "run_step": msg.run_step,
         }
-        self._write(reward_topic(uav), REWARD_SCHEMA, "json", t, foxglove_json.encode(reward), msg.seq)
+        self._write(reward_topic(uav), REWARD_SCHEMA, "json", t, foxglove.encode(reward), msg.seq)
         self._episode = msg.episode
         if self._world_config is not None and msg.episode != self._city_episode:
             self._write_city(t)
@@ -480,7 +296,7 @@ class SessionRecorder:
             "action": msg.action,
             "name": self._action_names[msg.action],
         }
-        self._write(action_topic(uav), ACTION_CHOICE_SCHEMA, "json", t, foxglove_json.encode(choice), msg.seq)
+        self._write(action_topic(uav), ACTION_CHOICE_SCHEMA, "json", t, foxglove.encode(choice), msg.seq)
 
     def _on_telemetry(self, key: str, uav: int, payload: bytes, t: int) -> None:
         try:
@@ -513,24 +329,24 @@ class SessionRecorder:
             if topic == "poses":
                 for name, position in body["uavs"].items():
                     uav = int(name.removeprefix("uav_"))
-                    transform = foxglove_json.frame_transform(foxglove_json.uav_frame(uav), position, t)
+                    transform = foxglove.frame_transform(foxglove.uav_frame(uav), position, t)
                     self._write(
                         pose_topic(uav),
                         TRANSFORM_SCHEMA,
                         "json",
                         t,
-                        foxglove_json.encode(transform),
+                        foxglove.encode(transform),
                         seq if counted else 0,
                     )
             elif topic == "target":
                 x, y = body["xy"]
-                transform = foxglove_json.frame_transform(foxglove_json.TARGET_FRAME, (x, y, 0.0), t)
+                transform = foxglove.frame_transform(foxglove.TARGET_FRAME, (x, y, 0.0), t)
                 self._write(
                     TARGET_POSE_TOPIC,
                     TRANSFORM_SCHEMA,
                     "json",
                     t,
-                    foxglove_json.encode(transform),
+                    foxglove.encode(transform),
                     seq if counted else 0,
                 )
             elif topic == "events" and body.get("event") == "world_start":
@@ -560,15 +376,15 @@ class SessionRecorder:
         except (TypeError, ValueError) as exc:
             self._note(CITY_TOPIC, f"world config not usable for the city: {exc}", t)
             return
-        scene = foxglove_json.city_scene(generate_city(config), config.n_uavs, config.target_height_m, t)
-        self._write(CITY_TOPIC, SCENE_SCHEMA, "json", t, foxglove_json.encode(scene), self._next_count(CITY_TOPIC))
+        scene = foxglove.city_scene(generate_city(config), config.n_uavs, config.target_height_m, t)
+        self._write(CITY_TOPIC, SCENE_SCHEMA, "json", t, foxglove.encode(scene), self._next_count(CITY_TOPIC))
         self._city_episode = self._episode
 
     def _malformed(self, key: str, fault: str, detail: str, payload: bytes, t: int) -> None:
         self.malformed[key] = self.malformed.get(key, 0) + 1
         body = {"key": key, "fault": fault, "detail": detail, "data": base64.b64encode(payload).decode("ascii")}
         self._write(
-            MALFORMED_TOPIC, MALFORMED_SCHEMA, "json", t, foxglove_json.encode(body), self._next_count(MALFORMED_TOPIC)
+            MALFORMED_TOPIC, MALFORMED_SCHEMA, "json", t, foxglove.encode(body), self._next_count(MALFORMED_TOPIC)
         )
 
     def _note(self, key: str, detail: str, t: int) -> None:
@@ -590,153 +406,3 @@ class SessionRecorder:
     ) -> None:
         self.writer.channel(topic, schema, encoding, metadata)
         self.writer.write(topic, t, data, sequence=sequence)
-
-
-# --- the process -------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    """The recorder process: which run, where the file goes, how it meets the router."""
-
-    run: str
-    """Run name: the recorder subscribes to swarm/<run>/**."""
-    out: Path
-    """The MCAP file to write."""
-    creds_dir: Path
-    """Folder of the run's credentials (the recorder role's file)."""
-    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
-    """Router endpoints."""
-    image_format: str = "raw"
-    """Camera channels: 'raw' (foxglove.RawImage rgb8) or 'png' (foxglove.CompressedImage); both lossless."""
-    scenario: str | None = None
-    """Scenario name or TOML path: the city and UAV count known before the world's world_start event."""
-    agents: int | None = None
-    """UAVs to subscribe to from the start (their actions and telemetry); others are found as they appear."""
-    chunk_size: int = DEFAULT_CHUNK_SIZE
-    """Bytes of messages per chunk (before compression)."""
-    chunk_interval_s: float = DEFAULT_CHUNK_INTERVAL_S
-    """Longest time a chunk stays open: at most this much is lost if the recorder is killed."""
-    overwrite: bool = False
-    """Replace an existing file at ``out``."""
-
-    def __post_init__(self) -> None:
-        keyspace.validate_run_name(self.run)
-        if self.image_format not in foxglove_json.IMAGE_FORMATS:
-            raise ValueError(
-                f"image_format={self.image_format!r} is unknown: one of "
-                f"{', '.join(foxglove_json.IMAGE_FORMATS)} is allowed"
-            )
-        if self.agents is not None and (isinstance(self.agents, bool) or self.agents < 1):
-            raise ValueError(f"agents={self.agents!r} is out of range: None or an integer >= 1 is allowed")
-
-    def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        out["out"], out["creds_dir"] = str(self.out), str(self.creds_dir)
-        return out
-
-
-class Recorder:
-    """Subscribes to a whole run and writes it to one MCAP file until ``stop()``; ``run()`` returns the report.
-
-    Zenoh callbacks only queue (key, bytes, receive time); one thread writes, so a slow disk never
-    blocks the router's delivery. The run's wildcard subscription gets the world's keys; the actions
-    and telemetry of each UAV are subscribed to by their exact keys, because the access control shows a
-    restricted publisher only exact subscriptions, and it sends nothing when it sees none.
-    """
-
-    def __init__(self, cfg: RecorderConfig, announce: Callable[[str], None] = print) -> None:
-        self.cfg = cfg
-        self.announce = announce
-        self._stop = threading.Event()
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
-
-    def stop(self) -> None:
-        self._stop.set()
-
-    def run(self) -> RecordingReport:
-        from swarm.fabric import open_session
-
-        cfg = self.cfg
-        out = Path(cfg.out)
-        if out.exists() and not cfg.overwrite:
-            raise ValueError(f"{out} already exists (pass --overwrite to replace it)")
-        with open_session("recorder", cfg.run, list(cfg.connect), cfg.creds_dir) as session:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            writer = McapFileWriter(
-                out, library=LIBRARY, chunk_size=cfg.chunk_size, chunk_interval_s=cfg.chunk_interval_s
-            )
-            recorder = SessionRecorder(writer, cfg.run, image_format=cfg.image_format, config=cfg.to_dict())
-            try:
-                self._record(session, recorder)
-            finally:
-                report = recorder.finish()
-        return report
-
-    def _record(self, session: Any, recorder: SessionRecorder) -> None:
-        import zenoh
-
-        cfg = self.cfg
-        inbox = self._inbox
-        if cfg.scenario is not None:
-            from world import load_scenario
-
-            recorder.use_world_config(load_scenario(cfg.scenario).to_dict(), time.time_ns(), source="scenario")
-        if cfg.agents is not None:
-            recorder.uavs.update(range(cfg.agents))
-
-        def on_run_sample(sample: Any) -> None:
-            inbox.put(("run", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
-        def on_exact_sample(sample: Any) -> None:
-            inbox.put(("exact", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
-        def on_token(sample: Any) -> None:
-            inbox.put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
-
-        subscribers = [session.declare_subscriber(keyspace.run_keyexpr(cfg.run), on_run_sample)]
-        subscribers.append(
-            session.liveliness().declare_subscriber(keyspace.presence_keyexpr(cfg.run), on_token, history=True)
-        )
-        exact: set[int] = set()
-
-        def subscribe_new_uavs() -> None:
-            for uav in sorted(recorder.uavs - exact):
-                for key in (keyspace.action_key(cfg.run, uav), keyspace.telemetry_key(cfg.run, uav)):
-                    subscribers.append(session.declare_subscriber(key, on_exact_sample))
-                exact.add(uav)
-
-        def handle(item: tuple[str, str, Any, int]) -> None:
-            source, key, payload, t = item
-            if source == "token":
-                uav = keyspace.parse_presence_key(key, cfg.run)
-                if uav is not None:
-                    recorder.on_presence(uav, payload, t)
-                return
-            parsed = parse_key(key, cfg.run)
-            # Actions and telemetry come through their exact subscriptions; the wildcard's copy is a duplicate.
-            if source == "run" and parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry"):
-                return
-            recorder.on_sample(key, payload, t)
-
-        subscribe_new_uavs()
-        self.announce(f"ready: recorder run={cfg.run} out={cfg.out} image={cfg.image_format}")
-        try:
-            while not self._stop.is_set():
-                try:
-                    item = inbox.get(timeout=0.1)
-                except queue.Empty:
-                    recorder.writer.tick()
-                    continue
-                handle(item)
-                if recorder.uavs - exact:
-                    subscribe_new_uavs()
-        finally:
-            for subscriber in subscribers:
-                subscriber.undeclare()
-            # No callback runs after the undeclarations: what is queued is all there is.
-            while True:
-                try:
-                    handle(inbox.get_nowait())
-                except queue.Empty:
-                    break

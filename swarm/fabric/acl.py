@@ -36,7 +36,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from swarm.keyspace import (
+from swarm.fabric.keyspace import (
     UAV_CHANNELS,
     WORLD_TOPICS,
     action_key,

@@ -32,13 +32,12 @@ from typing import Any, Generic, NoReturn, Protocol, TypeVar
 
 import numpy as np
 
-from swarm.keyspace import validate_run_name
+from swarm.fabric.actions import N_ACTIONS
+from swarm.fabric.keyspace import validate_run_name
 
 MAGIC = b"SWRM"
 VERSION = 2
 JSON_SCHEMA = 1
-ACTION_COUNT = 7
-"""Actions 0..6: up, down, front, back, left, right, hover."""
 OBSERVATION_SHAPE = (84, 84, 3)
 
 _ENVELOPE = struct.Struct("<4sBBI")
@@ -171,7 +170,7 @@ def encode_action(msg: Action) -> bytes:
     """Serialise an action; raises ValueError for a value the format cannot carry."""
     run = validate_run_name(msg.run).encode("utf-8")
     _check_counters(msg.stream, msg.episode, msg.step, msg.seq)
-    _check_uint("action", msg.action, ACTION_COUNT)
+    _check_uint("action", msg.action, N_ACTIONS)
     return _seal(
         MessageType.ACTION, (_ACTION.pack(msg.stream, msg.episode, msg.step, msg.seq, msg.action, len(run)), run)
     )
@@ -248,7 +247,7 @@ def decode_observation(
     )
 
 
-def decode_action(data: Buffer, *, run: str | None = None, action_count: int = ACTION_COUNT) -> Action:
+def decode_action(data: Buffer, *, run: str | None = None, action_count: int = N_ACTIONS) -> Action:
     """Decode and check an action (of ``run`` when given, in [0, action_count)); raises DecodeError."""
     body = _open(data, MessageType.ACTION)
     if len(body) < _ACTION.size:
@@ -391,7 +390,7 @@ def observation_intake(run: str, frame_shape: tuple[int, int, int] | None = OBSE
     return Intake(lambda data: decode_observation(data, run=run, frame_shape=frame_shape))
 
 
-def action_intake(run: str, action_count: int = ACTION_COUNT) -> Intake[Action]:
+def action_intake(run: str, action_count: int = N_ACTIONS) -> Intake[Action]:
     """An Intake for actions of ``run`` in [0, action_count)."""
     validate_run_name(run)
     return Intake(lambda data: decode_action(data, run=run, action_count=action_count))

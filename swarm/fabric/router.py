@@ -8,9 +8,9 @@ from pathlib import Path
 
 import zenoh
 
-from swarm.acl import access_control, run_grants
-from swarm.credentials import dictionary_file, ensure_credentials
-from swarm.fabric import DEFAULT_ENDPOINT, router_config, zenoh_config
+from swarm.fabric.acl import access_control, run_grants
+from swarm.fabric.credentials import dictionary_file, ensure_credentials
+from swarm.fabric.session import DEFAULT_ENDPOINT, router_config, zenoh_config
 
 READY_PREFIX = "ready:"
 """Start of the line the router prints once it accepts connections."""

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.swarm.router_harness import Router, launch_router
+from tests.fabric.router_harness import Router, launch_router
 
 
 @pytest.fixture

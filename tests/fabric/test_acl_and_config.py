@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from swarm import acl, credentials, fabric
+from swarm import fabric
+from swarm.fabric import acl, credentials
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from swarm.credentials import Credentials, load_credentials
+from swarm.fabric.credentials import Credentials, load_credentials
 
 if TYPE_CHECKING:
     import zenoh

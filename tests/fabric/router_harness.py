@@ -15,7 +15,7 @@ from pathlib import Path
 import zenoh
 
 from swarm.fabric import open_session
-from swarm.router import READY_PREFIX
+from swarm.fabric.router import READY_PREFIX
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 10.0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarm.replay import EpisodePaths, path_lines, waypoints
+from swarm.recording.render import EpisodePaths, path_lines, waypoints
 
 
 def test_waypoints_keep_the_start_each_turn_and_the_end():

@@ -12,9 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from swarm import codec
-from swarm.mcap_io import ReadStatus, RecordedMessage, read_header, read_messages
-from swarm.recorder import CODEC_ENCODING, FORMAT_VERSION, RECORDING_FORMAT, SequenceTracker, parse_key
+from swarm.fabric import codec
+from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_header, read_messages
+from swarm.recording.recorder import SequenceTracker
+from swarm.recording.schemas import CODEC_ENCODING, FORMAT_VERSION, RECORDING_FORMAT, parse_key
 
 
 def require_recording(path: Path) -> dict[str, str]:

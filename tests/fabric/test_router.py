@@ -22,10 +22,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from swarm import codec
-from swarm.credentials import Credentials, load_credentials
-from swarm.fabric import client_config, open_client
-from swarm.keyspace import (
+from swarm.fabric import client_config, codec, open_client
+from swarm.fabric.credentials import Credentials, load_credentials
+from swarm.fabric.keyspace import (
     action_key,
     every_uav_keyexpr,
     obs_key,
@@ -35,7 +34,7 @@ from swarm.keyspace import (
     telemetry_key,
     world_key,
 )
-from tests.swarm.router_harness import (
+from tests.fabric.router_harness import (
     OUTBOUND,
     WAIT_S,
     flush,

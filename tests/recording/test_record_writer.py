@@ -8,19 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from swarm import codec, keyspace
-from swarm.foxglove_json import decode_image
-from swarm.inspection import inspect_recording
-from swarm.mcap_io import McapFileWriter, SchemaSpec
-from swarm.recorder import (
-    CITY_TOPIC,
-    LIBRARY,
-    MALFORMED_TOPIC,
-    SessionRecorder,
-    camera_topic,
-    pose_topic,
-)
-from tests.swarm.recording_support import (
+from swarm.fabric import codec, keyspace
+from swarm.recording.foxglove import decode_image
+from swarm.recording.inspection import inspect_recording
+from swarm.recording.mcap_io import McapFileWriter, SchemaSpec
+from swarm.recording.recorder import SessionRecorder
+from swarm.recording.schemas import CITY_TOPIC, LIBRARY, MALFORMED_TOPIC, camera_topic, pose_topic
+from tests.recording.recording_support import (
     by_topic,
     frame_for,
     recorded,

@@ -19,7 +19,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from swarm.keyspace import validate_run_name
+from swarm.fabric.keyspace import validate_run_name
 
 CREDENTIALS_SCHEMA = 1
 DICTIONARY_NAME = "usrpwd.txt"

@@ -1,0 +1,207 @@
+"""The gateway's interface: its configuration, its telemetry, its statuses and counters, and the world/NED axes.
+
+``deploy.gateway`` flies a UAV with these; the Zenoh layer and the command line build and read them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from deploy import px4
+from deploy.config import check_int, check_non_negative, check_positive, check_vector, config_from_toml
+from swarm.fabric.actions import action_deltas
+
+STATUSES = ("starting", "flying", "hold", "landing", "landed", "link_lost", "failed", "stopped")
+FINAL_STATUSES = frozenset({"landed", "link_lost", "failed", "stopped"})
+COUNTERS = (
+    "actions_applied",
+    "actions_bad",
+    "actions_not_flying",
+    "geofence_clamped",
+    "setpoints_sent",
+    "holds",
+    "landings_commanded",
+    "command_retries",
+    "ack_timeouts",
+    "link_losses",
+    "positions_invalid",
+    "telemetry_callback_errors",
+)
+
+Vector = tuple[float, float, float]
+
+
+def world_to_ned(v: Vector) -> Vector:
+    """A world vector (x east, y north, z up) in local NED (north, east, down)."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def ned_to_world(v: Vector) -> Vector:
+    """A local NED vector (north, east, down) in world axes (x east, y north, z up)."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def action_deltas_world(step_horizontal_m: float, step_vertical_m: float) -> tuple[Vector, ...]:
+    """Displacement of each action in world axes, as the world moves its UAVs: front +x, left +y, up +z."""
+    return action_deltas(step_horizontal_m, step_vertical_m)
+
+
+class GatewayError(RuntimeError):
+    """The gateway cannot go on; the message says why."""
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    """One UAV's gateway: its MAVLink link and ids, the action geometry, the rates and the failsafes."""
+
+    uav: int = 0
+    """Index of the UAV this gateway flies (its keys are ``uav/<uav>/...``)."""
+    mavlink_url: str = "udpin:0.0.0.0:14540"
+    """pymavlink connection string: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or a serial device."""
+    baud: int = 57600
+    """Serial baud rate, for a serial device only (a Pixhawk TELEM port; USB ignores it)."""
+    sysid: int = 255
+    """The gateway's own MAVLink system id; never the autopilot's."""
+    compid: int = 191
+    """The gateway's own MAVLink component id (191 is MAV_COMP_ID_ONBOARD_COMPUTER)."""
+    autopilot_sysid: int = 0
+    """The autopilot's system id; 0 takes the first autopilot heard."""
+    autopilot_compid: int = 1
+    """The autopilot's component id (PX4's autopilot is 1)."""
+    step_horizontal_m: float = 4.0
+    """Distance of one front, back, left or right action."""
+    step_vertical_m: float = 1.6
+    """Distance of one up or down action."""
+    mission_altitude_m: float = 10.0
+    """Height above the start-up position climbed to before the first action."""
+    hold_yaw: bool = True
+    """Send yaw 90 degrees (east, the world's forward) with each setpoint (type mask 2552); False sends position
+    only (type mask 3576) and leaves yaw to PX4."""
+    geofence_min_ned_m: Vector = (-100.0, -100.0, -40.0)
+    """Lowest north, east and down a target may have, in metres from the start-up position."""
+    geofence_max_ned_m: Vector = (100.0, 100.0, 0.0)
+    """Highest north, east and down a target may have, in metres from the start-up position (down 0: never
+    below the start-up height)."""
+    setpoint_hz: float = 10.0
+    """Rate of the setpoint stream; PX4 needs more than 2 Hz."""
+    heartbeat_hz: float = 1.0
+    """Rate of the gateway's own HEARTBEAT."""
+    telemetry_hz: float = 10.0
+    """Rate of the telemetry callback and of the failsafe checks."""
+    prestream_s: float = 1.5
+    """Seconds of setpoints at the current position before asking for OFFBOARD (PX4 needs more than 1 s)."""
+    connect_timeout_s: float = 10.0
+    """Longest wait for the autopilot's first HEARTBEAT and first LOCAL_POSITION_NED."""
+    ack_timeout_s: float = 1.0
+    """Longest wait for the COMMAND_ACK of one command."""
+    command_retries: int = 3
+    """Times a command is sent again after an ack timeout or TEMPORARILY_REJECTED."""
+    retry_delay_s: float = 0.5
+    """Wait before sending again a command the autopilot TEMPORARILY_REJECTED."""
+    climb_timeout_s: float = 30.0
+    """Longest wait to reach the mission altitude."""
+    arrival_tolerance_m: float = 0.3
+    """Distance from the climb target that counts as arrived."""
+    action_timeout_s: float = 2.0
+    """Seconds without an action after which the UAV holds (the last target keeps streaming)."""
+    land_after_s: float = 30.0
+    """Seconds without an action after which the gateway commands a landing."""
+    link_lost_s: float = 3.0
+    """Seconds without an autopilot HEARTBEAT after which the gateway stops sending and reports the link lost."""
+
+    def __post_init__(self) -> None:
+        check_int("uav", self.uav, 0, 9999)
+        if not isinstance(self.mavlink_url, str) or not self.mavlink_url:
+            raise ValueError(f"mavlink_url={self.mavlink_url!r} is malformed: a pymavlink connection string is allowed")
+        check_int("baud", self.baud, 1, 20_000_000)
+        check_int("sysid", self.sysid, 1, 255)
+        check_int("compid", self.compid, 1, 255)
+        check_int("autopilot_sysid", self.autopilot_sysid, 0, 255)
+        check_int("autopilot_compid", self.autopilot_compid, 1, 255)
+        if (self.sysid, self.compid) == (self.autopilot_sysid or 1, self.autopilot_compid):
+            raise ValueError(
+                f"sysid/compid={self.sysid}/{self.compid} are the autopilot's: PX4 ignores commands from its own ids"
+            )
+        check_int("command_retries", self.command_retries, 0, 100)
+        check_non_negative("retry_delay_s", self.retry_delay_s)
+        if not isinstance(self.hold_yaw, bool):
+            raise ValueError(f"hold_yaw={self.hold_yaw!r} is malformed: true or false is allowed")
+        for name in (
+            "step_horizontal_m",
+            "step_vertical_m",
+            "mission_altitude_m",
+            "heartbeat_hz",
+            "telemetry_hz",
+            "prestream_s",
+            "connect_timeout_s",
+            "ack_timeout_s",
+            "climb_timeout_s",
+            "arrival_tolerance_m",
+            "action_timeout_s",
+            "land_after_s",
+            "link_lost_s",
+        ):
+            check_positive(name, getattr(self, name))
+        check_positive("setpoint_hz", self.setpoint_hz)
+        if self.setpoint_hz <= 2.0:
+            raise ValueError(f"setpoint_hz={self.setpoint_hz!r} is out of range: PX4 needs more than 2 Hz")
+        if self.land_after_s <= self.action_timeout_s:
+            raise ValueError(
+                f"land_after_s={self.land_after_s!r} is out of range: more than action_timeout_s="
+                f"{self.action_timeout_s} is allowed (hold first, then land)"
+            )
+        lo = check_vector("geofence_min_ned_m", self.geofence_min_ned_m)
+        hi = check_vector("geofence_max_ned_m", self.geofence_max_ned_m)
+        object.__setattr__(self, "geofence_min_ned_m", lo)
+        object.__setattr__(self, "geofence_max_ned_m", hi)
+        if not all(a <= 0.0 <= b and a < b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError(
+                f"geofence {lo}..{hi} is out of range: a box around the start-up position (min <= 0 <= max) is allowed"
+            )
+        if -self.mission_altitude_m < lo[2]:
+            raise ValueError(
+                f"mission_altitude_m={self.mission_altitude_m!r} is out of range: the geofence allows "
+                f"{-lo[2]} m above the start-up position"
+            )
+
+    @property
+    def type_mask(self) -> int:
+        """SET_POSITION_TARGET_LOCAL_NED type mask: position and yaw (2552) or position only (3576)."""
+        return px4.TYPE_MASK_POSITION_YAW if self.hold_yaw else px4.TYPE_MASK_POSITION
+
+    @property
+    def action_deltas_ned(self) -> tuple[Vector, ...]:
+        """Displacement of each action in local NED."""
+        return tuple(world_to_ned(d) for d in action_deltas_world(self.step_horizontal_m, self.step_vertical_m))
+
+    @classmethod
+    def from_toml(cls, path: str | Path, **overrides: Any) -> GatewayConfig:
+        return config_from_toml(cls, path, **overrides)
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What the gateway knows of its UAV at one moment; the Zenoh layer publishes it on ``uav/<I>/telemetry``."""
+
+    uav: int
+    status: str
+    """One of STATUSES."""
+    armed: bool
+    mode: str
+    """The autopilot's mode as pymavlink names it ('OFFBOARD', 'LOITER', 'LAND', ...); '' before a HEARTBEAT."""
+    position_ned_m: Vector | None
+    """Last LOCAL_POSITION_NED."""
+    target_ned_m: Vector | None
+    """Target being streamed (or last streamed)."""
+    offset_world_m: Vector | None
+    """Position minus the start-up position, in world axes (x east, y north, z up)."""
+    last_step: int | None
+    """Step of the last applied action."""
+    counters: dict[str, int]
+    error: str | None
+    """Why the gateway stopped or what last went wrong."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
