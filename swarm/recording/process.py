@@ -110,11 +110,17 @@ class Recorder:
         if cfg.agents is not None:
             recorder.uavs.update(range(cfg.agents))
 
+        def intake(source: str, sample: Any) -> None:
+            # Clipped here, in Zenoh's thread: a flood of large messages queues no more than each key's cap.
+            key = str(sample.key_expr)
+            data, size = recorder.clip(key, sample.payload.to_bytes())
+            inbox.put((source, key, (data, size), time.time_ns()))
+
         def on_run_sample(sample: Any) -> None:
-            inbox.put(("run", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            intake("run", sample)
 
         def on_exact_sample(sample: Any) -> None:
-            inbox.put(("exact", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            intake("exact", sample)
 
         def on_token(sample: Any) -> None:
             inbox.put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
@@ -142,7 +148,8 @@ class Recorder:
             # Actions and telemetry come through their exact subscriptions; the wildcard's copy is a duplicate.
             if source == "run" and parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry"):
                 return
-            recorder.on_sample(key, payload, t)
+            data, size = payload
+            recorder.on_sample(key, data, t, size=size)
 
         subscribe_new_uavs()
         self.announce(f"ready: recorder run={cfg.run} out={cfg.out} image={cfg.image_format}")

@@ -12,18 +12,26 @@ Channels (topic, schema, message encoding); ``<key>`` is the Zenoh key the messa
     /uav_<i>/presence           swarm.Presence          json         the agent's liveliness token came or went
     /tf/uav_<i>, /tf/target     foxglove.FrameTransform json         world -> uav_<i> (poses), world -> target
     /city                       foxglove.SceneUpdate    json         buildings, target zone, beacon, UAV markers
-    /malformed                  swarm.Malformed         json         a message that did not decode, base64
+    /malformed                  swarm.Malformed         json         a message that did not decode or was too
+                                                                     large: its length and its first bytes, base64
 
 Every message carries its sender's sequence number in the MCAP ``sequence`` field (observations and actions:
 the codec's; world topics: the body's ``seq``; telemetry, which has none: the count on its channel; derived
 channels: their source's). Gaps in a sender's sequence (per key and sender stream id) are counted as
 ``dropped``. The city is written when the world's ``world_start`` event comes (or at start from a given
 scenario) and again at each new episode, so a viewer that seeks finds it.
+
+No message stops the recorder. A message longer than its key's cap (``size_cap``: an observation of the
+world's frame size with room to spare, an action, a JSON message) is not decoded: its length and first
+``MALFORMED_KEEP_BYTES`` bytes go to /malformed. A message that decodes but whose derived channels cannot be
+written (a frame that is not RGB, a failing conversion) is still recorded byte for byte on its key channel and
+counted as ``undrawn``.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
 import dataclasses
 import json
 import time
@@ -61,6 +69,21 @@ from swarm.recording.schemas import (
     presence_topic,
     reward_topic,
 )
+
+MALFORMED_KEEP_BYTES = 4096
+"""Bytes of a malformed or oversized message kept under /malformed (with its full length)."""
+ACTION_CAP_BYTES = 1024
+"""Longest action message recorded (an action is about 50 bytes with the run name)."""
+JSON_CAP_BYTES = 1 << 20
+"""Longest JSON message (world topics, telemetry) recorded; world_start carries the whole world config."""
+OBSERVATION_MARGIN_BYTES = 4096
+"""Room in an observation's cap above its frame (headers, run name, fields a later codec version adds)."""
+
+
+def observation_cap(image_size: int) -> int:
+    """Longest observation recorded for a world of ``image_size`` x ``image_size`` RGB frames."""
+    return OBSERVATION_MARGIN_BYTES + 3 * image_size * image_size
+
 
 # --- sequence accounting -----------------------------------------------------------------------------------
 
@@ -119,6 +142,8 @@ class RecordingReport:
     before_start: dict[str, int]
     out_of_order: dict[str, int]
     malformed: dict[str, int]
+    undrawn: dict[str, int] = field(default_factory=dict)
+    """Messages recorded on their key whose derived channels (camera, reward, ...) could not be written, by key."""
 
     @property
     def total_dropped(self) -> int:
@@ -141,7 +166,7 @@ class RecordingReport:
         lines.append(
             f"dropped {self.total_dropped} (sequence numbers never seen), before start "
             f"{sum(self.before_start.values())}, out of order {sum(self.out_of_order.values())}, "
-            f"malformed {sum(self.malformed.values())}"
+            f"malformed {sum(self.malformed.values())}, not drawn {sum(self.undrawn.values())}"
         )
         lines += [f"  dropped on {key}: {n}" for key, n in sorted(self.dropped.items()) if n]
         return lines
@@ -166,6 +191,8 @@ class SessionRecorder:
         self._image = foxglove.raw_image if image_format == "raw" else foxglove.png_image
         self.sequences = SequenceTracker()
         self.malformed: dict[str, int] = {}
+        self.undrawn: dict[str, int] = {}
+        self._observation_cap = observation_cap(84)
         self.uavs: set[int] = set()
         """Every UAV index seen so far (keys, presence tokens, the world's config)."""
         self._channel_counts: dict[str, int] = {}
@@ -194,11 +221,43 @@ class SessionRecorder:
 
     # --- entry points ---
 
-    def on_sample(self, key: str, payload: bytes, log_time_ns: int) -> None:
-        """Record one sample of ``key``; never raises on bad input (it is kept under /malformed)."""
+    def size_cap(self, key: str) -> int:
+        """Longest message of ``key`` that is decoded and recorded; a longer one is kept clipped under /malformed."""
+        if key.endswith("/obs"):
+            return self._observation_cap
+        if key.endswith("/action"):
+            return ACTION_CAP_BYTES
+        return JSON_CAP_BYTES
+
+    def clip(self, key: str, payload: bytes) -> tuple[bytes, int]:
+        """(what to keep of ``payload``, its length): a message above its key's cap is cut to what /malformed
+        keeps, so that a flood of large messages queues no more than that."""
+        size = len(payload)
+        if size > self.size_cap(key):
+            return payload[:MALFORMED_KEEP_BYTES], size
+        return payload, size
+
+    def on_sample(self, key: str, payload: bytes, log_time_ns: int, *, size: int | None = None) -> None:
+        """Record one sample of ``key``; never raises on what a peer sent (bad input is kept under /malformed).
+
+        ``size`` is the message's length when ``payload`` was already clipped (see ``clip``).
+        """
+        size = len(payload) if size is None else size
+        try:
+            self._on_sample(key, payload, log_time_ns, size)
+        except Exception as exc:  # noqa: BLE001 - a message must never stop the recorder
+            self.undrawn[key] = self.undrawn.get(key, 0) + 1
+            with contextlib.suppress(Exception):  # counted above; the note is best effort
+                self._note(key, f"not recorded: {exc!r}", log_time_ns)
+
+    def _on_sample(self, key: str, payload: bytes, log_time_ns: int, size: int) -> None:
         parsed = parse_key(key, self.run)
         if parsed is None:
-            self._malformed(key, "key", "not a key of this run's layout", payload, log_time_ns)
+            self._malformed(key, "key", "not a key of this run's layout", payload, log_time_ns, size)
+            return
+        if size > self.size_cap(key):
+            detail = f"{size} bytes, above the {self.size_cap(key)} bytes recorded on this key"
+            self._malformed(key, "size", detail, payload, log_time_ns, size)
             return
         area, uav, name = parsed
         if area == "uav":
@@ -228,6 +287,9 @@ class SessionRecorder:
     def use_world_config(self, world_config: Mapping[str, Any], log_time_ns: int, *, source: str) -> None:
         """Know the world's config (from world_start or a scenario): metadata, UAV count, the city."""
         self._world_config = dict(world_config)
+        image_size = self._world_config.get("image_size")
+        if isinstance(image_size, int) and not isinstance(image_size, bool) and 0 < image_size <= 4096:
+            self._observation_cap = observation_cap(image_size)
         self.writer.metadata(f"world_config.{source}", {"world_config": json.dumps(self._world_config)})
         starts = self._world_config.get("starts")
         if isinstance(starts, list | tuple):
@@ -249,6 +311,7 @@ class SessionRecorder:
             before_start=dict(self.sequences.before_start),
             out_of_order=dict(self.sequences.out_of_order),
             malformed=dict(self.malformed),
+            undrawn=dict(self.undrawn),
         )
 
     # --- per channel ---
@@ -261,10 +324,6 @@ class SessionRecorder:
             return
         self._write(key, OBSERVATION_SCHEMA, CODEC_ENCODING, t, payload, msg.seq, {"uav": str(uav)})
         self.sequences.see(key, msg.stream, msg.seq)
-        image = self._image(msg.frame, foxglove.uav_frame(uav), t)
-        self._write(
-            camera_topic(uav), IMAGE_SCHEMAS[self.image_format], "json", t, foxglove.encode(image), msg.seq
-        )
         reward = {
             "episode": msg.episode,
             "step": msg.step,
@@ -279,6 +338,15 @@ class SessionRecorder:
         self._episode = msg.episode
         if self._world_config is not None and msg.episode != self._city_episode:
             self._write_city(t)
+        try:
+            image = self._image(msg.frame, foxglove.uav_frame(uav), t)
+        except Exception as exc:  # noqa: BLE001 - the message is recorded above; only its picture is missing
+            self.undrawn[key] = self.undrawn.get(key, 0) + 1
+            self._note(key, f"frame not drawn: {exc}", t)
+            return
+        self._write(
+            camera_topic(uav), IMAGE_SCHEMAS[self.image_format], "json", t, foxglove.encode(image), msg.seq
+        )
 
     def _on_action(self, key: str, uav: int, payload: bytes, t: int) -> None:
         try:
@@ -359,9 +427,8 @@ class SessionRecorder:
                     },
                 )
                 self.use_world_config(body["world_config"], t, source="world_start")
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            # The message itself is recorded above; only what is derived from it is missing.
-            self.malformed[key] = self.malformed.get(key, 0) + 1
+        except Exception as exc:  # noqa: BLE001 - the message is recorded above; only what derives from it is missing
+            self.undrawn[key] = self.undrawn.get(key, 0) + 1
             self._note(key, f"{topic} body not usable: {exc!r}", t)
 
     # --- helpers ---
@@ -380,15 +447,26 @@ class SessionRecorder:
         self._write(CITY_TOPIC, SCENE_SCHEMA, "json", t, foxglove.encode(scene), self._next_count(CITY_TOPIC))
         self._city_episode = self._episode
 
-    def _malformed(self, key: str, fault: str, detail: str, payload: bytes, t: int) -> None:
-        self.malformed[key] = self.malformed.get(key, 0) + 1
-        body = {"key": key, "fault": fault, "detail": detail, "data": base64.b64encode(payload).decode("ascii")}
+    def _malformed(
+        self, key: str, fault: str, detail: str, payload: bytes, t: int, size: int | None = None, count: bool = True
+    ) -> None:
+        if count:
+            self.malformed[key] = self.malformed.get(key, 0) + 1
+        kept = payload[:MALFORMED_KEEP_BYTES]
+        body = {
+            "key": key,
+            "fault": fault,
+            "detail": detail,
+            "length": len(payload) if size is None else size,
+            "data": base64.b64encode(kept).decode("ascii"),
+        }
         self._write(
             MALFORMED_TOPIC, MALFORMED_SCHEMA, "json", t, foxglove.encode(body), self._next_count(MALFORMED_TOPIC)
         )
 
     def _note(self, key: str, detail: str, t: int) -> None:
-        self._malformed(key, "derived", detail, b"", t)
+        """A note under /malformed about a message recorded on its key (counted by the caller, not as malformed)."""
+        self._malformed(key, "derived", detail, b"", t, count=False)
 
     def _next_count(self, topic: str) -> int:
         self._channel_counts[topic] = self._channel_counts.get(topic, 0) + 1

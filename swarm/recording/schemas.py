@@ -131,11 +131,12 @@ PRESENCE_SCHEMA = _json(
 )
 MALFORMED_SCHEMA = _json(
     "swarm.Malformed",
-    "A message that did not decode, kept as base64",
+    "A message that did not decode or was too large (its length and first bytes, base64), or a note about one",
     {
         "key": _STR,
         "fault": _STR,
         "detail": _STR,
+        "length": _INT,
         "data": {"type": "string", "contentEncoding": "base64"},
     },
 )
