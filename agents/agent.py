@@ -102,10 +102,10 @@ class Policy:
         self._since_checkpoint = 0
         self._segments: list[list] = []
         if cfg.mode == "train":
-            from training.config import TrainConfig
+            from training.config import load_config
             from training.learner import Learner
 
-            tcfg = TrainConfig.from_toml(cfg.train_config)
+            tcfg = load_config(cfg.train_config)
             configure_torch(tcfg.torch_threads)
             n = cfg.num_uavs if cfg.central else 1
             seed = tcfg.seed if cfg.central else tcfg.seed + cfg.uav

@@ -166,7 +166,9 @@ class TrainConfig:
 
     @classmethod
     def from_toml(cls, path: Path) -> TrainConfig:
-        """Read a config file; a missing field keeps its default, an unknown one is an error."""
+        """Read a run folder's own record (config.toml, written whole by the trainer); a missing field is one
+        the record predates and keeps the class default, an unknown one is an error. A config file a person
+        writes, which may set only some fields, is read with ``load_config`` (the presets' defaults)."""
         values = read_toml_values(path)
         try:
             return cls.from_dict(values)
@@ -220,6 +222,19 @@ def make_config(algo: str = "c51-duel", preset: str = "cpu", **overrides: Any) -
         values.update(batch_size=32, train_every=4, adam_eps=0.01 / 32)
     values.update(overrides)
     return TrainConfig.from_dict(values)
+
+
+def load_config(path: Path, **overrides: Any) -> TrainConfig:
+    """The learner config of a TOML file, as every reader of one takes it (`swarm train --config`, `swarm agent
+    --train-config`, the launcher's train.toml): ``make_config`` of the file's ``algo`` and ``preset``
+    (c51-duel and cpu when it names none), with the fields the file sets, then ``overrides``, applied over it.
+    A file that sets every field (what ``write_toml`` writes) reads back as written."""
+    values = read_toml_values(path) | overrides
+    algo, preset = values.pop("algo", "c51-duel"), values.pop("preset", "cpu")
+    try:
+        return make_config(algo, preset, **values)
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from exc
 
 
 def read_toml_values(path: Path) -> dict[str, Any]:

@@ -61,7 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from training.config import make_config, read_toml_values
+    from training.config import load_config, make_config
     from training.trainer import read_run, train
 
     chosen = {
@@ -94,13 +94,13 @@ def _train(args: argparse.Namespace) -> int:
         if args.out is None:
             raise ValueError("--out RUN_FOLDER is required for a new run")
         overrides = dict(given)
-        if args.config is not None:
-            # The fields the file sets apply over the preset; the command line's options over both.
-            overrides = read_toml_values(args.config) | overrides
-        algo, preset = overrides.pop("algo", "c51-duel"), overrides.pop("preset", "cpu")
         if args.steps is not None:
             overrides["steps"] = args.steps
-        config = make_config(algo, preset, **overrides)
+        if args.config is not None:
+            # The fields the file sets apply over the preset; the command line's options over both.
+            config = load_config(args.config, **overrides)
+        else:
+            config = make_config(overrides.pop("algo", "c51-duel"), overrides.pop("preset", "cpu"), **overrides)
         summary = train(config, args.out, progress=not args.no_progress)
     print(json.dumps(summary, sort_keys=True))
     return 0
