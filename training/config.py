@@ -34,6 +34,7 @@ from typing import Any
 ALGOS = ("dqn", "duel", "c51-duel")
 POLICIES = ("ip", "sp")
 PRESETS = ("cpu", "paper")
+AUGMENTS = ("none", "shift")
 # What the learners store of each world reward, in both presets: (reward - step cost) x scale (see
 # TrainConfig.reward_scale and TrainConfig.step_cost, and docs/results.md for what each did).
 DEFAULT_REWARD_SCALE = 0.05
@@ -103,11 +104,18 @@ class TrainConfig:
     ``make_config`` uses 1.0 for every algorithm: a hover then costs 0.05 after scaling."""
     torch_threads: int = 1
     """Threads torch uses; fixed so that the same seed gives bit-identical runs (results depend on it)."""
+    augment: str = "none"
+    """Image augmentation of the frames each update learns from: ``none``, or ``shift`` (DrQ's random shift:
+    each frame padded by ``augment_pad`` pixels, edges repeated, and cropped back to 84x84 at a random offset,
+    drawn apart for a frame and its successor). Acting always sees the frame as it is."""
+    augment_pad: int = 4
+    """Largest shift, in pixels, of ``augment = "shift"``."""
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
         _check_choice("policy", self.policy, POLICIES)
         _check_choice("preset", self.preset, PRESETS)
+        _check_choice("augment", self.augment, AUGMENTS)
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ValueError(f"scenario = {self.scenario!r} is not allowed: give a scenario name")
         for name, low, high in _INT_RANGES:
@@ -189,6 +197,7 @@ _INT_RANGES = (
     ("epsilon_decay_steps", 1, 10**9),
     ("num_atoms", 2, 1001),
     ("torch_threads", 1, 256),
+    ("augment_pad", 0, 16),
 )
 
 # (field, low, high, low bound excluded)

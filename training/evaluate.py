@@ -1,8 +1,13 @@
-"""Greedy evaluation of a trained run: success rate with its 95% interval, collisions, path lengths."""
+"""Greedy evaluation of trained policies: success rate with its 95% interval, collisions, path lengths.
+
+Any policy source flies (a run folder, a policy folder, a run's snapshot), on its own scenario or another,
+with world overrides and conditions (pools of cities), so that a policy can be tried on cities it never saw.
+"""
 
 from __future__ import annotations
 
 import functools
+import json
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -12,11 +17,12 @@ import numpy as np
 import torch
 
 from training.checkpoint import load_policy_network
+from training.config import TrainConfig
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork
 from training.runtime import configure_torch
 from training.trainer import read_run
-from world import episode_seed, make_env
+from world import UavCityEnv, episode_seed, load_scenario
 
 # Evaluation episodes draw their world seeds from this run seed unless told otherwise, apart from training's.
 DEFAULT_EVAL_SEED = 1_000_003
@@ -27,6 +33,66 @@ def load_policies(run_dir: Path) -> tuple[list[QNetwork], str]:
     config, record = read_run(run_dir)
     configure_torch(config.torch_threads)
     return [load_policy_network(Path(run_dir) / name, config) for name in record["learners"]], config.scenario
+
+
+def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
+    """Greedy actors (frame, values=None) -> action of a policy source, its default scenario, and its kind.
+
+    A source is a run folder (its latest checkpoint), a policy folder (``manifest.json`` and one exported
+    policy per UAV: the shipped ones, ``swarm export --all``), or a run's snapshot folder
+    (``RUN/snapshots/<step>/learner_<i>.pt``, kept by ``swarm train --snapshot-every``).
+    """
+    source = Path(source)
+    if not source.is_dir():
+        raise FileNotFoundError(f"{source} is not a run folder: it does not exist (nor a policy or snapshot folder)")
+    if (source / "manifest.json").is_file():
+        return _policy_folder_actors(source)
+    snapshots = sorted(source.glob("learner_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    if snapshots and not (source / "checkpoint.json").is_file():
+        from training.checkpoint import read_learner_file
+
+        config = TrainConfig.from_dict(json.loads(read_learner_file(snapshots[0])["config"]))
+        configure_torch(config.torch_threads)
+        networks = [load_policy_network(path, config) for path in snapshots]
+        return [functools.partial(greedy_action, net) for net in networks], config.scenario, "snapshot"
+    networks, scenario = load_policies(source)
+    return [functools.partial(greedy_action, net) for net in networks], scenario, "run"
+
+
+def _policy_folder_actors(folder: Path) -> tuple[list[Callable[..., int]], str, str]:
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text())
+        names, scenario = list(manifest["policies"]), str(manifest["scenario"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{folder}/manifest.json is not a policy manifest: {exc}") from None
+    missing = [name for name in names if not (folder / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{folder} lacks the policy file(s) its manifest names: {', '.join(missing)}")
+    configure_torch(1)
+    actors = []
+    for name in names:
+        scripted = torch.jit.load(str(folder / name))
+        scripted.eval()
+        actors.append(functools.partial(_scripted_action, scripted))
+    return actors, scenario, "policies"
+
+
+def _scripted_action(policy: Any, frame: np.ndarray, values: list | None = None) -> int:
+    with torch.no_grad():
+        frames = torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0)
+        q = policy.q_values(frames)
+        action = int(q.argmax(1).item())
+        if values is not None:
+            ranked = torch.sort(q[0], descending=True).values
+            values.append((float(ranked[0]), float(ranked[0] - ranked[1]), float("nan")))
+    return action
+
+
+def parse_condition(text: str) -> dict[str, Any]:
+    """A condition from ``--city-seeds`` text: the world override it names (checked at once)."""
+    from world.pools import parse_city_seeds
+
+    return {"city_seeds": parse_city_seeds(text).spec}
 
 
 def greedy_action(network: QNetwork, frame: np.ndarray, values: list | None = None) -> int:
@@ -55,33 +121,64 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
     return summary
 
 
-def evaluate(run_dir: Path, *, episodes: int = 100, scenario: str | None = None, seed: int = DEFAULT_EVAL_SEED) -> dict:
-    """Fly ``episodes`` greedy episodes of a run's policies and summarise them."""
-    if episodes < 1:
-        raise ValueError(f"episodes = {episodes} is out of range: at least 1")
-    networks, default_scenario = load_policies(run_dir)
-    env = make_env(scenario or default_scenario)
-    agents = env.possible_agents
-    if len(networks) == 1:
-        networks = networks * len(agents)
-    elif len(networks) != len(agents):
-        raise ValueError(f"{run_dir} has {len(networks)} independent learners but the scenario has {len(agents)} UAVs")
+def evaluate(
+    source: Path,
+    *,
+    episodes: int = 100,
+    scenario: str | None = None,
+    seed: int = DEFAULT_EVAL_SEED,
+    conditions: list[dict[str, Any]] | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> dict:
+    """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``).
+
+    ``overrides`` are world config fields applied to every condition (``start_jitter_m``, ``max_steps``, ...);
+    each condition adds its own (``{"city_seeds": "0-999"}``). The top level of the result is over every
+    condition's episodes together; ``conditions`` lists each with its own success and Wilson interval, and
+    ``cities`` the success per city flown.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes = {episodes!r} is out of range: at least 1")
+    actors_list, default_scenario, kind = load_actors(source)
+    scenario = scenario or default_scenario
+    conditions = list(conditions or [{}])
+    labels = [", ".join(f"{k}={v}" for k, v in c.items()) or "as configured" for c in conditions]
+    # Build every condition's world first: a bad override fails before any episode is flown.
+    configs = [load_scenario(scenario, **(overrides or {}), **condition) for condition in conditions]
     values: list[tuple[float, float, float]] = []
-    actors = {
-        agent: functools.partial(greedy_action, network, values=values)
-        for agent, network in zip(agents, networks, strict=True)
-    }
-    try:
-        result = run_episodes(env, actors, episodes=episodes, seed=seed)
-    finally:
-        env.close()
-    result["values"] = value_summary(values)
-    return result
+    per_condition, episodes_all = [], []
+    for label, condition, config in zip(labels, conditions, configs, strict=True):
+        env = UavCityEnv(config)
+        agents = env.possible_agents
+        actors_now = actors_list * len(agents) if len(actors_list) == 1 else actors_list
+        if len(actors_now) != len(agents):
+            env.close()
+            raise ValueError(
+                f"{source} has {len(actors_list)} independent policies but scenario {scenario!r} has {len(agents)} UAVs"
+            )
+        actors = {agent: functools.partial(actor, values=values)
+                  for agent, actor in zip(agents, actors_now, strict=True)}
+        try:
+            result = run_episodes(env, actors, episodes=episodes, seed=seed)
+        finally:
+            env.close()
+        result.update(condition=label, overrides=dict(condition))
+        episodes_all.extend(result.pop("per_episode"))
+        per_condition.append(result)
+    overall = summarise(episodes_all)
+    overall.update(
+        source=str(source), source_kind=kind, scenario=scenario, seed=seed, overrides=dict(overrides or {}),
+        conditions=per_condition, cities=_by_city(episodes_all), values=value_summary(values),
+    )
+    return overall
 
 
 def run_episodes(env: Any, actors: dict[str, Callable[[np.ndarray], int]], *, episodes: int, seed: int) -> dict:
-    """Episodes where each UAV's action is ``actors[uav](frame)``; episode k's world seed as in training."""
-    successes, reward_sum, outcomes, kinds, paths, arrival_steps = 0, 0.0, Counter(), Counter(), [], []
+    """Episodes where each UAV's action is ``actors[uav](frame)``; episode k's world seed as in training.
+
+    The summary (``summarise``) plus ``per_episode``: each episode's tally and the city it flew.
+    """
+    flown = []
     for k in range(episodes):
         observations, _ = env.reset(seed=episode_seed(seed, k))
         tally, step = EpisodeTally(), 0
@@ -90,20 +187,43 @@ def run_episodes(env: Any, actors: dict[str, Callable[[np.ndarray], int]], *, ep
             observations, rewards, terminations, truncations, infos = env.step(actions)
             step += 1
             tally.add_step(rewards, terminations, truncations, infos, step)
+        flown.append((tally, int(getattr(env, "city_seed", -1))))
+    result = summarise(flown)
+    result["per_episode"] = flown
+    return result
+
+
+def summarise(flown: list[tuple[EpisodeTally, int]]) -> dict:
+    """Success rate (every UAV arrived) with its Wilson interval, outcomes, collisions, paths, of episodes."""
+    successes, reward_sum, outcomes, kinds, paths, arrival_steps = 0, 0.0, Counter(), Counter(), [], []
+    for tally, _ in flown:
         successes += tally.success
         reward_sum += sum(tally.rewards.values())
         outcomes.update(tally.outcomes.values())
         kinds.update(tally.collided_with.values())
         paths.extend(tally.path_lengths.values())
         arrival_steps.extend(tally.end_steps[a] for a, o in tally.outcomes.items() if o == "arrived")
+    episodes = len(flown)
     low, high = wilson_interval(successes, episodes)
     return {
         "episodes": episodes,
-        "success_rate": successes / episodes,
+        "success_rate": successes / episodes if episodes else float("nan"),
         "success_ci95": [low, high],
-        "mean_reward": reward_sum / episodes,
+        "mean_reward": reward_sum / episodes if episodes else float("nan"),
         "outcomes": dict(sorted(outcomes.items())),
         "collisions_by_kind": dict(sorted(kinds.items())),
         "mean_path_length_m": float(np.mean(paths)) if paths else float("nan"),
         "mean_steps_to_arrival": float(np.mean(arrival_steps)) if arrival_steps else float("nan"),
     }
+
+
+def _by_city(flown: list[tuple[EpisodeTally, int]]) -> dict[str, dict[str, Any]]:
+    cities: dict[int, list[bool]] = {}
+    for tally, city in flown:
+        cities.setdefault(city, []).append(tally.success)
+    out = {}
+    for city, results in sorted(cities.items()):
+        low, high = wilson_interval(sum(results), len(results))
+        out[str(city)] = {"episodes": len(results), "success_rate": sum(results) / len(results),
+                          "success_ci95": [low, high]}
+    return out

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 
 from swarm.fabric.actions import N_ACTIONS
 from training.config import TrainConfig
-from training.networks import PACKED_FRAME_BYTES, QNetwork, pack_frames
+from training.networks import FRAME_SHAPE, PACKED_FRAME_BYTES, QNetwork, pack_frames, unpack_frames
 from training.projection import project_distribution
 from training.replay import Batch, ReplayBuffer
 from training.schedules import linear_epsilon
@@ -47,6 +47,8 @@ class Learner:
         """Draws exploration and replay samples."""
         self.torch_generator = torch.Generator().manual_seed(seed)
         """Draws the initial network weights."""
+        self.augment_rng = np.random.default_rng([seed, 1])
+        """Draws the shifts of ``augment = "shift"`` (its own stream: replay samples stay those of no augmentation)."""
         self.online = self._network()
         self.target = self._network()
         self.target.load_state_dict(self.online.state_dict())
@@ -111,8 +113,12 @@ class Learner:
 
     def update(self, batch: Batch) -> float:
         """One gradient step on ``batch``; returns the loss."""
-        frames = torch.from_numpy(batch.frames)
-        next_frames = torch.from_numpy(batch.next_frames)
+        if self.config.augment == "shift":
+            frames = torch.from_numpy(random_shift(batch.frames, self.config.augment_pad, self.augment_rng))
+            next_frames = torch.from_numpy(random_shift(batch.next_frames, self.config.augment_pad, self.augment_rng))
+        else:
+            frames = torch.from_numpy(batch.frames)
+            next_frames = torch.from_numpy(batch.next_frames)
         actions = torch.from_numpy(batch.actions)
         returns = torch.from_numpy(batch.returns)
         discounts = torch.from_numpy(batch.discounts)
@@ -151,6 +157,7 @@ class Learner:
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": json.dumps(self.rng.bit_generator.state),
             "torch_rng": self.torch_generator.get_state(),
+            "augment_rng": json.dumps(self.augment_rng.bit_generator.state),
             "streams": json.dumps([s.state_dict() for s in self.streams]),
             "replay_scalars": json.dumps({k: v for k, v in replay.items() if not isinstance(v, np.ndarray)}),
             "replay_arrays": {k: torch.from_numpy(v) for k, v in replay.items() if isinstance(v, np.ndarray)},
@@ -162,6 +169,8 @@ class Learner:
         self.optimizer.load_state_dict(state["optimizer"])
         self.rng.bit_generator.state = json.loads(state["numpy_rng"])
         self.torch_generator.set_state(state["torch_rng"])
+        if "augment_rng" in state:  # checkpoints written before augmentation existed have none (and used none)
+            self.augment_rng.bit_generator.state = json.loads(state["augment_rng"])
         self.clock = int(state["clock"])
         self.transitions = int(state["transitions"])
         self.updates = int(state["updates"])
@@ -170,6 +179,23 @@ class Learner:
         replay = json.loads(state["replay_scalars"])
         replay.update({k: v.numpy() for k, v in state["replay_arrays"].items()})
         self.replay.load_state_dict(replay)
+
+
+def random_shift(packed: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """DrQ's random shift of packed frames (B, 21168) -> uint8 frames (B, 84, 84, 3), one offset per frame.
+
+    Each frame is padded by ``pad`` pixels (edge pixels repeated) and cropped back at an offset drawn
+    uniformly in -pad..pad on each axis: the scene moves by up to ``pad`` pixels, its content stays.
+    """
+    frames = unpack_frames(packed)
+    if pad == 0:
+        return frames
+    padded = np.pad(frames, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    offsets = rng.integers(0, 2 * pad + 1, size=(len(frames), 2))
+    out = np.empty_like(frames)
+    for i, (dy, dx) in enumerate(offsets):
+        out[i] = padded[i, dy : dy + FRAME_SHAPE[0], dx : dx + FRAME_SHAPE[1]]
+    return out
 
 
 class UavStream:

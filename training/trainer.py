@@ -10,6 +10,7 @@ Run folder::
     metrics.csv         one row every log_every steps (training.metrics.METRICS_COLUMNS)
     checkpoint.json     the latest complete checkpoint: step, learner files, trainer state
     checkpoints/        learner_<i>-<step>.pt, one per learner
+    snapshots/<step>/   learner_<i>.pt kept every ``snapshot_every`` steps (for curves over a run), if asked
     replay/learner_<i>/ compressed replay frame segments (training.checkpoint)
 
 Resuming: a checkpoint may fall inside an episode. The world is not saved; episode k always starts from
@@ -21,6 +22,8 @@ frames are checked against a CRC taken at the checkpoint). Learners are restored
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import time
 import zlib
 from collections import deque
@@ -40,6 +43,7 @@ from world import episode_seed, make_env
 CONFIG_FILE = "config.toml"
 CHECKPOINT_FILE = "checkpoint.json"
 METRICS_FILE = "metrics.csv"
+SNAPSHOT_DIR = "snapshots"
 RUN_FORMAT = "uav-swarm-run"
 RUN_VERSION = 1
 
@@ -82,8 +86,19 @@ def read_run(run_dir: Path) -> tuple[TrainConfig, dict]:
 class Trainer:
     """Trains ``config`` into ``run_dir``; ``resume=True`` continues the run saved there."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, *, resume: bool = False, env: Any = None) -> None:
+    def __init__(
+        self, config: TrainConfig, run_dir: Path, *, resume: bool = False, env: Any = None, snapshot_every: int = 0
+    ) -> None:
         configure_torch(config.torch_threads)
+        if isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int) or snapshot_every < 0:
+            raise ValueError(f"snapshot_every={snapshot_every!r} is out of range: an integer >= 0 is allowed")
+        if snapshot_every and snapshot_every % config.log_every:
+            raise ValueError(
+                f"snapshot_every={snapshot_every} must be a multiple of log_every={config.log_every} "
+                "(snapshots are taken at checkpoints)"
+            )
+        self.snapshot_every = snapshot_every
+        """Steps between kept copies of the learners (``snapshots/<step>/learner_<i>.pt``); 0: none."""
         self.config = config
         self.run_dir = Path(run_dir)
         self.env = env if env is not None else make_env(config.scenario)
@@ -223,7 +238,21 @@ class Trainer:
         }
         atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
         self._checkpointed_step = self.step
+        if self.snapshot_every and self.step and self.step % self.snapshot_every == 0:
+            self._snapshot(files)
         self._remove_stale(files)
+
+    def _snapshot(self, files: list[str]) -> None:
+        """Keep this checkpoint's learner files under snapshots/<step>/ (hard links: no copy of the bytes)."""
+        folder = self.run_dir / SNAPSHOT_DIR / f"{self.step:010d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, name in enumerate(files):
+            target = folder / f"learner_{i}.pt"
+            if not target.exists():
+                try:
+                    os.link(self.run_dir / name, target)
+                except OSError:
+                    shutil.copyfile(self.run_dir / name, target)
 
     def _remove_stale(self, files: list[str]) -> None:
         keep = {self.run_dir / f for f in files}
@@ -270,6 +299,8 @@ def _crc(frame: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(frame).tobytes())
 
 
-def train(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: bool = True) -> dict:
+def train(
+    config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: bool = True, snapshot_every: int = 0
+) -> dict:
     """Train a new run into ``run_dir`` (or continue the one there with ``resume``); returns a summary."""
-    return Trainer(config, run_dir, resume=resume).run(progress=progress)
+    return Trainer(config, run_dir, resume=resume, snapshot_every=snapshot_every).run(progress=progress)

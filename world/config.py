@@ -23,6 +23,9 @@ class WorldConfig:
     """One line saying what the scenario asks of the swarm."""
     city_seed: int = 7
     """Seed of the city layout: the same seed gives the same city, whatever the episode seed."""
+    city_seeds: str = ""
+    """A pool of cities instead of the one of ``city_seed``: ``"1000-1015"``, ``"3,9,12"`` or ``"fresh"`` (a new
+    city every episode). Each episode draws its city from its own seed (``world.pools``); empty: no pool."""
     city_size_m: tuple[float, float] = (200.0, 200.0)
     """City extent along x (east, the cameras' forward) and y (north); leaving it ends a UAV."""
     block_m: float = 25.0
@@ -47,6 +50,11 @@ class WorldConfig:
     """Start position (x, y, z) of each UAV; one entry per UAV."""
     start_jitter_m: float = 1.0
     """Uniform jitter added to each start position along x and y at every reset."""
+    start_region: tuple[float, ...] = ()
+    """(x_min, y_min, x_max, y_max): draw each UAV's start anywhere in it at every reset (at the altitude of its
+    entry in ``starts``, clear of buildings, ``start_separation_m`` apart) instead of jittering ``starts``."""
+    start_separation_m: float = 6.0
+    """Least distance between two drawn starts (with ``start_region``)."""
     target_zone: tuple[float, float, float, float] = (172.0, 85.0, 188.0, 135.0)
     """Green target zone (x_min, y_min, x_max, y_max); the target moves inside it."""
     target_speed_mps: float = 0.8
@@ -125,6 +133,29 @@ class WorldConfig:
                     f"starts[{i}]={start!r} is out of range: inside the city (0..{sx}, 0..{sy}) "
                     f"and between the ground and ceiling_m={self.ceiling_m} is allowed"
                 )
+        _check_range("start_separation_m", self.start_separation_m, 0.0, 100.0)
+        if self.start_separation_m < 2.0 * self.uav_radius_m and self.start_region:
+            raise ValueError(
+                f"start_separation_m={self.start_separation_m!r} is out of range: at least two UAV radii "
+                f"({2.0 * self.uav_radius_m:g} m) is allowed"
+            )
+        if self.start_region:
+            if len(self.start_region) != 4:
+                raise ValueError(
+                    f"start_region={self.start_region!r} is malformed: (x_min, y_min, x_max, y_max) is allowed"
+                )
+            rx0, ry0, rx1, ry1 = self.start_region
+            if not (0 < rx0 <= rx1 < sx and 0 < ry0 <= ry1 < sy):
+                raise ValueError(
+                    f"start_region={self.start_region!r} is out of range: a rectangle strictly inside the city "
+                    f"(0..{sx}, 0..{sy}) is allowed"
+                )
+        if not isinstance(self.city_seeds, str):
+            raise ValueError(f"city_seeds={self.city_seeds!r} is malformed: a string such as '1000-1015' is allowed")
+        if self.city_seeds:
+            from world.pools import parse_city_seeds
+
+            parse_city_seeds(self.city_seeds)
         if len(self.target_zone) != 4:
             raise ValueError(f"target_zone={self.target_zone!r} is malformed: (x_min, y_min, x_max, y_max) is allowed")
         x0, y0, x1, y1 = self.target_zone
@@ -169,7 +200,9 @@ def _normalise(values: dict[str, Any]) -> dict[str, Any]:
     """TOML gives lists; the frozen config holds tuples (hashable, immutable)."""
     out: dict[str, Any] = {}
     for key, value in values.items():
-        if isinstance(value, list):
+        if key == "city_seeds" and isinstance(value, list | tuple | int) and not isinstance(value, bool):
+            value = ",".join(str(v) for v in value) if isinstance(value, list | tuple) else str(value)
+        elif isinstance(value, list):
             value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         out[key] = value
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 from typing import Any
@@ -12,11 +13,25 @@ from pettingzoo import ParallelEnv
 
 from world.city import City, generate_city
 from world.config import WorldConfig, load_scenario
-from world.motion import ACTION_NAMES, HOVER, N_ACTIONS, action_deltas, resolve_moves, segment_point_distance_xy
+from world.motion import (
+    ACTION_NAMES,
+    HOVER,
+    N_ACTIONS,
+    action_deltas,
+    first_static_contact,
+    resolve_moves,
+    segment_point_distance_xy,
+)
+from world.pools import START_CLEARANCE_M, parse_city_seeds, sample_starts
 from world.scene import Scene
 from world.target import MovingTarget
 
 OUTCOMES = ("arrived", "collision", "out_of_bounds", "time_limit")
+CITY_CACHE = 64
+"""Cities of a pool kept built (their boxes; the scene is rebuilt from them at a change of city)."""
+SCENE_RENEW_EVERY = 100
+"""Changes of city after which the PyBullet client is replaced by a new one: removing bodies does not free
+their visual shapes (about 0.3 MB a city), so a fresh city every episode would grow without bound."""
 
 
 class UavCityEnv(ParallelEnv):
@@ -36,6 +51,11 @@ class UavCityEnv(ParallelEnv):
         self.config = config
         self.render_mode = render_mode
         self.city = city if city is not None else generate_city(config)
+        self.city_seed = config.city_seed
+        """Seed of the city flown now: ``city_seed``, or the draw of the episode from the ``city_seeds`` pool."""
+        self._pool = parse_city_seeds(config.city_seeds) if config.city_seeds else None
+        self._cities: dict[int, City] = {config.city_seed: self.city}
+        self._city_changes = 0
         self.possible_agents = [f"uav_{i}" for i in range(config.n_uavs)]
         self.agents: list[str] = []
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
@@ -69,9 +89,20 @@ class UavCityEnv(ParallelEnv):
             self._rng = np.random.default_rng(seed)
         elif self._rng is None:
             self._rng = np.random.default_rng(0)
-        jitter = self._rng.uniform(-1.0, 1.0, size=(self.config.n_uavs, 2)) * self.config.start_jitter_m
-        self.positions = np.array(self.config.starts, dtype=np.float64)
-        self.positions[:, :2] += jitter
+        if self._pool is not None:
+            self._use_city(self._pool.draw(self._rng))
+        if self.config.start_region:
+            self.positions = sample_starts(
+                self.config.start_region,
+                [float(s[2]) for s in self.config.starts],
+                self.config.start_separation_m,
+                self._clear_of_buildings,
+                self._rng,
+            )
+        else:
+            jitter = self._rng.uniform(-1.0, 1.0, size=(self.config.n_uavs, 2)) * self.config.start_jitter_m
+            self.positions = np.array(self.config.starts, dtype=np.float64)
+            self.positions[:, :2] += jitter
         self._target.reset(self._rng)
         self.agents = list(self.possible_agents)
         self.step_count = 0
@@ -209,6 +240,7 @@ class UavCityEnv(ParallelEnv):
             "distance_m": float(self.distances[i]),
             "path_length_m": float(self.path_lengths[i]),
             "step": self.step_count,
+            "city_seed": self.city_seed,
         }
 
     def _check_actions(self, actions: dict[str, Any], live: list[str]) -> dict[str, int]:
@@ -226,9 +258,31 @@ class UavCityEnv(ParallelEnv):
             raise ValueError(f"no action for live agent(s) {missing}: every live agent needs one (6 = hover)")
         return chosen
 
-    def _check_starts(self) -> None:
-        from world.motion import first_static_contact
+    def _use_city(self, seed: int) -> None:
+        """Fly city ``seed`` from now on (built once, then kept while the cache has room)."""
+        if seed == self.city_seed:
+            return
+        city = self._cities.get(seed)
+        if city is None:
+            city = generate_city(dataclasses.replace(self.config, city_seed=seed))
+            if len(self._cities) >= CITY_CACHE:
+                self._cities.pop(next(iter(self._cities)))
+            self._cities[seed] = city
+        self.city, self.city_seed = city, seed
+        self._city_changes += 1
+        if self._city_changes % SCENE_RENEW_EVERY == 0:
+            self._scene.close()
+            self._scene = Scene(self.config, city)
+        else:
+            self._scene.set_city(city)
 
+    def _clear_of_buildings(self, point: np.ndarray) -> bool:
+        radius = self.config.uav_radius_m + START_CLEARANCE_M
+        return first_static_contact(point, np.zeros(3), self.city, radius) is None
+
+    def _check_starts(self) -> None:
+        if self.config.start_region:
+            return  # drawn at each reset, clear of the city of that episode (world.pools.sample_starts)
         r = self.config.uav_radius_m
         starts = np.array(self.config.starts, dtype=np.float64)
         slack = np.sqrt(2.0) * self.config.start_jitter_m

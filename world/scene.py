@@ -71,8 +71,15 @@ class Scene:
         self._box(np.array([-margin, -margin, -0.2]), np.array([sx + margin, sy + margin, 0.0]), GROUND_RGBA)
         x0, y0, x1, y1 = city.target_zone
         self._box(np.array([x0, y0, 0.0]), np.array([x1, y1, 0.05]), ZONE_RGBA)
-        for lo, hi, rgb in zip(city.box_min, city.box_max, city.colours, strict=True):
-            self._box(lo, hi, (*rgb, 1.0))
+        self._buildings = [self._box(lo, hi, (*rgb, 1.0)) for lo, hi, rgb in
+                           zip(city.box_min, city.box_max, city.colours, strict=True)]
+
+    def set_city(self, city: City) -> None:
+        """Replace the buildings by another city's (same size and target zone: the ground and zone stay)."""
+        for body in self._buildings:
+            pb.removeBody(body, physicsClientId=self.client)
+        self._buildings = [self._box(lo, hi, (*rgb, 1.0)) for lo, hi, rgb in
+                           zip(city.box_min, city.box_max, city.colours, strict=True)]
 
     def _beacon_body(self) -> int:
         height = self.config.target_height_m

@@ -30,19 +30,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--log-every", type=int, help="steps between metrics rows and checkpoints (default 5000)")
     train.add_argument("--config", type=Path, help="TOML file of config fields, applied over the preset")
     train.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in this folder")
+    train.add_argument("--snapshot-every", type=int, default=0, metavar="N",
+                       help="keep the learners every N steps under RUN/snapshots/<step>/ (a multiple of "
+                       "--log-every; default 0: only the latest checkpoint is kept)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=_train)
 
     evaluate = subparsers.add_parser(
         "eval",
-        help="fly greedy episodes with a run's policies: success rate with its 95%% interval",
-        description="Greedy evaluation of a run's latest checkpoint: success rate (every UAV arrived) with its "
-        "95% Wilson interval, outcomes, collisions by kind, mean path length, and what the greedy values looked "
-        "like (mean Q, the chosen action's lead over the next one, C51 mass on the top atom of the support).",
+        help="fly greedy episodes with a run's or a policy folder's policies: success with its 95%% interval",
+        description="Greedy evaluation of a run's latest checkpoint, of a policy folder (the shipped ones under "
+        "agents/policies/<name>, or what `swarm export --all` wrote) or of a run's snapshot "
+        "(RUN/snapshots/<step>): success rate (every UAV arrived) with its 95% Wilson interval, per condition and "
+        "overall, outcomes, collisions by kind, mean path length, and what the greedy values looked like (mean Q, "
+        "the chosen action's lead over the next one, C51 mass on the top atom of the support). World overrides "
+        "try the policies where they never flew: other cities (--city-seeds), starts jittered further "
+        "(--start-jitter), another scenario.",
+        epilog="example: swarm eval agents/policies/generalist --scenario s1-wide --city-seeds 1000-1015 "
+        "--city-seeds 0-999 --episodes 200   (training cities, then held-out ones, each a condition)",
     )
-    evaluate.add_argument("run", type=Path, help="run folder")
-    evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly (default 100)")
-    evaluate.add_argument("--scenario", help="scenario to fly (default: the run's own)")
+    evaluate.add_argument("run", type=Path, metavar="SOURCE", help="run folder, policy folder or snapshot folder")
+    evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
+    evaluate.add_argument("--scenario", help="scenario to fly (default: the source's own)")
+    evaluate.add_argument("--city-seeds", action="append", default=None, metavar="POOL",
+                          help="fly cities drawn from POOL ('A-B', 'A,B,C' or 'fresh'), one draw per episode; "
+                          "repeat for several conditions, each reported on its own (held-out cities: 0-999)")
+    evaluate.add_argument("--start-jitter", type=float, default=None, metavar="M",
+                          help="jitter of the fixed starts along x and y, in m (scenarios without a start region)")
+    evaluate.add_argument("--max-steps", type=int, default=None, metavar="N",
+                          help="time limit of an episode, in steps (default: the scenario's)")
     evaluate.add_argument("--seed", type=int, help="seed of the evaluation episodes (default: one apart from training)")
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_eval)
@@ -89,7 +105,8 @@ def _train(args: argparse.Namespace) -> int:
             if args.steps < record["step"]:
                 raise ValueError(f"--steps {args.steps} is below the run's step {record['step']}")
             config = config.replace(steps=args.steps)
-        summary = train(config, args.resume, resume=True, progress=not args.no_progress)
+        summary = train(config, args.resume, resume=True, progress=not args.no_progress,
+                        snapshot_every=args.snapshot_every)
     else:
         if args.out is None:
             raise ValueError("--out RUN_FOLDER is required for a new run")
@@ -101,19 +118,35 @@ def _train(args: argparse.Namespace) -> int:
             config = load_config(args.config, **overrides)
         else:
             config = make_config(overrides.pop("algo", "c51-duel"), overrides.pop("preset", "cpu"), **overrides)
-        summary = train(config, args.out, progress=not args.no_progress)
+        summary = train(config, args.out, progress=not args.no_progress, snapshot_every=args.snapshot_every)
     print(json.dumps(summary, sort_keys=True))
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from training.evaluate import DEFAULT_EVAL_SEED, evaluate
+    from training.evaluate import DEFAULT_EVAL_SEED, evaluate, parse_condition
 
     seed = DEFAULT_EVAL_SEED if args.seed is None else args.seed
-    result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes} is out of range: at least 1")
+    conditions = [parse_condition(text) for text in args.city_seeds or []]
+    overrides = {}
+    if args.start_jitter is not None:
+        overrides["start_jitter_m"] = args.start_jitter
+    if args.max_steps is not None:
+        overrides["max_steps"] = args.max_steps
+    result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
+                      conditions=conditions, overrides=overrides)
     if args.json:
         print(json.dumps(result, sort_keys=True))
         return 0
+    print(f"policies:            {result['source']} ({result['source_kind']}) on {result['scenario']}"
+          + (f" with {_counts(result['overrides'])}" if result["overrides"] else ""))
+    if len(result["conditions"]) > 1 or result["conditions"][0]["overrides"]:
+        for condition in result["conditions"]:
+            c_low, c_high = condition["success_ci95"]
+            print(f"  {condition['condition']:28} success {condition['success_rate']:.3f}  "
+                  f"(95% interval {c_low:.3f} .. {c_high:.3f}, {condition['episodes']} episodes)")
     low, high = result["success_ci95"]
     print(f"episodes:            {result['episodes']}")
     print(f"success rate:        {result['success_rate']:.3f}  (95% interval {low:.3f} .. {high:.3f})")
