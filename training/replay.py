@@ -10,7 +10,14 @@ the slots but never link to each other, and a stream's chain is cut at every epi
 
 At an episode's end: a terminated step gets no successor (the return does not bootstrap); a truncated step
 links to one extra slot holding the real last frame, with no action, which is only ever a bootstrap frame.
-So memory per transition is one frame plus 22 bytes, and one more frame per truncated episode.
+A step flagged both terminated and truncated counts as terminated. A chain can also be cut (``cut``): the
+latest action's outcome was lost (a gap in the world's steps, an agent that rejoined), so that action is
+forgotten and its frame becomes the bootstrap frame of the step before, as at a truncation.
+
+Each slot also keeps its ``origin``: (world stream, episode, step) of the observation it holds, where the
+caller gives one (-1 otherwise), so a replay can be checked against a recording of the run.
+
+So memory per transition is one frame plus 46 bytes, and one more frame per truncated episode.
 """
 
 from __future__ import annotations
@@ -69,15 +76,19 @@ class ReplayBuffer:
         self.flags = np.zeros(capacity, dtype=np.uint8)
         self.serials = np.full(capacity, NO_SERIAL, dtype=np.int64)
         self.next_serials = np.full(capacity, NO_SERIAL, dtype=np.int64)
+        self.origins = np.full((capacity, 3), -1, dtype=np.int64)
+        """Per slot: (world stream, episode, step) of its frame, or -1s where the writer gave none."""
         self.write_count = 0
         """Frames written so far; the next frame gets this serial."""
         self.last_serial = [NO_SERIAL] * num_streams
         """Per stream: the serial of its latest frame in the current episode, or NO_SERIAL."""
+        self.previous_serial = [NO_SERIAL] * num_streams
+        """Per stream: the serial of the frame before its latest one in the chain, or NO_SERIAL (not saved)."""
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the buffer's arrays."""
-        arrays = (self.frames, self.actions, self.rewards, self.flags, self.serials, self.next_serials)
+        arrays = (self.frames, self.actions, self.rewards, self.flags, self.serials, self.next_serials, self.origins)
         return sum(a.nbytes for a in arrays)
 
     def __len__(self) -> int:
@@ -88,28 +99,64 @@ class ReplayBuffer:
         """Cut ``stream``'s chain: its next frame starts an episode. An action left without outcome is dropped."""
         self.last_serial[stream] = NO_SERIAL
 
-    def add(self, stream: int, frame: np.ndarray, action: int) -> None:
+    def add(self, stream: int, frame: np.ndarray, action: int, origin: tuple[int, int, int] | None = None) -> None:
         """Store ``frame`` as ``stream``'s next frame, with the ``action`` taken from it."""
         slot = self._write(stream, frame)
         self.actions[slot] = action
         self.flags[slot] = HAS_ACTION
+        if origin is not None:
+            self.origins[slot] = origin
 
     def add_final_frame(self, stream: int, frame: np.ndarray) -> None:
         """Store the last frame of a truncated episode: a bootstrap frame only, and the chain ends there."""
         self._write(stream, frame)
         self.last_serial[stream] = NO_SERIAL
 
-    def record_outcome(self, stream: int, reward: float, terminated: bool, truncated: bool) -> None:
-        """Complete ``stream``'s latest transition with the reward and episode flags that followed it."""
+    def record_outcome(
+        self, stream: int, reward: float, terminated: bool, truncated: bool, applied: int | None = None
+    ) -> None:
+        """Complete ``stream``'s latest transition with the reward and episode flags that followed it.
+
+        ``applied`` is the action the world actually applied, when known: it replaces the one stored (the
+        world hovers a UAV whose action came too late). Terminated wins over truncated: no bootstrap.
+        """
         serial = self.last_serial[stream]
         if serial == NO_SERIAL:
             raise ValueError(f"stream {stream} has no action waiting for an outcome")
+        truncated = truncated and not terminated
         slot = serial % self.capacity
         if self.serials[slot] == serial:
+            if applied is not None:
+                self.actions[slot] = applied
             self.rewards[slot] = reward
             self.flags[slot] |= COMPLETE | (TERMINATED if terminated else 0) | (TRUNCATED if truncated else 0)
         if terminated:
             self.last_serial[stream] = NO_SERIAL
+
+    def cut(self, stream: int) -> None:
+        """End ``stream``'s chain at its latest frame: the action taken there lost its outcome.
+
+        That action is forgotten (the slot keeps its frame, no action), and the step before it, if complete
+        and still stored, bootstraps from that frame as a truncated step does. Nothing is made up: every
+        stored reward is one the world gave.
+        """
+        serial = self.last_serial[stream]
+        if serial != NO_SERIAL:
+            slot = serial % self.capacity
+            if self.serials[slot] == serial and self.flags[slot] & HAS_ACTION and not self.flags[slot] & COMPLETE:
+                self.flags[slot] = 0
+                previous = self.previous_serial[stream]
+                before = previous % self.capacity
+                if (
+                    previous != NO_SERIAL
+                    and self.serials[before] == previous
+                    and self.next_serials[before] == serial
+                    and self.flags[before] & COMPLETE
+                    and not self.flags[before] & TERMINATED
+                ):
+                    self.flags[before] |= TRUNCATED
+        self.last_serial[stream] = NO_SERIAL
+        self.previous_serial[stream] = NO_SERIAL
 
     def _write(self, stream: int, frame: np.ndarray) -> int:
         if frame.shape != self.frame_shape or frame.dtype != np.uint8:
@@ -121,7 +168,9 @@ class ReplayBuffer:
         self.rewards[slot] = 0.0
         self.serials[slot] = serial
         self.next_serials[slot] = NO_SERIAL
+        self.origins[slot] = -1
         previous = self.last_serial[stream]
+        self.previous_serial[stream] = previous
         # The predecessor may be gone only in a ring smaller than one episode.
         if previous != NO_SERIAL and self.serials[previous % self.capacity] == previous:
             self.next_serials[previous % self.capacity] = serial
@@ -152,7 +201,7 @@ class ReplayBuffer:
             power *= self.gamma
             successor = self.next_serials[current]
             terminated = active & ((flags & TERMINATED) != 0)
-            truncated = active & ((flags & TRUNCATED) != 0)
+            truncated = active & ((flags & TRUNCATED) != 0) & ~terminated
             # A truncated step bootstraps from the real last frame, one step on.
             discounts = np.where(truncated, power, discounts)
             bootstrap = np.where(truncated, successor % cap, bootstrap)
@@ -208,6 +257,7 @@ class ReplayBuffer:
             "flags": self.flags.copy(),
             "serials": self.serials.copy(),
             "next_serials": self.next_serials.copy(),
+            "origins": self.origins.copy(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -218,6 +268,9 @@ class ReplayBuffer:
         self.last_serial = [int(s) for s in state["last_serial"]]
         for key in ("actions", "rewards", "flags", "serials", "next_serials"):
             getattr(self, key)[...] = np.asarray(state[key])
+        # Checkpoints written before origins were kept have none.
+        self.origins[...] = np.asarray(state["origins"]) if "origins" in state else -1
+        self.previous_serial = [NO_SERIAL] * self.num_streams
 
     def live_serials(self) -> tuple[int, int]:
         """The serial range [first, end) of the frames stored now."""

@@ -5,12 +5,17 @@ Binary messages (observations, actions), all little-endian::
     envelope  magic "SWRM" (4s) | version (B) | message type (B) | body length (I)     10 bytes
     crc32     CRC-32 of the envelope and the body (I)                                   4 bytes
     body      observation: stream (I) episode (I) step (I) sequence (Q) reward (d) flags (B)
-                           height (H) width (H) channels (B) run length (B) run step (Q)
+                           applied (B) height (H) width (H) channels (B) run length (B) run step (Q)
                            | run | frame (uint8, HWC)
               action:      stream (I) episode (I) step (I) sequence (Q) action (B) run length (B) | run
 
 ``stream`` is picked at random by a sender when it starts, so a receiver can tell a restarted sender,
 whose sequence numbers start again from zero, from a stale message of the current one.
+
+An observation's flags are terminated (0x01), truncated (0x02) and resent (0x04: the world sent this
+(episode, step) again, to an agent that rejoined; not a new step). ``applied`` is the action the world
+applied to the UAV at the previous step (hover when the agent's action did not come in time), or 255 where
+there is none: the first step of an episode, or a world that does not apply actions itself.
 
 Small messages (world status, events, poses, target, telemetry) are JSON objects
 ``{"schema": 1, "kind": ..., "run": ..., "body": {...}}``.
@@ -36,17 +41,20 @@ from swarm.fabric.actions import N_ACTIONS
 from swarm.fabric.keyspace import validate_run_name
 
 MAGIC = b"SWRM"
-VERSION = 2
+VERSION = 3
 JSON_SCHEMA = 1
 OBSERVATION_SHAPE = (84, 84, 3)
 
 _ENVELOPE = struct.Struct("<4sBBI")
 _CRC = struct.Struct("<I")
 _HEADER_SIZE = _ENVELOPE.size + _CRC.size
-_OBSERVATION = struct.Struct("<IIIQdBHHBBQ")
+_OBSERVATION = struct.Struct("<IIIQdBBHHBBQ")
 _ACTION = struct.Struct("<IIIQBB")
 _TERMINATED = 0x01
 _TRUNCATED = 0x02
+_RESENT = 0x04
+NO_ACTION = 255
+"""``applied`` on the wire when no action was applied at the previous step."""
 _U32 = 2**32
 _U64 = 2**64
 
@@ -97,6 +105,11 @@ class Observation:
     """uint8 array, height x width x channels; a decoded frame is a view of the message's buffer (no copy)."""
     run_step: int = 0
     """World steps taken in the run before this observation: the clock of the learners' schedules."""
+    applied: int | None = None
+    """The action the world applied to this UAV at the previous step; None at an episode's first step, or
+    where the world does not apply actions (its poses come from telemetry)."""
+    resent: bool = False
+    """A repeat of an (episode, step) already published, for an agent that rejoined: a resume, not a step."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,10 +169,20 @@ def encode_observation(msg: Observation) -> bytes:
     height, width, channels = frame.shape
     if height >= 2**16 or width >= 2**16 or channels >= 2**8:
         raise ValueError(f"frame shape {frame.shape} is too large for the format")
-    flags = (_TERMINATED if msg.terminated else 0) | (_TRUNCATED if msg.truncated else 0)
+    flags = (
+        (_TERMINATED if msg.terminated else 0) | (_TRUNCATED if msg.truncated else 0) | (_RESENT if msg.resent else 0)
+    )
     _check_uint("run_step", msg.run_step, _U64)
+    if msg.applied is None:
+        applied = NO_ACTION
+    else:
+        _check_uint("applied", msg.applied, N_ACTIONS)
+        if msg.step == 0:
+            raise ValueError("applied must be None at step 0: no action came before an episode's first frame")
+        applied = msg.applied
     fixed = _OBSERVATION.pack(
-        msg.stream, msg.episode, msg.step, msg.seq, msg.reward, flags, height, width, channels, len(run), msg.run_step
+        msg.stream, msg.episode, msg.step, msg.seq, msg.reward, flags, applied, height, width, channels, len(run),
+        msg.run_step,
     )
     # A contiguous frame is handed to the join as a buffer, so its pixels are copied exactly once.
     pixels = memoryview(np.ascontiguousarray(frame)).cast("B")
@@ -217,14 +240,17 @@ def decode_observation(
     body = _open(data, MessageType.OBSERVATION)
     if len(body) < _OBSERVATION.size:
         raise DecodeError(Fault.LENGTH, f"observation body of {len(body)} bytes is too short")
-    stream, episode, step, seq, reward, flags, height, width, channels, run_length, run_step = (
+    stream, episode, step, seq, reward, flags, applied, height, width, channels, run_length, run_step = (
         _OBSERVATION.unpack_from(body)
     )
     pixels = height * width * channels
     if len(body) != _OBSERVATION.size + run_length + pixels:
         raise DecodeError(Fault.LENGTH, f"body of {len(body)} bytes does not hold a {height}x{width}x{channels} frame")
-    if flags & ~(_TERMINATED | _TRUNCATED):
+    if flags & ~(_TERMINATED | _TRUNCATED | _RESENT):
         raise DecodeError(Fault.RANGE, f"unknown flags 0x{flags:02x}")
+    if applied != NO_ACTION and (applied >= N_ACTIONS or step == 0):
+        detail = f"applied action {applied} at step {step}: none, or [0, {N_ACTIONS}) after step 0"
+        raise DecodeError(Fault.RANGE, detail)
     if not math.isfinite(reward):
         raise DecodeError(Fault.RANGE, f"reward {reward} is not finite")
     if pixels == 0:
@@ -244,6 +270,8 @@ def decode_observation(
         truncated=bool(flags & _TRUNCATED),
         frame=frame.reshape(height, width, channels),
         run_step=run_step,
+        applied=None if applied == NO_ACTION else applied,
+        resent=bool(flags & _RESENT),
     )
 
 
@@ -323,10 +351,12 @@ class IntakeCounts:
     """Messages that did not decode, by Fault name."""
     restarts: int = 0
     """Times the sender's stream id changed after the first message: the sender was restarted."""
+    repeats: int = 0
+    """Messages for the (episode, step) of the last accepted one, dropped by an intake that takes each step once."""
 
     @property
     def dropped(self) -> int:
-        return self.stale + sum(self.malformed.values())
+        return self.stale + self.repeats + sum(self.malformed.values())
 
 
 class Intake(Generic[M]):
@@ -334,10 +364,15 @@ class Intake(Generic[M]):
 
     ``accept`` never raises on bad input, so it can run inside a Zenoh subscriber callback; it is
     thread-safe because Zenoh may call back from more than one thread.
+
+    With ``once_per_step``, a message for the same (episode, step) as the last accepted one is a repeat and
+    is dropped (counted under ``repeats``), whatever its stream: a world re-sending a frame, or a restarted
+    agent answering a step its previous process already answered, is acted on once.
     """
 
-    def __init__(self, decode: Callable[[Buffer], M]) -> None:
+    def __init__(self, decode: Callable[[Buffer], M], *, once_per_step: bool = False) -> None:
         self._decode = decode
+        self._once = once_per_step
         self._lock = threading.Lock()
         self._last: M | None = None
         self._counts = IntakeCounts()
@@ -352,6 +387,9 @@ class Intake(Generic[M]):
             return None
         with self._lock:
             last = self._last
+            if self._once and last is not None and (msg.episode, msg.step) == (last.episode, last.step):
+                self._counts.repeats += 1
+                return None
             if last is not None and msg.stream == last.stream:
                 if msg.seq <= last.seq or (msg.episode, msg.step) < (last.episode, last.step):
                     self._counts.stale += 1
@@ -381,16 +419,19 @@ class Intake(Generic[M]):
                 stale=self._counts.stale,
                 malformed=Counter(self._counts.malformed),
                 restarts=self._counts.restarts,
+                repeats=self._counts.repeats,
             )
 
 
-def observation_intake(run: str, frame_shape: tuple[int, int, int] | None = OBSERVATION_SHAPE) -> Intake[Observation]:
+def observation_intake(
+    run: str, frame_shape: tuple[int, int, int] | None = OBSERVATION_SHAPE, *, once_per_step: bool = False
+) -> Intake[Observation]:
     """An Intake for observations of ``run`` whose frames have ``frame_shape``."""
     validate_run_name(run)
-    return Intake(lambda data: decode_observation(data, run=run, frame_shape=frame_shape))
+    return Intake(lambda data: decode_observation(data, run=run, frame_shape=frame_shape), once_per_step=once_per_step)
 
 
-def action_intake(run: str, action_count: int = N_ACTIONS) -> Intake[Action]:
+def action_intake(run: str, action_count: int = N_ACTIONS, *, once_per_step: bool = False) -> Intake[Action]:
     """An Intake for actions of ``run`` in [0, action_count)."""
     validate_run_name(run)
-    return Intake(lambda data: decode_action(data, run=run, action_count=action_count))
+    return Intake(lambda data: decode_action(data, run=run, action_count=action_count), once_per_step=once_per_step)

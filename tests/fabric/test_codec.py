@@ -41,13 +41,40 @@ def reseal(data: bytes | bytearray) -> bytes:
 def test_observation_round_trip():
     msg = observation()
     data = codec.encode_observation(msg)
-    assert len(data) == 14 + 43 + len(RUN) + 84 * 84 * 3
+    assert len(data) == 14 + 44 + len(RUN) + 84 * 84 * 3
     back = codec.decode_observation(data, run=RUN, frame_shape=(84, 84, 3))
-    for name in ("run", "stream", "episode", "step", "seq", "reward", "terminated", "truncated", "run_step"):
+    fields = ("run", "stream", "episode", "step", "seq", "reward", "terminated", "truncated", "run_step", "applied",
+              "resent")
+    for name in fields:
         assert getattr(back, name) == getattr(msg, name)
     assert back.frame.dtype == np.uint8 and back.frame.shape == (84, 84, 3)
     np.testing.assert_array_equal(back.frame, msg.frame)
     assert not back.frame.flags.writeable  # a view of the received bytes, not a copy
+    assert back.applied is None and not back.resent
+
+
+def test_applied_action_and_resent_flag_round_trip():
+    back = codec.decode_observation(codec.encode_observation(observation(applied=6, resent=True)))
+    assert back.applied == 6 and back.resent and back.truncated and not back.terminated
+    back = codec.decode_observation(codec.encode_observation(observation(applied=0)))
+    assert back.applied == 0 and not back.resent
+    first = codec.decode_observation(codec.encode_observation(observation(step=0, applied=None, resent=True)))
+    assert first.applied is None and first.resent
+
+
+def test_applied_action_range_is_checked_both_ways():
+    for bad in (7, -1, 255, True):
+        with pytest.raises(ValueError):
+            codec.encode_observation(observation(applied=bad))
+    with pytest.raises(ValueError):
+        codec.encode_observation(observation(step=0, applied=2))  # nothing was applied before a first frame
+    data = codec.encode_observation(observation(applied=3))
+    out_of_range = bytearray(data)
+    out_of_range[14 + 29] = 7
+    assert fault_of(codec.decode_observation, reseal(out_of_range)) is Fault.RANGE
+    first = bytearray(codec.encode_observation(observation(step=0)))
+    first[14 + 29] = 2
+    assert fault_of(codec.decode_observation, reseal(first)) is Fault.RANGE
 
 
 def test_non_contiguous_and_other_shapes_encode():
@@ -150,19 +177,19 @@ def test_out_of_range_action_with_a_valid_crc():
 def test_body_checks_behind_a_valid_crc():
     data = codec.encode_observation(observation())
     flags = bytearray(data)
-    flags[14 + 28] = 0x04
+    flags[14 + 28] = 0x08
     assert fault_of(codec.decode_observation, reseal(flags)) is Fault.RANGE
     reward = bytearray(data)
     reward[14 + 20 : 14 + 28] = struct.pack("<d", float("nan"))
     assert fault_of(codec.decode_observation, reseal(reward)) is Fault.RANGE
     height = bytearray(data)
-    height[14 + 29 : 14 + 31] = struct.pack("<H", 83)
+    height[14 + 30 : 14 + 32] = struct.pack("<H", 83)
     assert fault_of(codec.decode_observation, reseal(height)) is Fault.LENGTH
     run = bytearray(data)
-    run[14 + 43] = 0xFF  # not UTF-8
+    run[14 + 44] = 0xFF  # not UTF-8
     assert fault_of(codec.decode_observation, reseal(run)) is Fault.RUN
     slash = bytearray(data)
-    slash[14 + 43] = ord("/")
+    slash[14 + 44] = ord("/")
     assert fault_of(codec.decode_observation, reseal(slash)) is Fault.RUN
 
 
@@ -229,6 +256,18 @@ def test_intake_drops_and_counts_stale_and_malformed():
     assert (counts.accepted, counts.stale, counts.restarts) == (3, 4, 0)
     assert counts.malformed == {"truncated": 2, "length": 1, "crc": 1, "run": 1}
     assert counts.dropped == 9
+
+
+def test_intake_once_per_step_drops_repeats_of_the_last_step_from_any_stream():
+    plain, once = codec.action_intake(RUN), codec.action_intake(RUN, once_per_step=True)
+    for intake in (plain, once):
+        assert intake.accept(codec.encode_action(action(seq=1, step=5))) is not None
+        intake.accept(codec.encode_action(action(seq=2, step=5)))  # the same sender, the same step again
+        intake.accept(codec.encode_action(action(stream=10, seq=0, step=5)))  # a restarted sender, the same step
+        assert intake.accept(codec.encode_action(action(stream=10, seq=1, step=6))) is not None
+    assert (plain.counts.accepted, plain.counts.repeats) == (4, 0)
+    assert (once.counts.accepted, once.counts.repeats, once.counts.stale) == (2, 2, 0)
+    assert once.counts.dropped == 2
 
 
 def test_intake_accepts_a_restarted_sender():

@@ -136,7 +136,7 @@ def test_memory_per_transition_is_one_frame_plus_bookkeeping():
     per_transition = replay.nbytes / replay.capacity
     assert replay.frames.nbytes == 50_000 * frame_bytes
     assert per_transition <= 1.1 * frame_bytes
-    assert per_transition == frame_bytes + 22
+    assert per_transition == frame_bytes + 22 + 24  # 24: the (stream, episode, step) origin of each frame
 
 
 def test_next_frame_is_not_a_second_copy():
