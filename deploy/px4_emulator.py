@@ -8,12 +8,17 @@ It runs in a thread (``Px4Emulator(config).start()`` ... ``stop()``) or in the f
   ``get_mavlink_navigation_mode`` sets for every auto and offboard mode, the only modes flown here), plus
   ``SAFETY_ARMED`` when armed; system status STANDBY, or ACTIVE when armed. It starts disarmed in Hold
   (AUTO.LOITER) on the ground.
-- ``LOCAL_POSITION_NED`` at ``position_hz`` (30 Hz or more).
+- ``LOCAL_POSITION_NED`` at ``position_hz`` (30 Hz or more); with ``local_position=False`` none at all and no
+  OFFBOARD, as a PX4 without a position estimate (classic HITL with no sensor simulator).
 - ``COMMAND_LONG`` (``mavlink_receiver.cpp`` then ``Commander.cpp``): a target other than its own system, or a
   component other than its own or 0, is acked FAILED; a command from its own system *and* component is ignored
   (no ack); every other command gets one ``COMMAND_ACK``:
-  ``DO_SET_MODE`` (param1 base mode, param2 main, param3 sub): OFFBOARD only after setpoints have streamed at more
-  than ``offboard_min_rate_hz`` for more than ``offboard_warmup_s`` (otherwise TEMPORARILY_REJECTED); AUTO.LOITER
+  ``DO_SET_MODE`` (param1 base mode, param2 main, param3 sub): OFFBOARD as PX4's commander allows it today
+  (``HealthAndArmingChecks/checks/offboardCheck.cpp``): as soon as an accepted setpoint is newer than
+  ``offboard_loss_s`` (``COM_OF_LOSS_T``) and the local position is valid, so one setpoint and then the switch at
+  once (MAVSDK's flow) is accepted; with ``offboard_warmup_s`` > 0, the stricter rule of older documentation
+  instead: setpoints at more than ``offboard_min_rate_hz`` for more than ``offboard_warmup_s``. Otherwise
+  TEMPORARILY_REJECTED. AUTO.LOITER
   and AUTO.LAND always; manual modes (no manual control here) and the other auto modes (no mission, no home
   logic here) TEMPORARILY_REJECTED; a main mode PX4 does not know is ACCEPTED and changes nothing, as PX4 does.
   ``COMPONENT_ARM_DISARM``: param1 rounded must be 1 (arm) or 0 (disarm), anything else is UNSUPPORTED; arming
@@ -31,8 +36,10 @@ It runs in a thread (``Px4Emulator(config).start()`` ... ``stop()``) or in the f
   (``COM_DISARM_LAND``) or ``disarm_preflight_s`` after arming if it never took off (``COM_DISARM_PRFLT``).
   Disarmed, it sits on the ground. Acceleration setpoints count as proof of life but are flown as a hold.
 
-Two test hooks: ``reject_next_commands(k)`` answers the next k commands TEMPORARILY_REJECTED without acting, and
-``set_silent(True)`` stops everything it sends, as a cut link looks from the other end.
+Test hooks: ``reject_next_commands(k)`` answers the next k commands TEMPORARILY_REJECTED without acting;
+``set_silent(True)`` stops everything it sends, as a cut link looks from the other end; ``set_deaf(True)`` drops
+everything it receives (a link cut the other way: in OFFBOARD, Hold follows after ``offboard_loss_s``);
+``force_mode(mode)`` switches mode as a pilot or a failsafe would.
 """
 
 from __future__ import annotations
@@ -132,8 +139,11 @@ class EmulatorConfig:
     """Seconds without a setpoint after which OFFBOARD gives way to Hold (PX4 ``COM_OF_LOSS_T``)."""
     offboard_min_rate_hz: float = 2.0
     """Setpoint rate below which the stream does not count as alive for entering OFFBOARD."""
-    offboard_warmup_s: float = 1.0
-    """How long the stream must have been alive before OFFBOARD is accepted."""
+    offboard_warmup_s: float = 0.0
+    """0: OFFBOARD is accepted once a setpoint is newer than ``offboard_loss_s`` (PX4's commander today). More than
+    0: the strict rule of older documentation, the stream alive (above ``offboard_min_rate_hz``) for this long."""
+    local_position: bool = True
+    """Whether it has a position estimate: False sends no LOCAL_POSITION_NED and refuses OFFBOARD."""
     disarm_land_s: float = 2.0
     """Seconds on the ground after a flight before it disarms (PX4 ``COM_DISARM_LAND``)."""
     disarm_preflight_s: float = 10.0
@@ -155,6 +165,8 @@ class EmulatorConfig:
         if self.position_hz < 30:
             raise ValueError(f"position_hz={self.position_hz!r} is out of range: 30 Hz or more is allowed")
         check_int("reject_commands", self.reject_commands, 0, 1_000_000)
+        if not isinstance(self.local_position, bool):
+            raise ValueError(f"local_position={self.local_position!r} is malformed: true or false is allowed")
 
     @classmethod
     def from_toml(cls, path: str | Path, **overrides: Any) -> EmulatorConfig:
@@ -213,6 +225,7 @@ class Px4Emulator:
         self._landed_since: float | None = None
         self._reject_left = config.reject_commands
         self._silent = False
+        self._deaf = False
         self._counters = dict.fromkeys(COUNTERS, 0)
         self._commands: list[tuple[int, int]] = []
         self._peers: dict[tuple[int, int], tuple[int, int]] = {}
@@ -244,7 +257,8 @@ class Px4Emulator:
                     if msg is None:
                         break
                     with self._lock:
-                        self._handle(msg, time.monotonic())
+                        if not self._deaf:
+                            self._handle(msg, time.monotonic())
                 now = time.monotonic()
                 with self._lock:
                     self._advance(now - last, now)
@@ -282,6 +296,16 @@ class Px4Emulator:
         """Stop (True) or resume (False) everything the vehicle sends; it keeps listening and flying."""
         with self._lock:
             self._silent = bool(silent)
+
+    def set_deaf(self, deaf: bool) -> None:
+        """Drop (True) or read again (False) everything the vehicle receives; it keeps sending and flying."""
+        with self._lock:
+            self._deaf = bool(deaf)
+
+    def force_mode(self, mode: Px4Mode) -> None:
+        """Switch to ``mode`` at once, as an RC switch or a failsafe does (no command, no ack)."""
+        with self._lock:
+            self._enter(mode)
 
     def snapshot(self) -> EmulatorState:
         with self._lock:
@@ -414,8 +438,10 @@ class Px4Emulator:
         return MAV.MAV_RESULT_ACCEPTED
 
     def _offboard_available(self, now: float) -> bool:
-        if self._last_stream_at is None or self._stream_since is None:
+        if self._last_stream_at is None or self._stream_since is None or not self.config.local_position:
             return False
+        if self.config.offboard_warmup_s == 0:
+            return now - self._last_stream_at <= self.config.offboard_loss_s
         alive = now - self._last_stream_at <= 1.0 / self.config.offboard_min_rate_hz
         return alive and now - self._stream_since > self.config.offboard_warmup_s
 
@@ -516,7 +542,7 @@ class Px4Emulator:
         )
 
     def _send_position(self, now: float) -> None:
-        if self._silent:
+        if self._silent or not self.config.local_position:
             return
         self._conn.mav.local_position_ned_send(px4.time_boot_ms(self._boot, now), *self._position, *self._velocity)
 

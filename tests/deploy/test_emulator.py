@@ -35,8 +35,33 @@ def test_heartbeat_and_position_stream_look_like_px4(vehicle, client):
     assert (stamps[-1] - stamps[0]) / 30 <= 1000 / 30, "LOCAL_POSITION_NED comes slower than 30 Hz"
 
 
-def test_offboard_needs_more_than_a_second_of_setpoints_above_2_hz(vehicle, client):
-    emulator, port = vehicle()  # PX4's defaults: 1 s of stream at more than 2 Hz
+def test_offboard_is_accepted_once_a_setpoint_is_recent_as_px4_commander_does(vehicle, client):
+    # offboardCheck.cpp: an offboard setpoint newer than COM_OF_LOSS_T (1 s) and a valid local position suffice.
+    emulator, port = vehicle()
+    gcs = client(port)
+    assert gcs.set_mode(OFFBOARD.main) == TEMPORARILY_REJECTED  # no setpoint yet
+    gcs.setpoint((0.0, 0.0, -2.0))
+    assert gcs.set_mode(OFFBOARD.main) == ACCEPTED  # one setpoint, then the switch at once (MAVSDK's flow)
+    assert emulator.snapshot().mode == OFFBOARD
+
+
+def test_offboard_is_refused_once_the_last_setpoint_is_older_than_com_of_loss_t(vehicle, client):
+    _, port = vehicle(offboard_loss_s=0.3)
+    gcs = client(port)
+    gcs.setpoint()
+    gcs.stream(0.5, hz=1.0)  # reads for 0.5 s after one setpoint: it is now 0.5 s old
+    assert gcs.set_mode(OFFBOARD.main) == TEMPORARILY_REJECTED
+
+
+def test_offboard_needs_a_local_position(vehicle, client):
+    _, port = vehicle(local_position=False)
+    gcs = client(port)
+    gcs.stream(0.3, hz=10)
+    assert gcs.set_mode(OFFBOARD.main) == TEMPORARILY_REJECTED
+
+
+def test_strict_legacy_rule_needs_more_than_a_second_of_setpoints_above_2_hz(vehicle, client):
+    emulator, port = vehicle(offboard_warmup_s=1.0)  # older documentation: 1 s of stream at more than 2 Hz
     gcs = client(port)
     assert gcs.set_mode(OFFBOARD.main) == TEMPORARILY_REJECTED
     gcs.stream(0.5, hz=10)
