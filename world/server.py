@@ -392,7 +392,8 @@ class WorldServer:
                 stats.successes += int(success)
                 publish_json("events", {"event": "episode_end", "episode": env.episode, "steps": env.step_count,
                                         "success": success, "outcomes": dict(outcomes),
-                                        "reward": float(sum(episode_rewards.values()))})
+                                        "reward": float(sum(episode_rewards.values())),
+                                        "city_seed": int(env.city_seed)})
                 if self._done():
                     break
                 observations, _ = env.reset(seed=episode_seed(cfg.seed, env.episode + 1))
@@ -450,6 +451,7 @@ def _poses(env: UavCityEnv, acted: list[str]) -> dict[str, Any]:
     return {
         "episode": env.episode,
         "step": env.step_count,
+        "city_seed": int(env.city_seed),
         "uavs": {agent: [float(v) for v in env.positions[i]] for i, agent in enumerate(env.possible_agents)
                  if agent in acted},
     }

@@ -199,6 +199,8 @@ class SessionRecorder:
         self._world_config: dict[str, Any] | None = None
         self._episode = 0
         """Episode of the last observation."""
+        self._city_seed: int | None = None
+        """City of the latest poses, for worlds that draw a city per episode (None: the config's own)."""
         self._city_episode: int | None = None
         """Episode during which the city was last written."""
         from swarm.fabric.actions import ACTION_NAMES
@@ -395,6 +397,11 @@ class SessionRecorder:
             self.sequences.see(key, stream, seq)
         try:
             if topic == "poses":
+                city_seed = body.get("city_seed")
+                if isinstance(city_seed, int) and not isinstance(city_seed, bool) and city_seed != self._city_seed:
+                    # a world that draws its city per episode (a pool): the scene follows the city flown
+                    self._city_seed = city_seed
+                    self._write_city(t)
                 for name, position in body["uavs"].items():
                     uav = int(name.removeprefix("uav_"))
                     transform = foxglove.frame_transform(foxglove.uav_frame(uav), position, t)
@@ -440,6 +447,8 @@ class SessionRecorder:
 
         try:
             config = WorldConfig().replace(**self._world_config)
+            if self._city_seed is not None:
+                config = config.replace(city_seed=self._city_seed)
         except (TypeError, ValueError) as exc:
             self._note(CITY_TOPIC, f"world config not usable for the city: {exc}", t)
             return

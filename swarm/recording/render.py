@@ -108,6 +108,8 @@ class _Step:
     target_trail: list = dataclasses.field(default_factory=list)
     ends: dict[int, dict[str, Any]] = dataclasses.field(default_factory=dict)
     """The episode_end event of each episode that ended so far."""
+    cities: dict[int, int] = dataclasses.field(default_factory=dict)
+    """Episode -> the city it flew, where the world's poses say (worlds that draw a city per episode)."""
     undecodable: int = 0
     """Recorded observations this software's codec cannot decode (their camera panel stays as it was)."""
 
@@ -156,6 +158,8 @@ def _steps(path: Path, run: str, state: _Step) -> Iterator[_Step]:
         try:
             if name == "poses":
                 state.start_episode(body["episode"])
+                if isinstance(body.get("city_seed"), int):
+                    state.cities[body["episode"]] = body["city_seed"]
                 for agent, position in body["uavs"].items():
                     state.trails.setdefault(int(agent.removeprefix("uav_")), []).append(_xy(position))
             elif name == "events" and body.get("event") == "uav_done":
@@ -205,8 +209,12 @@ def write_video(path: Path, out: Path, *, fps: float = 10.0, scale: int = 4) -> 
     blank = np.zeros((side, side, 3), dtype=np.uint8)
     frames = 0
     state = _Step()
+    canvas_city = config.city_seed
     try:
         for _ in _steps(path, meta["run"], state):
+            city = state.cities.get(state.episode, canvas_city)
+            if city != canvas_city:  # a world that draws a city per episode: the map follows
+                canvas, canvas_city = MapCanvas(generate_city(config.replace(city_seed=city)), side), city
             panels = []
             for i in range(n):
                 frame = state.frames.get(i)
@@ -252,6 +260,8 @@ class EpisodePaths:
     """(steps, 2) target positions."""
     end: dict[str, Any] | None
     """The episode_end event (success, outcomes, steps), or None if the recording stops before the end."""
+    city_seed: int | None = None
+    """The city the episode flew, where the recording says (None: the recorded config's ``city_seed``)."""
 
     @property
     def verdict(self) -> str:
@@ -267,9 +277,11 @@ def episode_paths(path: Path, *, episode: int | None = None) -> EpisodePaths:
     trails: dict[int, dict[int, list]] = {}
     targets: dict[int, list] = {}
     ends: dict[int, dict[str, Any]] = {}
+    cities: dict[int, int] = {}
     for state in _steps(path, meta["run"], _Step()):
         # References, not copies: the generator starts new containers for each episode.
         trails[state.episode], targets[state.episode], ends = state.trails, state.target_trail, state.ends
+        cities = state.cities
     trails = {k: v for k, v in trails.items() if v}
     if not trails:
         raise ValueError(f"{path} holds no UAV poses: no trails to draw")
@@ -284,6 +296,7 @@ def episode_paths(path: Path, *, episode: int | None = None) -> EpisodePaths:
         trails={i: np.array(points) for i, points in sorted(trails[episode].items())},
         target=np.array(targets[episode]),
         end=ends.get(episode),
+        city_seed=cities.get(episode),
     )
 
 
@@ -323,12 +336,20 @@ def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> d
 
     paths = episode_paths(path, episode=episode)
     config = recorded_world_config(path)
+    if paths.city_seed is not None:
+        config = config.replace(city_seed=paths.city_seed)
+    # Where each UAV took off this episode (drawn per episode with a start region), else the configured starts.
+    starts = np.array(config.starts, dtype=np.float64)
+    for i, points in paths.trails.items():
+        if i < len(starts) and len(points):
+            starts[i, :2] = points[0]
     end = paths.end
     outcomes = "" if end is None else ", ".join(f"{k}={v}" for k, v in sorted(end.get("outcomes", {}).items()))
-    title = f"run {paths.run} episode {paths.episode}: {paths.verdict}" + (f"\n{outcomes}" if outcomes else "")
+    city = f" (city {paths.city_seed})" if paths.city_seed is not None else ""
+    title = f"run {paths.run} episode {paths.episode}{city}: {paths.verdict}" + (f"\n{outcomes}" if outcomes else "")
     draw_map(
         generate_city(config),
-        np.array(config.starts),
+        starts,
         paths.target[-1],
         out,
         title,

@@ -170,6 +170,7 @@ WORLD_SCHEMAS = {
             "outcome": _STR,
             "outcomes": {"type": "object"},
             "success": _BOOL,
+            "city_seed": _INT,
             "reward": _NUM,
             "path_length_m": _NUM,
             "scenario": _STR,
@@ -185,6 +186,7 @@ WORLD_SCHEMAS = {
         {
             "episode": _INT,
             "step": _INT,
+            "city_seed": _INT,
             "uavs": {"type": "object", "additionalProperties": {"type": "array"}},
             **_COUNTERS,
         },

@@ -70,10 +70,12 @@ class Traffic:
 
 
 def synthetic_episodes(
-    run: str, n_uavs: int, steps: int, episodes: int = 1, world_config: dict | None = None
+    run: str, n_uavs: int, steps: int, episodes: int = 1, world_config: dict | None = None,
+    cities: dict[int, int] | None = None,
 ) -> Iterator[tuple[str, bytes]]:
     """(key, payload) of a lockstep run as the world and the agents send it: world_start, then per step the
-    observations, the actions, poses and target; uav_done and episode_end at the end of each episode."""
+    observations, the actions, poses and target; uav_done and episode_end at the end of each episode.
+    ``cities``: episode -> city seed, said in the poses as a world with a pool of cities does."""
     world_seq: dict[str, int] = {}
     obs_seq = dict.fromkeys(range(n_uavs), 0)
     action_seq = dict.fromkeys(range(n_uavs), 0)
@@ -118,6 +120,7 @@ def synthetic_episodes(
                     "episode": episode,
                     "step": step,
                     "uavs": {f"uav_{i}": [4.0 + 3.0 * step, 8.0 + 8.0 * i, 8.0] for i in range(n_uavs)},
+                    **({"city_seed": cities[episode]} if cities else {}),
                 },
             )
             yield world("target", {"episode": episode, "step": step, "xy": [42.0, 6.0 + 0.5 * step]})
