@@ -1,8 +1,11 @@
 """UAV kinematics: discrete moves, checked along their whole segment against the city and each other.
 
 A move is a straight segment travelled during one step. A UAV is a sphere of radius r. It stops at the
-first contact with an inflated building box, the ground, the ceiling, the city's edge or another UAV
-(both moving at once), so nothing can be passed through, however thin, whatever the step length.
+first contact with a building, the ground, the ceiling, the city's edge or another UAV (both moving at
+once), so nothing can be passed through, however thin, whatever the step length. Contact with a building
+is exact: the first time the sphere's centre comes within r of the box (the capsule swept by the sphere
+touches it), so a UAV may pass a roof's edge or a corner closer than r along each axis, as long as its
+distance to the edge stays above r.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ class Contact:
 def first_static_contact(p0: np.ndarray, d: np.ndarray, city: City, radius: float) -> Contact | None:
     """Earliest contact of the sphere moving from p0 by d with buildings, ground, ceiling or the city's edge."""
     best: Contact | None = None
-    t_building, index = _first_box_hit(p0, d, city.box_min - radius, city.box_max + radius)
+    t_building, index = first_sphere_box_contact(p0, d, city.box_min, city.box_max, radius)
     if t_building is not None:
         best = Contact(t_building, "building", f"{index}:{city.kinds[index]}")
     candidates = []
@@ -60,10 +63,36 @@ def first_static_contact(p0: np.ndarray, d: np.ndarray, city: City, radius: floa
     return best
 
 
-def _first_box_hit(p0: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float | None, int]:
-    """Slab test of one segment against M boxes at once: the earliest entry time in 0..1 and its box."""
-    if len(lo) == 0:
+def first_sphere_box_contact(
+    p0: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float
+) -> tuple[float | None, int]:
+    """Earliest time in 0..1 at which a sphere of ``radius`` moving from p0 by d touches one of M boxes
+    (lo, hi: (M, 3) corners), and that box; (None, -1) if it touches none.
+
+    The sphere touches a box when its centre enters the box grown by r with rounded edges and corners
+    (the points within r of the box). The slab test against the box grown by r finds every box that can
+    be touched, and is exact where the centre enters through a face; an entry into the grown box's edge
+    or corner region is refined against the rounded shape: the box grown along one axis at a time, the
+    cylinders of radius r around its 12 edges and the spheres around its 8 corners.
+    """
+    t_enter, hit = _box_entries(p0, d, lo - radius, hi + radius)
+    if not hit.any():
         return None, -1
+    enter = np.where(hit, np.maximum(t_enter, 0.0), np.inf)
+    at = p0 + enter[hit, None] * d
+    outside = ((at < lo[hit] - 1e-12) | (at > hi[hit] + 1e-12)).sum(axis=1)
+    corner = outside >= 2
+    if corner.any():
+        rows = np.flatnonzero(hit)[corner]
+        enter[rows] = _rounded_box_entries(p0, d, lo[rows], hi[rows], radius)
+    index = int(np.argmin(enter))
+    if not np.isfinite(enter[index]):
+        return None, -1
+    return float(enter[index]), index
+
+
+def _box_entries(p0: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slab test of one segment against M boxes: each box's entry time and whether the segment meets it in 0..1."""
     with np.errstate(divide="ignore", invalid="ignore"):
         t1 = (lo - p0) / d
         t2 = (hi - p0) / d
@@ -74,14 +103,48 @@ def _first_box_hit(p0: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray
     # An axis the segment does not move along either always overlaps (inside the slab) or never does.
     t_near = np.where(still, np.where(inside, -np.inf, np.inf), t_near)
     t_far = np.where(still, np.where(inside, np.inf, -np.inf), t_far)
-    enter = t_near.max(axis=1)
-    leave = t_far.min(axis=1)
-    hit = (enter <= leave) & (leave >= 0.0) & (enter <= 1.0)
-    if not hit.any():
-        return None, -1
-    enter = np.where(hit, np.maximum(enter, 0.0), np.inf)
-    index = int(np.argmin(enter))
-    return float(enter[index]), index
+    enter = t_near.max(axis=-1)
+    leave = t_far.min(axis=-1)
+    return enter, (enter <= leave) & (leave >= 0.0) & (enter <= 1.0)
+
+
+def _rounded_box_entries(p0: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: float) -> np.ndarray:
+    """(K,) first time in 0..1 at which the segment comes within r of each of K boxes (inf: never)."""
+    best = np.full(len(lo), np.inf)
+    for axis in range(3):
+        # The face slabs: the box grown by r along one axis only.
+        grow = np.zeros(3)
+        grow[axis] = r
+        enter, hit = _box_entries(p0, d, lo - grow, hi + grow)
+        best = np.minimum(best, np.where(hit, np.maximum(enter, 0.0), np.inf))
+    corners = np.stack([lo, hi])  # (2, K, 3)
+    for axis in range(3):
+        # The edges along ``axis``: cylinders of radius r around the 4 lines at the other axes' corners.
+        a, b = [k for k in range(3) if k != axis]
+        for ia, ib in itertools.product((0, 1), repeat=2):
+            ca, cb = corners[ia, :, a], corners[ib, :, b]
+            t = _first_within(np.stack([p0[a] - ca, p0[b] - cb], axis=-1), np.array([d[a], d[b]]), r)
+            along = p0[axis] + np.where(np.isfinite(t), t, 0.0) * d[axis]
+            ok = np.isfinite(t) & (along >= lo[:, axis]) & (along <= hi[:, axis])
+            best = np.minimum(best, np.where(ok, t, np.inf))
+    for pick in itertools.product((0, 1), repeat=3):
+        corner = np.stack([corners[pick[k], :, k] for k in range(3)], axis=-1)
+        best = np.minimum(best, _first_within(p0 - corner, d, r))
+    return best
+
+
+def _first_within(rel: np.ndarray, v: np.ndarray, r: float) -> np.ndarray:
+    """(K,) first time in 0..1 at which rel + t v (rel: (K, n), v: (n,)) has length <= r (inf: never)."""
+    c = (rel * rel).sum(axis=-1) - r * r
+    a = float(v @ v)
+    b = 2.0 * (rel @ v)
+    if a == 0.0:
+        return np.where(c <= 0.0, 0.0, np.inf)
+    disc = b * b - 4.0 * a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / (2.0 * a)
+    ok = (disc >= 0.0) & (t <= 1.0) & (t + np.sqrt(np.maximum(disc, 0.0)) / a >= 0.0)
+    return np.where(c <= 0.0, 0.0, np.where(ok, np.maximum(t, 0.0), np.inf))
 
 
 def _earliest_pair_contact(
