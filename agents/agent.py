@@ -4,6 +4,13 @@ It connects as role ``uav<I>``, whose router grant is its own observation and ac
 else, so it has no way to reach another UAV. In train mode it runs the same `UavStream.step` as the
 in-process trainer, in the same order, so a lockstep run over Zenoh gives the same actions.
 
+Each (episode, step) is acted on once: a repeat of the last one (the world re-sending a frame) is dropped
+by the intake. A frame that does not follow the last one handled (a step was lost, or the world re-sent
+the current frame to this agent after it rejoined) is a resume: the pending action's outcome is unknown,
+so the chain ends there (``UavStream.cut``) and a new one starts, within the episode. The learner stores
+the action the world says it applied (hover for an action that came too late), not the one it chose.
+Checkpoints are taken after the action has gone out and written on a thread of their own.
+
 The shared-policy baseline (``central``) is the one exception: one process, role ``central``, reads
 every UAV's observations and answers for each of them with one learner, in UAV order per step.
 """
@@ -86,6 +93,10 @@ class AgentStats:
     episodes: int = 0
     dropped: int = 0
     restarts_seen: int = 0
+    repeats: int = 0
+    """Observations of an (episode, step) already handled (dropped)."""
+    resumes: int = 0
+    """Frames that did not follow the last one handled (a lost step, a re-sent frame): a new chain began."""
 
 
 class Policy:
@@ -101,6 +112,8 @@ class Policy:
         self._checkpoint = cfg.checkpoint_dir / cfg.role / "learner.pt"
         self._since_checkpoint = 0
         self._segments: list[list] = []
+        self._writer = None
+        self.resumes = 0
         if cfg.mode == "train":
             from training.config import load_config
             from training.learner import Learner
@@ -116,7 +129,9 @@ class Policy:
             configure_torch(1)
             self._greedy = load_greedy_policy(cfg.policy)
             self.resumed = False
-        self._fresh = [True] * max(1, len(self.streams))
+        self._last_key: list[tuple[int, int, int] | None] = [None] * max(1, len(self.streams))
+        """Per slot: (world stream, episode, step) of the last observation handled."""
+        self._seen = [False] * len(self._last_key)
 
     def _resume(self) -> bool:
         from training.checkpoint import load_learner
@@ -127,35 +142,76 @@ class Policy:
         return True
 
     def act(
-        self, slot: int, frame: np.ndarray, reward: float, terminated: bool, truncated: bool, first: bool, run_step: int
+        self,
+        slot: int,
+        frame: np.ndarray,
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        first: bool,
+        run_step: int,
+        *,
+        key: tuple[int, int, int] | None = None,
+        applied: int | None = None,
+        resent: bool = False,
     ) -> int | None:
-        """The action for one UAV's observation, or None once its episode is over."""
+        """The action for one UAV's observation, or None once its episode is over.
+
+        ``key`` is the observation's (world stream, episode, step), ``applied`` the action the world says it
+        applied at the previous step, ``resent`` whether the world marked the frame as sent again.
+        """
         if self._greedy is not None:
             return None if (terminated or truncated) else self._greedy(frame)
         stream = self.streams[slot]
-        if not first and (self._fresh[slot] or not stream.in_episode):
-            # Joined mid-episode (a restart): the pending transition is lost; start a new window here.
-            if terminated or truncated:
-                return None
-            first = True
-        self._fresh[slot] = False
-        action = stream.step(frame, reward, terminated, truncated, first, env_step=run_step)
+        last, self._last_key[slot] = self._last_key[slot], key
+        seen, self._seen[slot] = self._seen[slot], True
+        if not first:
+            if key is None or last is None:
+                follows = seen and key is None
+            else:
+                follows = key[:2] == last[:2] and key[2] == last[2] + 1
+            if resent or not follows or not stream.in_episode:
+                # A resume (a restart, a lost step, a re-sent frame): the pending action's outcome is unknown.
+                if stream.in_episode:
+                    stream.cut()
+                self.resumes += 1
+                if terminated or truncated:
+                    return None
+                first = True
+        action = stream.step(
+            frame, reward, terminated, truncated, first, env_step=run_step, applied=applied, origin=key
+        )
         self._since_checkpoint += 1
-        if self._since_checkpoint >= self.cfg.checkpoint_every:
-            self.save()
         return action
 
-    def save(self) -> None:
-        """Checkpoint the learner (networks, optimiser, generators, replay) atomically; fly mode saves nothing."""
+    def after_action(self) -> None:
+        """Called once the action is out: take a checkpoint if one is due (written on the writer thread)."""
+        if self.learner is not None and self._since_checkpoint >= self.cfg.checkpoint_every:
+            self.save(wait=False)
+
+    def save(self, wait: bool = True) -> None:
+        """Checkpoint the learner (networks, optimiser, generators, replay) atomically; fly mode saves nothing.
+
+        The snapshot is taken now; with ``wait=False`` the writer thread writes it while the agent goes on.
+        """
         if self.learner is None:
             return
-        from training.checkpoint import save_learner
+        from training.checkpoint import CheckpointWriter, snapshot_learner
 
-        self._segments = save_learner(
-            self.learner, self._checkpoint, run_dir=self._checkpoint.parent, frames_dir=Path("replay"),
-            segments=self._segments,
-        )
+        if self._writer is None:
+            self._writer = CheckpointWriter(self._checkpoint, self._checkpoint.parent)
+        snapshot = snapshot_learner(self.learner, frames_dir=Path("replay"), segments=self._segments)
+        self._segments = snapshot.segments
         self._since_checkpoint = 0
+        self._writer.submit(snapshot)
+        if wait:
+            self._writer.flush()
+
+    def close(self) -> None:
+        """Write the final checkpoint and stop the writer thread."""
+        self.save(wait=True)
+        if self._writer is not None:
+            self._writer.close()
 
 
 def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:
@@ -221,7 +277,7 @@ class Agent:
         stream_id = codec.new_stream_id()
         seq = 0
         with open_session(cfg.role, cfg.run, list(cfg.connect), cfg.creds_dir) as session:
-            intakes = {i: codec.observation_intake(cfg.run) for i in uavs}
+            intakes = {i: codec.observation_intake(cfg.run, once_per_step=True) for i in uavs}
             subs = [
                 session.declare_subscriber(
                     keyspace.obs_key(cfg.run, i), intakes[i].callback(lambda m, i=i: self._inbox.put((i, m)))
@@ -244,7 +300,9 @@ class Agent:
             finally:
                 self.stats.dropped = sum(intake.counts.dropped for intake in intakes.values())
                 self.stats.restarts_seen = sum(intake.counts.restarts for intake in intakes.values())
-                self.policy.save()
+                self.stats.repeats = sum(intake.counts.repeats for intake in intakes.values())
+                self.stats.resumes = self.policy.resumes
+                self.policy.close()
                 for token in tokens:
                     token.undeclare()
                 for sub in subs:
@@ -277,7 +335,8 @@ class Agent:
                     self.stats.episodes += 1
                 frame = np.array(msg.frame)  # the decoded frame is a read-only view of the message
                 action = self.policy.act(
-                    slots[uav], frame, msg.reward, msg.terminated, msg.truncated, first, msg.run_step
+                    slots[uav], frame, msg.reward, msg.terminated, msg.truncated, first, msg.run_step,
+                    key=(msg.stream, msg.episode, msg.step), applied=msg.applied, resent=msg.resent,
                 )
                 gather.answered(uav, msg, action is not None)
                 if action is None:
@@ -288,6 +347,7 @@ class Agent:
                     codec.encode_action(codec.Action(cfg.run, stream_id, msg.episode, msg.step, seq, action))
                 )
                 self.stats.actions += 1
+                self.policy.after_action()
 
 
 class StepGather:

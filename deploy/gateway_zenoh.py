@@ -2,7 +2,9 @@
 ``swarm/<run>/uav/<i>/telemetry``, as the router identity ``gateway<i>`` (which may do nothing else).
 
 Actions are decoded by the project's codec (``swarm.fabric.codec.action_intake``): malformed and stale messages are
-dropped and counted there, out-of-range ones by the Gateway. Telemetry is a JSON message of kind ``telemetry``
+dropped and counted there, out-of-range ones by the Gateway. Each (episode, step) moves the vehicle once: a
+repeat of the last step's action (sent again, or sent by a restarted agent for the step its previous process
+already answered) is dropped and counted under ``repeats``. Telemetry is a JSON message of kind ``telemetry``
 whose body is ``Telemetry.to_dict()`` plus the intake's counts under ``action_intake``.
 """
 
@@ -37,7 +39,7 @@ def run_gateway(
     FileNotFoundError or ValueError for missing or bad credentials. Returns the last telemetry.
     """
     uav = config.uav
-    intake = action_intake(run)
+    intake = action_intake(run, once_per_step=True)
     with (
         open_session(gateway_role(uav), run, connect, creds_dir) as session,
         session.declare_publisher(telemetry_key(run, uav)) as publisher,
@@ -70,5 +72,6 @@ def telemetry_body(telemetry: Telemetry, intake: Intake[Action]) -> dict[str, An
             "stale": counts.stale,
             "malformed": dict(counts.malformed),
             "restarts": counts.restarts,
+            "repeats": counts.repeats,
         },
     }

@@ -5,15 +5,24 @@ replay's frames in compressed segment files, each holding the frames written bet
 A full replay is about 1 GB of frames per learner; writing only the new segment keeps a checkpoint to the
 frames of one log interval (frames of the city compress about 50x). A segment is deleted once the ring has
 overwritten all of its frames and no checkpoint lists it.
+
+A checkpoint can also be taken in two parts: ``snapshot_learner`` copies what is to be saved (fast: the
+networks, the bookkeeping, the frames new since the last checkpoint), and ``write_snapshot`` compresses and
+writes it (slow), which ``CheckpointWriter`` does on its own thread, in order, so that an agent's next
+action does not wait for it.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import os
+import queue
+import threading
 import uuid
 import zipfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +49,54 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
+@dataclass
+class LearnerSnapshot:
+    """A learner's checkpoint as taken at one moment, not yet written."""
+
+    state: dict
+    frames: np.ndarray | None
+    """The replay frames saved by no earlier checkpoint (a copy), or None."""
+    frames_name: Path | None
+    """Their segment file, relative to the run folder."""
+    segments: list[list]
+    """The segments this checkpoint refers to (for the next one)."""
+
+
+def snapshot_learner(
+    learner: Learner, *, frames_dir: Path, segments: list[list], copy_state: bool = True
+) -> LearnerSnapshot:
+    """Take ``learner``'s checkpoint now; ``copy_state=False`` leaves its tensors shared (write it at once).
+
+    ``segments`` lists the [first serial, end serial, file relative to run_dir] saved by earlier
+    checkpoints of this learner; the snapshot's ``segments`` is the list this checkpoint refers to
+    (segments the ring has fully overwritten are left out).
+    """
+    replay = learner.replay
+    low, high = replay.live_serials()
+    kept = [s for s in segments if s[1] > low]
+    saved_end = max([s[1] for s in kept], default=low)
+    first = max(saved_end, low)
+    name = frames = None
+    if high > first:
+        name = frames_dir / f"frames-{first:010d}-{high:010d}.npz"
+        frames = replay.frames_in(first, high)
+        kept.append([first, high, name.as_posix()])
+    state = learner.state_dict()
+    if copy_state:
+        for key in ("online", "target", "optimizer"):
+            state[key] = copy.deepcopy(state[key])
+    state["frame_segments"] = json.dumps(kept)
+    return LearnerSnapshot(state=state, frames=frames, frames_name=name, segments=kept)
+
+
+def write_snapshot(snapshot: LearnerSnapshot, path: Path, *, run_dir: Path) -> None:
+    """Write a snapshot: its frame segment first, then the learner file (each atomically)."""
+    if snapshot.frames is not None:
+        frames = snapshot.frames
+        atomic_write(run_dir / snapshot.frames_name, lambda temp: _savez(temp, frames))
+    atomic_write(path, lambda temp: torch.save(snapshot.state, temp))
+
+
 def save_learner(learner: Learner, path: Path, *, run_dir: Path, frames_dir: Path, segments: list[list]) -> list[list]:
     """Write ``learner`` to ``path`` and its new replay frames to a segment in ``run_dir / frames_dir``.
 
@@ -47,20 +104,60 @@ def save_learner(learner: Learner, path: Path, *, run_dir: Path, frames_dir: Pat
     checkpoints of this learner; returns the list this checkpoint refers to (segments the ring has fully
     overwritten are left out).
     """
-    replay = learner.replay
-    low, high = replay.live_serials()
-    kept = [s for s in segments if s[1] > low]
-    saved_end = max([s[1] for s in kept], default=low)
-    first = max(saved_end, low)
-    if high > first:
-        name = frames_dir / f"frames-{first:010d}-{high:010d}.npz"
-        frames = replay.frames_in(first, high)
-        atomic_write(run_dir / name, lambda temp: _savez(temp, frames))
-        kept.append([first, high, name.as_posix()])
-    state = learner.state_dict()
-    state["frame_segments"] = json.dumps(kept)
-    atomic_write(path, lambda temp: torch.save(state, temp))
-    return kept
+    snapshot = snapshot_learner(learner, frames_dir=frames_dir, segments=segments, copy_state=False)
+    write_snapshot(snapshot, path, run_dir=run_dir)
+    return snapshot.segments
+
+
+class CheckpointWriter:
+    """Writes learner snapshots to one path on its own thread, in the order they are given.
+
+    ``submit`` returns at once unless two snapshots are already waiting; ``flush`` waits until every
+    snapshot given so far is on disk. A write that failed is raised by the next ``submit`` or ``flush``.
+    """
+
+    def __init__(self, path: Path, run_dir: Path) -> None:
+        self.path = Path(path)
+        self.run_dir = Path(run_dir)
+        self.written = 0
+        self._queue: queue.Queue[LearnerSnapshot | None] = queue.Queue(maxsize=2)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, daemon=True, name="checkpoint-writer")
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            snapshot = self._queue.get()
+            try:
+                if snapshot is None:
+                    return
+                if self._error is None:
+                    write_snapshot(snapshot, self.path, run_dir=self.run_dir)
+                    self.written += 1
+            except BaseException as exc:  # noqa: BLE001 - handed to the owner's thread
+                self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise RuntimeError(f"writing checkpoint {self.path} failed: {error}") from error
+
+    def submit(self, snapshot: LearnerSnapshot) -> None:
+        self._raise()
+        self._queue.put(snapshot)
+
+    def flush(self) -> None:
+        self._queue.join()
+        self._raise()
+
+    def close(self) -> None:
+        """Write what is waiting, then stop the thread."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._raise()
 
 
 def read_learner_file(path: Path) -> dict:

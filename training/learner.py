@@ -212,7 +212,16 @@ class UavStream:
         self.in_episode = False
 
     def step(
-        self, frame: np.ndarray, reward: float, terminated: bool, truncated: bool, first: bool, env_step: int
+        self,
+        frame: np.ndarray,
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        first: bool,
+        env_step: int,
+        *,
+        applied: int | None = None,
+        origin: tuple[int, int, int] | None = None,
     ) -> int | None:
         """Take the UAV's latest observation and return its next action, or None once its episode is over.
 
@@ -220,8 +229,13 @@ class UavStream:
         ``terminated`` and ``truncated`` are what the UAV's last action led to, and ``frame`` is what it
         sees now (the real last frame when the episode just ended). ``env_step`` is the number of world
         steps taken in the run before this observation (the action returned is for world step ``env_step``).
+        ``applied`` is the action the world applied at the last step where it says so (it replaces the one
+        this stream chose, in the replay); ``origin`` tags the stored frame with (world stream, episode, step).
+        A step both terminated and truncated counts as terminated.
         """
         learner, replay, stream = self.learner, self.learner.replay, self.index
+        if terminated:
+            truncated = False
         if first:
             replay.begin_episode(stream)
             self.in_episode = True
@@ -229,17 +243,25 @@ class UavStream:
             if not self.in_episode:
                 raise ValueError(f"stream {stream}: an outcome arrived outside an episode (first frame missing)")
             scaled = (float(reward) - learner.config.step_cost) * learner.config.reward_scale
-            replay.record_outcome(stream, scaled, bool(terminated), bool(truncated))
+            replay.record_outcome(stream, scaled, bool(terminated), bool(truncated), applied=applied)
             if truncated and not terminated:
                 replay.add_final_frame(stream, pack_frames(frame))
             if terminated or truncated:
                 self.in_episode = False
                 return None
         action = learner.explore_or_exploit(frame, env_step)
-        replay.add(stream, pack_frames(frame), action)
+        replay.add(stream, pack_frames(frame), action, origin=origin)
         learner.transitions += 1
         learner.advance_clock(env_step + 1)
         return action
+
+    def cut(self) -> None:
+        """The outcome of this stream's last action is lost (a gap in the steps, a rejoin): end its chain there.
+
+        The next ``step`` must then be a ``first`` one: it starts a new chain, within the same episode.
+        """
+        self.learner.replay.cut(self.index)
+        self.in_episode = False
 
     def state_dict(self) -> dict:
         return {"in_episode": self.in_episode}

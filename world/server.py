@@ -6,6 +6,11 @@ step t, up to ``lockstep_timeout_s``. A UAV whose action did not come hovers and
 counts it; a UAV whose agent is absent (no liveliness token) hovers at once. Real time (``rate_hz``):
 the world steps at a fixed rate with each UAV's latest action, hovering those that sent none.
 
+Each observation says which action the world applied to the UAV at the previous step (``applied``), so a
+learner stores that one. The frame re-sent to an agent that rejoined is flagged ``resent``. The world
+keeps at most the current and the next step's action per UAV: any other (a flood of future steps) is
+dropped and counted (``future_actions_dropped``).
+
 The episodes are those of `UavCityEnv` with ``reset(seed=seed)`` first and ``reset()`` after, the
 same sequence as the in-process trainer, so the same seeds give the same run.
 """
@@ -95,6 +100,8 @@ class ServerStats:
     """Actions that came for another step than the one being waited for (dropped)."""
     dropped: int = 0
     """Action messages that did not decode, or came stale from their sender (dropped)."""
+    future_actions_dropped: int = 0
+    """Actions for a step beyond the next one (dropped: the world keeps the current and the next step's only)."""
     steps_per_s: float = 0.0
     """Steps per second over the last status period."""
     elapsed_s: float = 0.0
@@ -111,25 +118,53 @@ class ActionBox:
     """Actions received from the agents, keyed by (episode, step) and UAV.
 
     An action may arrive before the world starts waiting for its step (an agent answers as soon as its
-    frame is published), so actions are kept by the step they answer, not only for the awaited one.
+    frame is published), so actions are kept by the step they answer, not only for the awaited one. But
+    only for the current step (the one ``open`` names: the world opens a step before publishing its
+    frames) and the next one, (episode, step + 1) or (episode + 1, 0): at most three entries per UAV,
+    whatever a peer sends. Actions for any later step are dropped and counted in ``future_dropped``.
     """
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._by_step: dict[tuple[int, int], dict[int, int]] = {}
         self._done: tuple[int, int] | None = None
+        self._current: tuple[int, int] | None = None
         self._latest: dict[int, int] = {}
         self.late = 0
+        self.future_dropped = 0
+
+    def open(self, key: tuple[int, int]) -> None:
+        """The world is about to publish the frames of step ``key``: it is the current step from now on."""
+        with self._cond:
+            self._current = key
+            for old in [k for k in self._by_step if k < key]:
+                del self._by_step[old]
+
+    def _admits(self, key: tuple[int, int]) -> bool:
+        current = self._current
+        if current is None:
+            return key[1] <= 1
+        episode, step = current
+        return key in (current, (episode, step + 1), (episode + 1, 0))
 
     def offer(self, uav: int, episode: int, step: int, action: int) -> None:
         with self._cond:
-            self._latest[uav] = action
             key = (episode, step)
             if self._done is not None and key <= self._done:
+                self._latest[uav] = action
                 self.late += 1
                 return
+            if not self._admits(key):
+                self.future_dropped += 1
+                return
+            self._latest[uav] = action
             self._by_step.setdefault(key, {})[uav] = action
             self._cond.notify_all()
+
+    def size(self) -> int:
+        """Actions held now, over every step and UAV."""
+        with self._cond:
+            return sum(len(by_uav) for by_uav in self._by_step.values())
 
     def wait(self, key: tuple[int, int], uavs: Callable[[], set[int]], timeout_s: float) -> dict[int, int]:
         """Actions for step ``key`` from every UAV in ``uavs()`` (re-read on each wake), or what came in time."""
@@ -245,11 +280,15 @@ class WorldServer:
                     for i in range(n)
                 ]
 
-            def publish_obs(i: int, episode: int, step: int, reward: float, term: bool, trunc: bool, frame) -> None:
+            def publish_obs(
+                i: int, episode: int, step: int, reward: float, term: bool, trunc: bool, frame,
+                applied: int | None = None, resent: bool = False,
+            ) -> None:
                 # One sequence per key, so that a recorder can count what it never saw on each channel.
                 seq = self._obs_seq[i] = self._obs_seq.get(i, 0) + 1
                 msg = codec.Observation(
-                    cfg.run, stream, episode, step, seq, reward, term, trunc, frame, run_step=self.stats.total_steps
+                    cfg.run, stream, episode, step, seq, reward, term, trunc, frame, run_step=self.stats.total_steps,
+                    applied=applied if step > 0 else None, resent=resent,
                 )
                 self._last_obs[i] = msg
                 obs_pubs[i].put(codec.encode_observation(msg))
@@ -269,6 +308,7 @@ class WorldServer:
                 if trace is not None:
                     trace.close()
                 self.stats.dropped = sum(intake.counts.dropped for intake in intakes)
+                self.stats.future_actions_dropped = self.box.future_dropped
                 publish_json("status", {**self.stats.to_dict(), "state": "stopped"})
                 liveliness.undeclare()
                 for sub in subscribers:
@@ -335,6 +375,7 @@ class WorldServer:
         observations, _ = env.reset(seed=episode_seed(cfg.seed, 0))
         stats.episode = env.episode
         self._republish.clear()
+        self.box.open((env.episode, 0))
         for agent, frame in observations.items():
             publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
         self._publish_ground_truth(publish_json)
@@ -371,13 +412,16 @@ class WorldServer:
             else:
                 acted, rewards, terms, truncs, infos = env.advance(actions)
             stats.total_steps += 1
+            self.box.open((env.episode, env.step_count))
             if self._trace is not None:
                 self._trace.write(json.dumps({"episode": episode, "step": step, "actions": actions, "rewards": rewards,
                                               "terminated": terms, "truncated": truncs}) + "\n")
             for agent in acted:
                 i = index[agent]
+                # With poses from telemetry the world applies no action itself: it says none.
+                applied = actions[agent] if cfg.pose_source == "world" else None
                 publish_obs(i, env.episode, env.step_count, rewards[agent], terms[agent], truncs[agent],
-                            env.observe(agent))
+                            env.observe(agent), applied)
                 episode_rewards[agent] += rewards[agent]
                 if terms[agent] or truncs[agent]:
                     outcomes[agent] = infos[agent]["outcome"]
@@ -397,6 +441,7 @@ class WorldServer:
                 if self._done():
                     break
                 observations, _ = env.reset(seed=episode_seed(cfg.seed, env.episode + 1))
+                self.box.open((env.episode, 0))
                 stats.episode, stats.step = env.episode, 0
                 episode_rewards = dict.fromkeys(names, 0.0)
                 outcomes = {}
@@ -411,6 +456,7 @@ class WorldServer:
                 stats.steps_per_s = rate_steps / max(now - rate_start, 1e-9)
                 rate_start, rate_steps = now, 0
                 stats.late_actions = self.box.late
+                stats.future_actions_dropped = self.box.future_dropped
                 stats.dropped = sum(intake.counts.dropped for intake in intakes)
                 stats.present = sorted(self.present())
                 publish_json("status", {**stats.to_dict(), "state": "running"})
@@ -439,7 +485,8 @@ class WorldServer:
         for i in rejoined:
             last = self._last_obs.get(i)
             if last is not None:
-                publish_obs(i, last.episode, last.step, last.reward, last.terminated, last.truncated, last.frame)
+                publish_obs(i, last.episode, last.step, last.reward, last.terminated, last.truncated, last.frame,
+                            last.applied, resent=True)
 
 
 def _outcome(info: dict[str, Any]) -> dict[str, Any]:

@@ -73,7 +73,7 @@ def _agent(args: argparse.Namespace) -> int:
         return EXIT_WORLD_SILENT
     print(
         f"agent {cfg.role}: {stats.observations} observations, {stats.actions} actions, "
-        f"{stats.dropped} dropped messages",
+        f"{stats.dropped} dropped messages ({stats.repeats} repeats), {stats.resumes} resumes",
         flush=True,
     )
     return 0

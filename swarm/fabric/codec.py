@@ -387,14 +387,14 @@ class Intake(Generic[M]):
             return None
         with self._lock:
             last = self._last
+            same_stream = last is not None and msg.stream == last.stream
+            if same_stream and (msg.seq <= last.seq or (msg.episode, msg.step) < (last.episode, last.step)):
+                self._counts.stale += 1
+                return None
             if self._once and last is not None and (msg.episode, msg.step) == (last.episode, last.step):
                 self._counts.repeats += 1
                 return None
-            if last is not None and msg.stream == last.stream:
-                if msg.seq <= last.seq or (msg.episode, msg.step) < (last.episode, last.step):
-                    self._counts.stale += 1
-                    return None
-            elif last is not None:
+            if last is not None and msg.stream != last.stream:
                 self._counts.restarts += 1
             self._last = msg
             self._counts.accepted += 1

@@ -81,8 +81,12 @@ def test_actions_in_and_telemetry_out_through_the_router(router):
             )
             actions.put(b"not an action")
             actions.put(encode_action(Action(run=RUN, stream=stream, episode=0, step=1, seq=1, action=4)))  # replayed
-            body = next_body(lambda body: body["action_intake"]["stale"] == 1 and body["action_intake"]["malformed"])
-            assert body["action_intake"] == {"accepted": 1, "stale": 1, "malformed": {"truncated": 1}, "restarts": 0}
+            # The same step again from a restarted agent (a new stream): a repeat, the vehicle moves once.
+            actions.put(encode_action(Action(run=RUN, stream=stream ^ 1, episode=0, step=1, seq=1, action=2)))
+            body = next_body(lambda body: body["action_intake"]["repeats"] == 1 and body["action_intake"]["malformed"])
+            assert body["action_intake"] == {
+                "accepted": 1, "stale": 1, "malformed": {"truncated": 1}, "restarts": 0, "repeats": 1
+            }
             assert body["last_step"] == 1 and body["counters"]["actions_applied"] == 1
             assert body["mode"] == "OFFBOARD" and body["uav"] == 0
             assert body["offset_world_m"] == pytest.approx([4.0, 0.0, ALTITUDE], abs=0.05)
