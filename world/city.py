@@ -67,6 +67,8 @@ def generate_city(config: WorldConfig) -> City:
     """The city of a config: the same `city_seed` always gives the same buildings and colours."""
     rng = np.random.default_rng(config.city_seed)
     sx, sy = (float(v) for v in config.city_size_m)
+    if config.layout == "wall":
+        return _wall_field(config, rng)
     pitch = config.block_m + config.road_m
     boxes: list[tuple[list[float], list[float], str]] = []
     x0 = config.blocks_x_m[0]
@@ -86,6 +88,28 @@ def generate_city(config: WorldConfig) -> City:
         box_max=hi,
         colours=_distinct_colours(len(boxes), rng),
         kinds=tuple(b[2] for b in boxes),
+        size_m=(sx, sy),
+        ceiling_m=float(config.ceiling_m),
+        target_zone=tuple(float(v) for v in config.target_zone),
+    )
+
+
+def _wall_field(config: WorldConfig, rng: np.random.Generator) -> City:
+    """An open field crossed from edge to edge by one tall wall (along y) with one opening in it."""
+    sx, sy = (float(v) for v in config.city_size_m)
+    x = float(rng.uniform(*config.blocks_x_m))
+    width = float(rng.uniform(*config.gap_m))
+    margin = 1.0  # the opening keeps a piece of wall on both sides
+    centre = float(rng.uniform(width / 2 + margin, sy - width / 2 - margin))
+    height = float(rng.uniform(*config.tall_height_m))
+    t = config.thin_wall_m
+    lo = np.array([[x, 0.0, 0.0], [x, centre + width / 2, 0.0]])
+    hi = np.array([[x + t, centre - width / 2, height], [x + t, sy, height]])
+    return City(
+        box_min=lo,
+        box_max=hi,
+        colours=_distinct_colours(2, rng),
+        kinds=("wall", "wall"),
         size_m=(sx, sy),
         ceiling_m=float(config.ceiling_m),
         target_zone=tuple(float(v) for v in config.target_zone),

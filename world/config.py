@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 RENDERERS = ("tiny", "egl")
+LAYOUTS = ("blocks", "wall")
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,9 @@ class WorldConfig:
     city every episode). Each episode draws its city from its own seed (``world.pools``); empty: no pool."""
     city_size_m: tuple[float, float] = (200.0, 200.0)
     """City extent along x (east, the cameras' forward) and y (north); leaving it ends a UAV."""
+    layout: str = "blocks"
+    """``blocks``: city blocks between roads (the paper's city); ``wall``: an open field crossed by one tall wall
+    with one opening, both placed by the city seed (wall in ``blocks_x_m``, opening ``gap_m`` wide)."""
     block_m: float = 25.0
     """Side of a city block, the space between two roads."""
     road_m: float = 10.0
@@ -103,6 +107,8 @@ class WorldConfig:
             raise ValueError(f"max_steps={self.max_steps!r} is out of range: an integer >= 1 is allowed")
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
             raise ValueError(f"image_size={self.image_size!r} is out of range: an integer in 16..1024 is allowed")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout={self.layout!r} is unknown: one of {', '.join(LAYOUTS)} is allowed")
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer={self.renderer!r} is unknown: one of {', '.join(RENDERERS)} is allowed")
         sx, sy = _pair("city_size_m", self.city_size_m)

@@ -75,6 +75,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     plot.add_argument("--title", default=None, help="figure title")
     plot.set_defaults(handler=_plot)
 
+    curve = subparsers.add_parser(
+        "generalization",
+        help="success on training cities and on held-out cities against steps, from a run's snapshots (PNG)",
+        description="Evaluate each snapshot of each run (swarm train --snapshot-every) greedily on the run's own "
+        "city pool and on the held-out cities (seeds 0-999, in no training pool), keep the results in "
+        "RUN/generalization.csv (later calls evaluate only new snapshots), and draw them, as in the Procgen "
+        "benchmark: solid lines the training cities, dashed lines the held-out ones.",
+    )
+    curve.add_argument("runs", type=Path, nargs="+", help="run folders with snapshots")
+    curve.add_argument("--out", type=Path, help="PNG file to draw (default: evaluate only)")
+    curve.add_argument("--episodes", type=int, default=20, help="episodes per snapshot and condition (default 20)")
+    curve.add_argument("--max-steps", type=int, default=300,
+                       help="time limit of an evaluation episode (default 300; s1 routes take 50-100 steps)")
+    curve.add_argument("--no-eval", action="store_true", help="draw what the CSV files hold, evaluate nothing")
+    curve.add_argument("--label", action="append", default=None, metavar="TEXT", help="legend text of each run")
+    curve.add_argument("--title", default=None, help="figure title")
+    curve.set_defaults(handler=_generalization)
+
 
 def _train(args: argparse.Namespace) -> int:
     from training.config import load_config, make_config
@@ -169,6 +187,19 @@ def _plot(args: argparse.Namespace) -> int:
     from training.plots import plot_runs
 
     print(plot_runs(args.runs, args.out, labels=args.label, title=args.title))
+    return 0
+
+
+def _generalization(args: argparse.Namespace) -> int:
+    from training.generalization import evaluate_run, plot_curves
+
+    if args.episodes < 1 or args.max_steps < 1:
+        raise ValueError(f"--episodes {args.episodes} and --max-steps {args.max_steps} must be at least 1")
+    if not args.no_eval:
+        for run in args.runs:
+            evaluate_run(run, episodes=args.episodes, max_steps=args.max_steps)
+    if args.out is not None:
+        print(plot_curves(args.runs, args.out, labels=args.label, title=args.title))
     return 0
 
 

@@ -131,3 +131,23 @@ def test_many_changes_of_city_keep_rendering_the_same_frames():
     assert all(np.array_equal(obs[k], again[k]) for k in obs)
     env.close()
     fresh.close()
+
+
+def test_the_wall_layout_places_one_wall_with_one_opening_by_the_city_seed():
+    config = load_scenario("tiny-wall")
+    openings = set()
+    for seed in range(40):
+        from world import generate_city
+
+        city = generate_city(config.replace(city_seed=seed))
+        assert city.n_buildings == 2 and city.kinds == ("wall", "wall")
+        (x0, _, _), (x1, y_top, _) = city.box_min
+        assert x0 == x1 and config.blocks_x_m[0] <= x0 <= config.blocks_x_m[1]
+        low, high = city.box_max[0][1], city.box_min[1][1]  # the opening runs from the first wall to the second
+        assert config.gap_m[0] <= high - low <= config.gap_m[1]
+        assert city.box_min[0][1] == 0.0 and city.box_max[1][1] == config.city_size_m[1]  # edge to edge
+        assert np.all(city.box_max[:, 2] > config.ceiling_m)  # too tall to climb over
+        openings.add(round((low + high) / 2))
+    assert len(openings) > 10  # the opening moves from seed to seed
+    with pytest.raises(ValueError, match="layout='maze' is unknown"):
+        load_scenario("tiny", layout="maze")
