@@ -7,6 +7,8 @@ process it started, by PID, at the end of the run or on Ctrl-C.
 
 from __future__ import annotations
 
+import math
+import os
 import socket
 import threading
 import time
@@ -77,8 +79,21 @@ class LaunchConfig:
     """HITL against one PX4 emulator per UAV instead of real autopilots."""
     mavlink: dict[int, str] = field(default_factory=dict)
     """HITL without emulation: each UAV's autopilot connection string (pymavlink URL or serial device)."""
+    overwrite: bool = False
+    """Use ``out`` even if it already holds files (a previous session's recording and pictures are replaced)."""
+    latest: Path | None = None
+    """If set, a symbolic link made to point at ``out`` once the session starts (runs/latest)."""
 
     def __post_init__(self) -> None:
+        _check_int("agents", self.agents, 1)
+        _check_int("steps", self.steps, 1, optional=True)
+        _check_int("episodes", self.episodes, 1, optional=True)
+        _check_int("seed", self.seed, 0)
+        _check_int("port", self.port, 1, 65535, optional=True)
+        _check_int("checkpoint_every", self.checkpoint_every, 1)
+        _check_float("lockstep_timeout_s", self.lockstep_timeout_s)
+        _check_float("world_timeout_s", self.world_timeout_s)
+        _check_float("rate_hz", self.rate_hz, optional=True)
         if self.policy not in POLICIES:
             raise ValueError(f"policy={self.policy!r} is unknown: one of {', '.join(POLICIES)} is allowed")
         if self.mode not in MODES:
@@ -99,6 +114,50 @@ class LaunchConfig:
                 )
         elif self.emulate or self.mavlink:
             raise ValueError("--emulate and --mavlink belong to --hitl")
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None, *, optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= low and (high is None or value <= high)
+    if not ok:
+        allowed = f"an integer in {low}..{high}" if high is not None else f"an integer >= {low}"
+        raise ValueError(f"{name}={value!r} is out of range: {allowed} is allowed")
+
+
+def _check_float(name: str, value: Any, *, optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    if not ok:
+        raise ValueError(f"{name}={value!r} is out of range: a finite number > 0 is allowed")
+
+
+def new_run_folder(root: Path, run: str, now: float | None = None) -> Path:
+    """A folder under ``root`` that does not exist yet: ``<run>-YYYYmmdd-HHMMSS`` (UTC), with ``-2``, ``-3``, ...
+    added when a session of the same second took it."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(time.time() if now is None else now))
+    folder = Path(root) / f"{run}-{stamp}"
+    n = 1
+    while folder.exists() or folder.is_symlink():
+        n += 1
+        folder = Path(root) / f"{run}-{stamp}-{n}"
+    return folder
+
+
+def point_link(link: Path, target: Path) -> bool:
+    """Make ``link`` a symbolic link to ``target`` (relative when both share a folder), replacing only a link.
+    Returns False, touching nothing, when ``link`` is a real file or folder."""
+    link, target = Path(link), Path(target)
+    if link.exists() and not link.is_symlink():
+        return False
+    pointed = Path(target.name) if target.parent.resolve() == link.parent.resolve() else target.resolve()
+    staged = link.with_name(f".{link.name}.{os.getpid()}")
+    if staged.is_symlink():
+        staged.unlink()
+    staged.symlink_to(pointed, target_is_directory=True)
+    os.replace(staged, link)
+    return True
 
 
 def free_port() -> int:
@@ -128,6 +187,8 @@ class Launcher:
         self.status: dict[str, Any] = {}
         self.episodes: list[dict[str, Any]] = []
         self.restarts = 0
+        self.recorder_exit: int | None = None
+        """The recorder's exit status if it exited before the end of the session."""
         self._stop = threading.Event()
         self._lock = threading.Lock()
 
@@ -277,11 +338,21 @@ class Launcher:
                 f"{self.out} already holds a training session (its agents' checkpoints): "
                 "choose another --run or --out, or remove that folder"
             )
+        used = self.out.is_dir() and any(self.out.iterdir())
+        if (used or (self.out.exists() and not self.out.is_dir())) and not self.cfg.overwrite:
+            raise ValueError(
+                f"{self.out} already holds a session: give another --out (or leave --out out: each launch gets "
+                "a new folder), or --overwrite to replace what it holds"
+            )
+        if self.cfg.record is not None and Path(self.cfg.record).exists() and not self.cfg.overwrite:
+            raise ValueError(f"{self.cfg.record} already exists: give another --record, or --overwrite")
         uavs = [None] if self.cfg.policy == "sp" else list(range(self.cfg.agents))
         if self.cfg.mode == "fly":
             for uav in uavs:
                 self._policy_file(uav)  # a missing policy is an error before any process starts
         self.out.mkdir(parents=True, exist_ok=True)
+        if self.cfg.latest is not None and not point_link(self.cfg.latest, self.out):
+            self.say(f"{self.cfg.latest} is not a link: left as it is")
         train_toml, steps = self._train_config()
         started = time.monotonic()
         try:
@@ -306,6 +377,33 @@ class Launcher:
             "status": self.status,
             "restarts": self.restarts,
             "wall_s": round(time.monotonic() - started, 1),
+            "recording": self._coverage(),
+        }
+
+    def _coverage(self) -> dict[str, Any] | None:
+        """What the recording holds of the session: episodes recorded of those run, drops, finished or not."""
+        if self.cfg.record is None:
+            return None
+        path = Path(self.cfg.record)
+        found: dict[str, Any] = {
+            "path": str(path),
+            "recorder_exit": self.recorder_exit,
+            "episodes_run": len(self.episodes),
+        }
+        if not path.exists():
+            return found | {"exists": False, "episodes_recorded": 0}
+        from swarm.recording.inspection import inspect_recording
+
+        try:
+            inspection = inspect_recording(path)
+        except (OSError, ValueError) as exc:
+            return found | {"exists": True, "episodes_recorded": 0, "error": str(exc)}
+        return found | {
+            "exists": True,
+            "episodes_recorded": len(inspection.ended_episodes),
+            "finished": inspection.finished,
+            "dropped": sum(inspection.dropped.values()),
+            "malformed": inspection.malformed,
         }
 
     def _start(self, child: Child, ready_s: float) -> Child:
@@ -357,6 +455,15 @@ class Launcher:
             while not self._stop.wait(0.2):
                 if not world.alive():
                     break
+                recorder = self.children.get("recorder")
+                if recorder is not None and self.recorder_exit is None and not recorder.alive():
+                    self.recorder_exit = recorder.returncode()
+                    with self._lock:
+                        episode = self.status.get("episode", "?")
+                    self.say(
+                        f"recorder exited with status {self.recorder_exit} during episode {episode}: the recording "
+                        f"stops there; the session goes on ({recorder.last_lines(2).strip()})"
+                    )
                 for name, child in list(self.children.items()):
                     if not (name.startswith("uav") or name == "central") or child.alive():
                         continue
@@ -383,6 +490,22 @@ class Launcher:
             child = self.children.get(name)
             if child is not None:
                 child.stop()
+
+
+def coverage_line(recording: dict[str, Any]) -> str:
+    """One line on what a session's recording holds of it."""
+    ran, recorded = recording.get("episodes_run", 0), recording.get("episodes_recorded", 0)
+    parts = [f"recording {recording['path']}: {recorded} of {ran} episodes recorded"]
+    if not recording.get("exists", True):
+        parts.append("no file")
+    elif recording.get("error"):
+        parts.append(f"unreadable ({recording['error']})")
+    else:
+        parts.append("finished" if recording.get("finished") else "NOT finished")
+        parts.append(f"{recording.get('dropped', 0)} dropped, {recording.get('malformed', 0)} malformed messages")
+    if recording.get("recorder_exit") is not None:
+        parts.append(f"the recorder exited early with status {recording['recorder_exit']}")
+    return "; ".join(parts)
 
 
 def _status_line(status: dict[str, Any]) -> str:

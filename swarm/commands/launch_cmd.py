@@ -7,6 +7,8 @@ from pathlib import Path
 
 # Episodes a fly session runs when neither --steps nor --episodes is given.
 FLY_EPISODES = 20
+# Where the run folders of launches without --out go (runs/latest points at the newest).
+RUNS = Path("runs")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -17,7 +19,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Start a Zenoh router with per-role access control, the world server, and one agent process per UAV "
             "(or one central agent with --policy sp), each as its own OS process. Shows one progress line fed by "
             "the world's status, restarts an agent that dies from its last checkpoint, and stops every process "
-            "it started at the end of the run or on Ctrl-C. Logs go to OUT/logs/. With --mode fly and no "
+            "it started at the end of the run or on Ctrl-C. Each launch writes to a new folder, "
+            "runs/RUN-YYYYmmdd-HHMMSS (UTC), with runs/latest pointing at it, unless --out names one; an --out "
+            "that already holds files is refused unless --overwrite. Every argument is checked before any "
+            "process starts. Logs go to OUT/logs/. With --mode fly and no "
             "--policy-dir it flies the C51-Duel-IP policies shipped for the scenario (s1, s2), for 20 episodes "
             "unless --steps or --episodes say otherwise, records the session to OUT/session.mcap and, at the "
             "end, draws the last episode's paths to OUT/paths.png and prints them."
@@ -38,7 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run", default="swarm", help="run name: key prefix")
-    parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/RUN)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder (default: a new runs/RUN-YYYYmmdd-HHMMSS, and runs/latest pointing at it)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="use --out (and --record) even if they already hold a session's files")
     parser.add_argument("--policy-dir", type=Path, default=None,
                         help="fly mode: folder with uav<i>.pt (default: the policies shipped for the scenario)")
     parser.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
@@ -62,7 +70,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _launch(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from swarm.launcher import LaunchConfig, Launcher
+    from swarm.launcher import LaunchConfig, Launcher, coverage_line, new_run_folder
     from swarm.processes import install_stop_handlers
 
     mavlink = {}
@@ -80,9 +88,13 @@ def _launch(args: argparse.Namespace) -> int:
         episodes = FLY_EPISODES
     else:
         episodes = None
-    out = args.out or Path("runs") / args.run
     if args.record is not None and args.no_record:
         raise ValueError("--record and --no-record contradict each other: give one")
+    latest = None
+    if args.out is not None:
+        out = args.out
+    else:
+        out, latest = new_run_folder(RUNS, args.run), RUNS / "latest"
     record = args.record
     if record is None and args.mode == "fly" and not args.no_record:
         record = out / "session.mcap"
@@ -108,6 +120,8 @@ def _launch(args: argparse.Namespace) -> int:
         hitl=args.hitl,
         emulate=args.emulate,
         mavlink=mavlink,
+        overwrite=args.overwrite,
+        latest=latest,
     )
     launcher = Launcher(cfg, say=tqdm.write)
     install_stop_handlers(launcher.stop)
@@ -116,6 +130,10 @@ def _launch(args: argparse.Namespace) -> int:
         f"launch: {summary['episodes']} episodes, {summary['successes']} successes, "
         f"{summary['restarts']} agent restarts, {summary['wall_s']} s; logs in {cfg.out / 'logs'}"
     )
+    if summary.get("recording") is not None:
+        print(coverage_line(summary["recording"]))
+    elif args.mode == "fly":
+        print("no paths picture: --no-record (the paths are drawn from the session's recording)")
     if record is not None and record.exists():
         print(f"recording {record} (swarm inspect {record}; swarm replay {record} --video FILE.mp4)")
         if args.mode == "fly" and summary["episodes"]:
