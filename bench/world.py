@@ -23,9 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     import numpy as np
-    import pybullet as pb
 
     from world import make_env
+    from world.bullet import pb
     from world.scene import CAMERA_AHEAD_M
 
     env = make_env(args.scenario)

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from training.metrics import read_metrics
 from training.trainer import METRICS_FILE, read_run
 
 
-def plot_runs(run_dirs: list[Path], out: Path, labels: list[str] | None = None, title: str | None = None) -> Path:
+def plot_runs(
+    run_dirs: list[Path],
+    out: Path,
+    labels: list[str] | None = None,
+    title: str | None = None,
+    say: Callable[[str], None] | None = None,
+) -> Path:
     """Draw every run's success rate and mean reward against environment steps into ``out`` (PNG).
 
     ``labels``: the legend text of each run (default: its folder's name with its algorithm and scenario).
+    ``say``: told one line for each run whose metrics.csv has no row yet (its curves are empty).
     """
     import matplotlib
 
@@ -24,8 +32,13 @@ def plot_runs(run_dirs: list[Path], out: Path, labels: list[str] | None = None, 
         raise ValueError(f"{len(labels)} labels for {len(run_dirs)} runs: give one --label per run")
     curves = []
     for k, run_dir in enumerate(map(Path, run_dirs)):
-        config, _ = read_run(run_dir)
+        config, record = read_run(run_dir)
         rows = read_metrics(run_dir / METRICS_FILE)
+        if not rows and say is not None:
+            say(
+                f"{run_dir}: no metrics rows, its curves are empty: metrics.csv gets a row every "
+                f"{config.log_every} steps (log_every) and the run stopped at step {record.get('step', 0)}"
+            )
         label = labels[k] if labels else f"{run_dir.name} ({config.algo}-{config.policy}, {config.scenario})"
         curves.append((label, rows))
     figure, (success_axis, reward_axis) = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)

@@ -8,8 +8,8 @@ worlds can live in one process.
 from __future__ import annotations
 
 import numpy as np
-import pybullet as pb
 
+from world.bullet import pb
 from world.city import City
 from world.config import WorldConfig
 

@@ -186,7 +186,7 @@ def _eval(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from training.plots import plot_runs
 
-    print(plot_runs(args.runs, args.out, labels=args.label, title=args.title))
+    print(plot_runs(args.runs, args.out, labels=args.label, title=args.title, say=print))
     return 0
 
 

@@ -264,6 +264,11 @@ class EpisodePaths:
     """The city the episode flew, where the recording says (None: the recorded config's ``city_seed``)."""
 
     @property
+    def steps(self) -> int:
+        """Steps recorded: the longest trail's, its start not counted."""
+        return max((len(points) - 1 for points in self.trails.values()), default=0)
+
+    @property
     def verdict(self) -> str:
         return "not ended" if self.end is None else ("success" if self.end.get("success") else "failure")
 
@@ -360,6 +365,7 @@ def write_summary_png(path: Path, out: Path, *, episode: int | None = None) -> d
         "png": str(out),
         "episode": paths.episode,
         "outcome": paths.verdict,
-        "steps": max(len(points) for points in paths.trails.values()),
+        # Steps of the episode, as launch and inspect count them (a trail holds its start and one point per step).
+        "steps": int(end["steps"]) if end and isinstance(end.get("steps"), int) else paths.steps,
         "paths": path_lines(paths),
     }
