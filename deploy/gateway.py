@@ -25,7 +25,17 @@ climb ``mission_altitude_m``; then follow actions. Every target is absolute (``M
 offset frames), clamped into the geofence, and re-sent at ``setpoint_hz`` whatever the agent does.
 
 Failsafes: no action for ``action_timeout_s``: hold (the last target keeps streaming); for ``land_after_s``:
-NAV_LAND; autopilot HEARTBEAT silent for ``link_lost_s``: stop sending anything and report ``link_lost``.
+NAV_LAND; autopilot HEARTBEAT silent for ``link_lost_s``: stop sending anything and report ``link_lost``. A
+HEARTBEAT in flight whose custom mode is not OFFBOARD (PX4 left it: setpoints lost for ``COM_OF_LOSS_T``, a pilot,
+a failsafe) is reported (``offboard_lost``, the ``offboard_losses`` counter) and handled as ``offboard_lost`` says:
+ask for OFFBOARD again while the setpoint stream is current (bounded, then land), switch to Hold, or land.
+
+Episodes: ``return_to_start(episode)`` retraces the targets flown since the last start in reverse (each leg is a leg
+already flown, loops cut out), one waypoint per ``return_step_s`` and only once the vehicle reached the previous
+one, then reports ``returned`` and waits there for the next episode's actions.
+
+Stopping: ``run(stop, abort)`` lands when ``stop`` is set (NAV_LAND, then waits for the disarm up to
+``land_timeout_s``); setting ``abort`` as well stops at once.
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ import numbers
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from pymavlink import mavutil
@@ -45,6 +55,7 @@ from deploy import px4
 from deploy.gateway_config import (
     COUNTERS,
     FINAL_STATUSES,
+    IN_AIR_STATUSES,
     GatewayConfig,
     GatewayError,
     Telemetry,
@@ -52,7 +63,7 @@ from deploy.gateway_config import (
     ned_to_world,
     world_to_ned,
 )
-from deploy.px4 import MAV, OFFBOARD
+from deploy.px4 import HOLD, MAV, OFFBOARD, Px4Mode
 from swarm.fabric.actions import ACTION_NAMES
 
 log = logging.getLogger(__name__)
@@ -63,6 +74,10 @@ READ_POLL_S = 0.1
 """Longest the reader blocks before it looks at the stop flag again."""
 STOP_POLL_S = 0.2
 """Longest ``run()`` waits before it looks at its stop event again."""
+OFFBOARD_SETTLE_S = 0.2
+"""After OFFBOARD is accepted, HEARTBEATs older than this may still show the previous mode; they are not a loss."""
+STREAM_CURRENT_PERIODS = 3
+"""The setpoint stream is current when the last setpoint went out less than this many periods ago."""
 
 
 
@@ -88,6 +103,16 @@ class Gateway:
         self._armed = False
         self._mode = ""
         self._last_heartbeat_at: float | None = None
+        self._custom_mode: int | None = None
+        self._offboard_since = math.inf
+        self._offboard_lost = False
+        self._last_setpoint_at: float | None = None
+        self._waypoints: list[Vector] = []
+        self._route: list[Vector] = []
+        self._route_next_at = 0.0
+        self._return_episode: int | None = None
+        self._returned_episode: int | None = None
+        self._returned_at = 0.0
         self._position: Vector | None = None
         self._home: Vector | None = None
         self._target: Vector | None = None
@@ -125,16 +150,41 @@ class Gateway:
             self._shut_down()
             raise
 
-    def run(self, stop: threading.Event) -> Telemetry:
-        """``start()``, then fly until landed, link lost or failed, or until ``stop`` is set; then ``stop()``.
+    def run(self, stop: threading.Event, abort: threading.Event | None = None) -> Telemetry:
+        """``start()``, then fly until landed, link lost or failed, or until ``stop`` is set: then land and wait for
+        the disarm (``land_and_wait``), unless ``abort`` is set too; then ``stop()``.
         The last telemetry; GatewayError if the start-up fails."""
         try:
             self.start()
             while self.wait_until_done(timeout=STOP_POLL_S) not in FINAL_STATUSES and not stop.is_set():
                 continue
+            if stop.is_set() and not (abort is not None and abort.is_set()):
+                self.land_and_wait(abort)
         finally:
             self.stop()
         return self.telemetry()
+
+    def land_and_wait(self, abort: threading.Event | None = None) -> str:
+        """Land if in the air, then wait until landed and disarmed, up to ``land_timeout_s`` or until ``abort`` is
+        set; the status then."""
+        with self._lock:
+            in_air = self._status in IN_AIR_STATUSES
+        if in_air:
+            log.info("gateway %d: stopping: landing first", self.config.uav)
+            try:
+                self.land()
+            except GatewayError as exc:
+                log.error("gateway %d: %s", self.config.uav, exc)
+        deadline = time.monotonic() + self.config.land_timeout_s
+        with self._changed:
+            while self._status == "landing" and not (abort is not None and abort.is_set()):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    log.error("gateway %d: not disarmed %g s after landing: stopping anyway", self.config.uav,
+                              self.config.land_timeout_s)
+                    break
+                self._changed.wait(min(remaining, STOP_POLL_S))
+            return self._status
 
     def stop(self) -> None:
         """Stop the threads and close the link, without landing (PX4 then holds after COM_OF_LOSS_T); idempotent."""
@@ -172,13 +222,16 @@ class Gateway:
             log.debug("gateway %d: dropped bad action %r for step %r", self.config.uav, action, step)
             return False
         with self._changed:
-            if self._status not in ("flying", "hold") or self._target is None:
+            if self._status not in ("flying", "hold", "returned") or self._target is None:
                 self._counters["actions_not_flying"] += 1
                 return False
             delta = self.config.action_deltas_ned[int(action)]
             self._set_target(tuple(t + d for t, d in zip(self._target, delta, strict=True)))
+            self._waypoints.append(self._target)
             if self._status == "hold":
                 log.info("gateway %d: actions again, leaving hold", self.config.uav)
+            elif self._status == "returned":
+                log.info("gateway %d: actions again after the return: a new episode", self.config.uav)
             self._status = "flying"
             self._quiet_since = time.monotonic()
             self._last_step = int(step)
@@ -189,15 +242,33 @@ class Gateway:
     def land(self) -> None:
         """Command NAV_LAND now and stop streaming once PX4 accepts; GatewayError if it does not."""
         with self._lock:
-            if self._status not in ("flying", "hold"):
+            if self._status not in IN_AIR_STATUSES:
                 raise GatewayError(f"cannot land while {self._status}")
         self._command(MAV.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, 0, 0, 0, what="NAV_LAND")
         with self._changed:
             self._counters["landings_commanded"] += 1
             self._streaming = False
-            if self._status in ("flying", "hold"):
+            if self._status in IN_AIR_STATUSES:
                 self._status = "landing"
             self._changed.notify_all()
+
+    def return_to_start(self, episode: int) -> bool:
+        """Retrace this episode's flown targets back to its start (see the module's docstring); non-blocking.
+        False if the vehicle is not flying under the gateway's control (or already returned for ``episode``)."""
+        with self._changed:
+            if self._status == "returning" or self._returned_episode == episode:
+                return self._return_episode == episode or self._returned_episode == episode
+            if self._status not in ("flying", "hold", "returned") or not self._waypoints:
+                log.warning("gateway %d: cannot return to the start while %s", self.config.uav, self._status)
+                return False
+            self._route = retrace_route(self._waypoints)
+            self._status, self._return_episode = "returning", episode
+            self._route_next_at = time.monotonic()
+            self._counters["returns"] += 1
+            log.info("gateway %d: episode %d over: retracing %d waypoints to the start", self.config.uav, episode,
+                     len(self._route))
+            self._changed.notify_all()
+        return True
 
     def telemetry(self) -> Telemetry:
         with self._lock:
@@ -213,6 +284,8 @@ class Gateway:
                 target_ned_m=self._target,
                 offset_world_m=offset,
                 last_step=self._last_step,
+                offboard_lost=self._offboard_lost,
+                returned_episode=self._returned_episode,
                 counters=dict(self._counters),
                 error=self._error,
             )
@@ -234,11 +307,26 @@ class Gateway:
         if autopilot == (cfg.sysid, cfg.compid):
             raise GatewayError(f"the autopilot uses the gateway's own ids {cfg.sysid}/{cfg.compid}: change --sysid")
         log.info("gateway %d: autopilot %d/%d heard", cfg.uav, *autopilot)
-        self._wait(
-            lambda: self._position is not None,
-            cfg.connect_timeout_s,
-            f"no LOCAL_POSITION_NED from the autopilot within {cfg.connect_timeout_s:g} s (no position estimate?)",
-        )
+        try:
+            self._wait(lambda: self._position is not None, cfg.connect_timeout_s, "no local position")
+        except GatewayError as exc:
+            if self._status in FINAL_STATUSES:
+                raise
+            with self._lock:
+                invalid = self._counters["positions_invalid"]
+            heard = (
+                f"{invalid} LOCAL_POSITION_NED without a valid estimate (NaN)"
+                if invalid
+                else "no LOCAL_POSITION_NED"
+            )
+            raise GatewayError(
+                f"{heard} from the autopilot within {cfg.connect_timeout_s:g} s: PX4 has no local position estimate. "
+                "On a bench Pixhawk, enable PX4's simulation in hardware (SIH: SYS_AUTOSTART 1100 for a quadrotor X, "
+                "SYS_HITL 2 on recent PX4, then reboot), which simulates its own sensors and estimates a position; "
+                "classic HITL (SYS_HITL 1) waits for HIL_SENSOR/HIL_GPS from an external simulator, which this "
+                "project does not provide. In flight it needs GPS or another position source; and the link must "
+                "stream LOCAL_POSITION_NED (MAVLink mode onboard, or MAV_CMD_SET_MESSAGE_INTERVAL)."
+            ) from exc
         with self._changed:
             self._home = self._position
             self._set_target(self._home)
@@ -253,6 +341,8 @@ class Gateway:
             OFFBOARD.sub,
             what="DO_SET_MODE OFFBOARD",
         )
+        with self._lock:
+            self._offboard_since = time.monotonic() + OFFBOARD_SETTLE_S
         self._command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arm (COMPONENT_ARM_DISARM 1)")
         with self._changed:
             climb = world_to_ned((0.0, 0.0, cfg.mission_altitude_m))
@@ -265,6 +355,7 @@ class Gateway:
         with self._changed:
             self._status = "flying"
             self._quiet_since = time.monotonic()
+            self._waypoints = [self._target]
             self._changed.notify_all()
         log.info("gateway %d: at %g m in OFFBOARD, following actions", cfg.uav, cfg.mission_altitude_m)
 
@@ -375,6 +466,7 @@ class Gateway:
                 self._autopilot_kind = msg.autopilot
                 self._armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
                 self._mode = px4.mode_name(msg.base_mode, msg.custom_mode)
+                self._custom_mode = msg.custom_mode
                 self._last_heartbeat_at = time.monotonic()
             elif source != self._autopilot:
                 return
@@ -429,16 +521,19 @@ class Gateway:
             )
         with self._lock:
             self._counters["setpoints_sent"] += 1
+            self._last_setpoint_at = now
 
     def _watch_loop(self) -> None:
         cfg = self.config
         while not self._stop.wait(1.0 / cfg.telemetry_hz):
             now = time.monotonic()
-            land_reason = None
+            land_reason = offboard_lost = None
             with self._changed:
                 heard = self._last_heartbeat_at
                 if self._status not in FINAL_STATUSES and heard is not None and now - heard > cfg.link_lost_s:
                     self._lose_link_locked(f"autopilot HEARTBEAT lost for {now - heard:.1f} s: stopped sending")
+                elif self._left_offboard_locked():
+                    offboard_lost = self._mode or f"custom mode {self._custom_mode}"
                 elif self._status in ("flying", "hold"):
                     quiet = now - self._quiet_since
                     if quiet > cfg.land_after_s:
@@ -448,13 +543,93 @@ class Gateway:
                         self._counters["holds"] += 1
                         log.warning("gateway %d: no action for %.1f s: holding", cfg.uav, quiet)
                         self._changed.notify_all()
+                elif self._status == "returning":
+                    self._retrace_locked(now)
+                elif self._status == "returned" and now - self._returned_at > cfg.return_wait_s:
+                    land_reason = f"no next episode {now - self._returned_at:.0f} s after the return"
                 elif self._status == "landing" and not self._armed:
                     self._status = "landed"
                     log.info("gateway %d: landed and disarmed", cfg.uav)
                     self._changed.notify_all()
+            if offboard_lost is not None:
+                self._on_offboard_lost(offboard_lost)
             if land_reason is not None:
                 self._failsafe_land(land_reason)
             self._publish()
+
+    def _left_offboard_locked(self) -> bool:
+        """A HEARTBEAT heard in flight, after OFFBOARD was last accepted, shows another mode."""
+        if self._status not in IN_AIR_STATUSES or self._status == "autopilot_hold" or self._custom_mode is None:
+            return False
+        if self._last_heartbeat_at is None or self._last_heartbeat_at < self._offboard_since:
+            return False
+        return Px4Mode.from_custom_mode(self._custom_mode) != OFFBOARD
+
+    def _on_offboard_lost(self, mode: str) -> None:
+        cfg = self.config
+        with self._changed:
+            self._offboard_lost = True
+            self._offboard_since = math.inf  # one loss at a time: no new one until OFFBOARD is back
+            self._counters["offboard_losses"] += 1
+            self._error = f"the autopilot left OFFBOARD for {mode}"
+            self._changed.notify_all()
+        log.warning("gateway %d: the autopilot left OFFBOARD for %s (%s)", cfg.uav, mode, cfg.offboard_lost)
+        self._publish()
+        if cfg.offboard_lost == "land":
+            self._failsafe_land(f"OFFBOARD lost ({mode})")
+            return
+        if cfg.offboard_lost == "hold":
+            try:
+                self._command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD.main, HOLD.sub,
+                              what="DO_SET_MODE Hold")
+            except GatewayError as exc:
+                log.error("gateway %d: %s", cfg.uav, exc)
+            with self._changed:
+                if self._status in IN_AIR_STATUSES:
+                    self._status = "autopilot_hold"
+                self._changed.notify_all()
+            return
+        for attempt in range(cfg.offboard_retries):
+            try:
+                # PX4 takes OFFBOARD only while setpoints arrive: after a stall, wait for the stream to be current.
+                self._wait(self._stream_current_locked, STREAM_CURRENT_PERIODS / cfg.setpoint_hz + cfg.ack_timeout_s)
+                with self._lock:
+                    self._counters["offboard_requests"] += 1
+                self._command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, OFFBOARD.main,
+                              OFFBOARD.sub, what=f"DO_SET_MODE OFFBOARD again ({attempt + 1}/{cfg.offboard_retries})")
+            except GatewayError as exc:
+                with self._lock:
+                    if self._status not in IN_AIR_STATUSES:
+                        return
+                log.warning("gateway %d: %s", cfg.uav, exc)
+                continue
+            with self._changed:
+                self._offboard_lost, self._error = False, None
+                self._offboard_since = time.monotonic() + OFFBOARD_SETTLE_S
+                self._changed.notify_all()
+            log.info("gateway %d: back in OFFBOARD", cfg.uav)
+            return
+        self._failsafe_land(f"OFFBOARD not regained after {cfg.offboard_retries} requests")
+
+    def _stream_current_locked(self) -> bool:
+        at = self._last_setpoint_at
+        recent = at is not None and time.monotonic() - at < STREAM_CURRENT_PERIODS / self.config.setpoint_hz
+        return self._streaming and self._sending and recent
+
+    def _retrace_locked(self, now: float) -> None:
+        """One pacing step of the return: the next waypoint once the last one is reached and its time has come."""
+        cfg = self.config
+        if self._position is None or math.dist(self._position, self._target) > cfg.arrival_tolerance_m:
+            return
+        if self._route:
+            if now >= self._route_next_at:
+                self._set_target(self._route.pop(0))
+                self._route_next_at = now + cfg.return_step_s
+            return
+        self._status, self._returned_episode, self._returned_at = "returned", self._return_episode, now
+        self._waypoints = [self._target]
+        log.info("gateway %d: back at the start after episode %s", cfg.uav, self._return_episode)
+        self._changed.notify_all()
 
     def _failsafe_land(self, reason: str) -> None:
         log.warning("gateway %d: %s: landing", self.config.uav, reason)
@@ -500,6 +675,23 @@ class Gateway:
         self._threads.clear()
         if self._conn is not None:
             self._conn.close()
+
+
+def retrace_route(waypoints: Sequence[Vector]) -> list[Vector]:
+    """The points to fly, in order, from the last waypoint back to the first along the path they trace, with its
+    loops cut out: every leg of the route is a leg of the path flown backwards (so it crosses nothing the path did
+    not). Empty when the last waypoint is the first."""
+    keys = [tuple(round(v, 2) for v in p) for p in waypoints]
+    first: dict[tuple[float, ...], int] = {}
+    for i, key in enumerate(keys):
+        first.setdefault(key, i)
+    route: list[Vector] = []
+    k = len(waypoints) - 1
+    while k > 0:
+        k = first[keys[k]] - 1
+        if k >= 0:
+            route.append(tuple(waypoints[k]))
+    return route
 
 
 def _is_int(value: object) -> bool:

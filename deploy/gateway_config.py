@@ -13,7 +13,24 @@ from deploy import px4
 from deploy.config import check_int, check_non_negative, check_positive, check_vector, config_from_toml
 from swarm.fabric.actions import action_deltas
 
-STATUSES = ("starting", "flying", "hold", "landing", "landed", "link_lost", "failed", "stopped")
+STATUSES = (
+    "starting",
+    "flying",
+    "hold",
+    "returning",
+    "returned",
+    "autopilot_hold",
+    "landing",
+    "landed",
+    "link_lost",
+    "failed",
+    "stopped",
+)
+"""``returning``: retracing the episode's path back to its start; ``returned``: there, waiting for the next episode;
+``autopilot_hold``: OFFBOARD was lost and the gateway put the autopilot in Hold (``offboard_lost = "hold"``)."""
+IN_AIR_STATUSES = frozenset({"flying", "hold", "returning", "returned", "autopilot_hold"})
+"""Statuses in which the vehicle is armed in the air under the gateway's control."""
+OFFBOARD_LOST_ACTIONS = ("retry", "hold", "land")
 FINAL_STATUSES = frozenset({"landed", "link_lost", "failed", "stopped"})
 COUNTERS = (
     "actions_applied",
@@ -23,6 +40,9 @@ COUNTERS = (
     "setpoints_sent",
     "holds",
     "landings_commanded",
+    "offboard_losses",
+    "offboard_requests",
+    "returns",
     "command_retries",
     "ack_timeouts",
     "link_losses",
@@ -46,6 +66,23 @@ def ned_to_world(v: Vector) -> Vector:
 def action_deltas_world(step_horizontal_m: float, step_vertical_m: float) -> tuple[Vector, ...]:
     """Displacement of each action in world axes, as the world moves its UAVs: front +x, left +y, up +z."""
     return action_deltas(step_horizontal_m, step_vertical_m)
+
+
+def scenario_geofence(
+    city_size_m: tuple[float, float], ceiling_m: float, start_xy_m: tuple[float, float], margin_m: float = 0.0
+) -> tuple[Vector, Vector]:
+    """The geofence (min, max local NED, metres from the start-up position) that keeps a vehicle inside a city.
+
+    The city spans x 0..size_x (east), y 0..size_y (north) and heights 0..ceiling_m; the vehicle starts on the ground
+    below world ``start_xy_m``. ``margin_m`` (a UAV's radius) keeps its centre that far inside every side; down stops
+    at 0, the start-up height.
+    """
+    (sx, sy), (x0, y0) = city_size_m, start_xy_m
+    if not (margin_m < x0 < sx - margin_m and margin_m < y0 < sy - margin_m):
+        raise ValueError(f"start {start_xy_m} is not inside the city 0..{sx} x 0..{sy} (margin {margin_m} m)")
+    lo = (margin_m - y0, margin_m - x0, -(ceiling_m - margin_m))
+    hi = (sy - margin_m - y0, sx - margin_m - x0, 0.0)
+    return lo, hi
 
 
 class GatewayError(RuntimeError):
@@ -110,6 +147,19 @@ class GatewayConfig:
     """Seconds without an action after which the gateway commands a landing."""
     link_lost_s: float = 3.0
     """Seconds without an autopilot HEARTBEAT after which the gateway stops sending and reports the link lost."""
+    offboard_lost: str = "retry"
+    """What to do when a HEARTBEAT says the autopilot left OFFBOARD in flight: 'retry' asks for OFFBOARD again while
+    the setpoint stream is current (``offboard_retries`` times, then lands), 'hold' switches the autopilot to Hold
+    (AUTO.LOITER) and stops following actions, 'land' lands."""
+    offboard_retries: int = 3
+    """Requests for OFFBOARD after one loss before the gateway gives up and lands."""
+    land_timeout_s: float = 60.0
+    """Longest wait for the autopilot to land and disarm when the gateway is stopped (Ctrl-C, end of session)."""
+    return_step_s: float = 1.0
+    """Retracing the path back to the start moves the target one waypoint per this many seconds (one world step,
+    so that no rendered pose jumps more than one step's motion)."""
+    return_wait_s: float = 600.0
+    """Longest wait at the start for the next episode after a return; then the gateway lands."""
 
     def __post_init__(self) -> None:
         check_int("uav", self.uav, 0, 9999)
@@ -125,6 +175,11 @@ class GatewayConfig:
                 f"sysid/compid={self.sysid}/{self.compid} are the autopilot's: PX4 ignores commands from its own ids"
             )
         check_int("command_retries", self.command_retries, 0, 100)
+        check_int("offboard_retries", self.offboard_retries, 0, 100)
+        if self.offboard_lost not in OFFBOARD_LOST_ACTIONS:
+            raise ValueError(
+                f"offboard_lost={self.offboard_lost!r} is unknown: one of {', '.join(OFFBOARD_LOST_ACTIONS)} is allowed"
+            )
         check_non_negative("retry_delay_s", self.retry_delay_s)
         if not isinstance(self.hold_yaw, bool):
             raise ValueError(f"hold_yaw={self.hold_yaw!r} is malformed: true or false is allowed")
@@ -142,6 +197,9 @@ class GatewayConfig:
             "action_timeout_s",
             "land_after_s",
             "link_lost_s",
+            "land_timeout_s",
+            "return_step_s",
+            "return_wait_s",
         ):
             check_positive(name, getattr(self, name))
         check_positive("setpoint_hz", self.setpoint_hz)
@@ -199,6 +257,10 @@ class Telemetry:
     """Position minus the start-up position, in world axes (x east, y north, z up)."""
     last_step: int | None
     """Step of the last applied action."""
+    offboard_lost: bool
+    """The last HEARTBEAT in flight showed a mode other than OFFBOARD (the gateway is dealing with it)."""
+    returned_episode: int | None
+    """The episode after which the vehicle last came back to its start (status ``returned`` while it waits there)."""
     counters: dict[str, int]
     error: str | None
     """Why the gateway stopped or what last went wrong."""

@@ -1,5 +1,6 @@
 """The gateway's Zenoh side: UAV i's actions in from ``swarm/<run>/uav/<i>/action``, its telemetry out on
-``swarm/<run>/uav/<i>/telemetry``, as the router identity ``gateway<i>`` (which may do nothing else).
+``swarm/<run>/uav/<i>/telemetry``, as the router identity ``gateway<i>`` (which may also read the world's events:
+after each ``episode_end`` it flies its vehicle back to its start).
 
 Actions are decoded by the project's codec (``swarm.fabric.codec.action_intake``): malformed and stale messages are
 dropped and counted there, out-of-range ones by the Gateway. Each (episode, step) moves the vehicle once: a
@@ -18,8 +19,8 @@ from typing import Any
 from deploy.gateway import Gateway, GatewayConfig, Telemetry
 from swarm.fabric import open_session
 from swarm.fabric.acl import gateway_role
-from swarm.fabric.codec import Action, Intake, action_intake, encode_json_message
-from swarm.fabric.keyspace import action_key, telemetry_key
+from swarm.fabric.codec import Action, DecodeError, Intake, action_intake, decode_json_message, encode_json_message
+from swarm.fabric.keyspace import action_key, telemetry_key, world_key
 
 TELEMETRY_KIND = "telemetry"
 
@@ -32,8 +33,10 @@ def run_gateway(
     creds_dir: Path,
     stop: threading.Event,
     announce: Callable[[str], None] | None = None,
+    abort: threading.Event | None = None,
 ) -> Telemetry:
-    """Fly UAV ``config.uav`` from its agent's actions until it lands, loses its link or ``stop`` is set.
+    """Fly UAV ``config.uav`` from its agent's actions until it lands, loses its link or ``stop`` is set (then it
+    lands first, unless ``abort`` is set too); after each ``episode_end`` of the world it flies back to its start.
 
     Raises GatewayError when the start-up fails, ConnectionError when no router accepts the session,
     FileNotFoundError or ValueError for missing or bad credentials. Returns the last telemetry.
@@ -58,8 +61,20 @@ def run_gateway(
         def steer(action: Action) -> None:
             gateway.on_action(action.step, action.action)
 
-        with session.declare_subscriber(action_key(run, uav), intake.callback(steer)):
-            return gateway.run(stop)
+        def on_world_event(sample: Any) -> None:
+            # Between episodes the world waits for every vehicle back at its start (status "returned").
+            try:
+                body = decode_json_message(sample.payload.to_bytes(), run=run).body
+            except DecodeError:
+                return
+            if body.get("event") == "episode_end" and isinstance(body.get("episode"), int):
+                gateway.return_to_start(body["episode"])
+
+        with (
+            session.declare_subscriber(action_key(run, uav), intake.callback(steer)),
+            session.declare_subscriber(world_key(run, "events"), on_world_event),
+        ):
+            return gateway.run(stop, abort)
 
 
 def telemetry_body(telemetry: Telemetry, intake: Intake[Action]) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import socket
 import threading
 import time
@@ -20,6 +21,8 @@ from typing import Any
 from swarm.processes import Child
 
 POLICIES = ("ip", "sp")
+GATEWAY_LAND_TIMEOUT_S = 60.0
+"""Longest a HITL gateway waits for its vehicle to land and disarm when the session ends."""
 MODES = ("train", "fly")
 
 
@@ -189,10 +192,16 @@ class Launcher:
         self.restarts = 0
         self.recorder_exit: int | None = None
         """The recorder's exit status if it exited before the end of the session."""
+        self._steps_limit: int | None = cfg.steps
+        """World steps the session runs (train mode: the learner config's), for the progress bar's total."""
         self._stop = threading.Event()
+        self._abort = threading.Event()
         self._lock = threading.Lock()
 
     def stop(self) -> None:
+        """End the session (the HITL vehicles land first); called again, the gateways stop without waiting."""
+        if self._stop.is_set():
+            self._abort.set()
         self._stop.set()
 
     # --- the processes -------------------------------------------------------------------------------
@@ -222,22 +231,33 @@ class Launcher:
         return Child("recorder", args, self.logs / "recorder.log")
 
     def _vehicles(self) -> list[Child]:
-        """HITL: per UAV, a PX4 emulator (with --emulate) and the gateway that flies it."""
+        """HITL: per UAV, a PX4 emulator (with --emulate) and the gateway that flies it.
+
+        Each gateway's geofence is the scenario's city in its own local frame (``--scenario``: its start is the
+        scenario's start for its UAV) and it climbs to that start's height; it retraces its path back to the start
+        at one waypoint per world step between episodes. An emulator flies fast enough to cover a step in one.
+        """
         from world import load_scenario
 
-        starts = load_scenario(self.cfg.scenario).starts
+        world = load_scenario(self.cfg.scenario)
+        step_s = 1.0 / self.cfg.rate_hz
+        speed = max(5.0, 1.25 * world.step_horizontal_m / step_s)
+        climb = max(3.0, 1.25 * world.step_vertical_m / step_s)
         children = []
         for i in range(self.cfg.agents):
             if self.cfg.emulate:
                 port = free_port()
-                children.append(Child(f"px4-{i}", ["px4-emulator", "--mavlink", f"udpout:127.0.0.1:{port}"],
-                                      self.logs / f"px4-{i}.log"))
+                children.append(Child(f"px4-{i}", [
+                    "px4-emulator", "--mavlink", f"udpout:127.0.0.1:{port}", "--speed", f"{speed:g}",
+                    "--climb", f"{climb:g}",
+                ], self.logs / f"px4-{i}.log"))
                 url = f"udpin:127.0.0.1:{port}"
             else:
                 url = self.cfg.mavlink[i]
             children.append(Child(f"gateway{i}", [
-                "gateway", "--uav", str(i), "--mavlink", url, "--altitude", str(starts[i][2]), "--run", self.cfg.run,
-                "--connect", self.connect, "--creds-dir", str(self.creds),
+                "gateway", "--uav", str(i), "--mavlink", url, "--scenario", str(self.cfg.scenario),
+                "--return-step", f"{step_s:g}", "--land-timeout", f"{GATEWAY_LAND_TIMEOUT_S:g}",
+                "--run", self.cfg.run, "--connect", self.connect, "--creds-dir", str(self.creds),
             ], self.logs / f"gateway{i}.log"))
         return children
 
@@ -256,7 +276,7 @@ class Launcher:
             "--checkpoint-dir",
             str(self.out / "agents"),
             "--world-timeout-s",
-            str(cfg.world_timeout_s),
+            str(self._agent_world_timeout_s()),
             "--checkpoint-every",
             str(cfg.checkpoint_every),
         ]
@@ -271,6 +291,15 @@ class Launcher:
         else:
             args += ["--policy", str(self._policy_file(uav))]
         return Child(name, args, self.logs / f"{name}.log")
+
+    def _agent_world_timeout_s(self) -> float:
+        """HITL: the world sends no observation while the vehicles fly back to their starts between episodes, which
+        it waits for up to its return_timeout_s; the agents wait as long."""
+        if not self.cfg.hitl:
+            return self.cfg.world_timeout_s
+        from world.server import ServerConfig
+
+        return max(self.cfg.world_timeout_s, ServerConfig.return_timeout_s + 60.0)
 
     def _policy_file(self, uav: int | None) -> Path:
         if self.cfg.policy_dir is None:
@@ -368,6 +397,7 @@ class Launcher:
             for uav in uavs:
                 agent = self._start(self._agent(uav, train_toml), 60.0)
                 self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
+            self._steps_limit = steps
             self._watch(lambda: self._start(self._world(steps), 60.0))
         finally:
             self._stop_all()
@@ -450,7 +480,8 @@ class Launcher:
     def _supervise(self, world: Child) -> None:
         from tqdm import tqdm
 
-        bar = tqdm(total=None, unit="step", dynamic_ncols=True, leave=True, disable=not self.progress, mininterval=0.5)
+        total, unit = progress_plan(self._steps_limit, self.cfg.episodes)
+        bar = tqdm(total=total, unit=unit, dynamic_ncols=True, leave=True, disable=not self.progress, mininterval=0.5)
         try:
             while not self._stop.wait(0.2):
                 if not world.alive():
@@ -471,25 +502,63 @@ class Launcher:
                         self.say(f"{name} exited with status {child.returncode()}; restarting it from its checkpoint")
                         self.restarts += 1
                         child.start()
-                with self._lock:
-                    status = dict(self.status)
-                if status:
-                    bar.n = int(status.get("total_steps", 0))
-                    bar.set_postfix_str(_status_line(status), refresh=False)
-                    bar.refresh()
+                self._show_progress(bar, unit)
         finally:
+            self._show_progress(bar, unit)
             bar.close()
         code = world.returncode()
         if code not in (None, 0):
             raise RuntimeError(f"the world exited with status {code}: {world.last_lines()}")
 
+    def _show_progress(self, bar: Any, unit: str) -> None:
+        with self._lock:
+            status, ended = dict(self.status), len(self.episodes)
+        if not status:
+            return
+        done = ended if unit == "episode" else int(status.get("total_steps", 0))
+        if done > bar.n:
+            bar.update(done - bar.n)
+        bar.set_postfix_str(_status_line(status), refresh=False)
+        bar.refresh()
+
     def _stop_all(self) -> None:
         last = ("world", "recorder", "router")
-        order = ["world"] + [n for n in self.children if n not in last] + ["recorder", "router"]
-        for name in order:
+        gateways = [n for n in self.children if n.startswith("gateway")]
+        emulators = [n for n in self.children if n.startswith("px4-")]
+        first = ["world"] + [n for n in self.children if n not in (*last, *gateways, *emulators)]
+        for name in first:
             child = self.children.get(name)
             if child is not None:
                 child.stop()
+        self._land_vehicles(gateways)
+        for name in [*emulators, "recorder", "router"]:
+            child = self.children.get(name)
+            if child is not None:
+                child.stop()
+
+
+    def _land_vehicles(self, gateways: list[str]) -> None:
+        """One SIGINT to every gateway at once (each lands its vehicle and waits for the disarm), then wait for them
+        all; only one still running after that gets the next signals (a second SIGINT stops a gateway at once)."""
+        running = [self.children[n] for n in gateways if self.children[n].alive()]
+        if running:
+            self.say(f"landing {len(running)} vehicle(s)")
+        for child in running:
+            child.signal(signal.SIGINT)
+        deadline = time.monotonic() + GATEWAY_LAND_TIMEOUT_S + 15.0
+        aborted = False
+        while any(child.alive() for child in running) and time.monotonic() < deadline:
+            if self._abort.is_set() and not aborted:
+                aborted = True
+                self.say("stopping the gateways at once, without waiting for the landings")
+                for child in running:
+                    if child.alive():
+                        child.signal(signal.SIGINT)
+            time.sleep(0.1)
+        for child in running:
+            if child.alive():
+                self.say(f"{child.name} still running after the landing time: stopping it")
+            child.stop(timeout_s=3.0)
 
 
 def coverage_line(recording: dict[str, Any]) -> str:
@@ -508,10 +577,21 @@ def coverage_line(recording: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
+def progress_plan(steps: int | None, episodes: int | None) -> tuple[int | None, str]:
+    """What the progress bar counts, and up to what: world steps when the session has a step limit, else
+    episodes when it has an episode limit (then the bar has a total and an ETA), else steps without a total."""
+    if steps is not None:
+        return steps, "step"
+    if episodes is not None:
+        return episodes, "episode"
+    return None, "step"
+
+
 def _status_line(status: dict[str, Any]) -> str:
+    """The bar's postfix: where the world is (the bar itself shows the one rate, and the ETA)."""
     rate = status.get("success_rate")
     return (
-        f"episode {status.get('episode')} step {status.get('step')} | {status.get('steps_per_s', 0):.1f} steps/s | "
+        f"episode {status.get('episode')} step {status.get('step')} | "
         f"success {'-' if rate is None else f'{rate:.2f}'} | missed {status.get('missed_actions', 0)}"
     )
 

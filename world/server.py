@@ -51,6 +51,8 @@ class ServerConfig:
     """Real-time stepping at this rate with the latest actions; None means lockstep."""
     wait_agents_s: float = 30.0
     """Longest wait at start for every agent to be present; then it starts with those present."""
+    return_timeout_s: float = 900.0
+    """Telemetry mode: longest wait between two episodes for every vehicle to fly back to its start."""
     status_every_s: float = 0.5
     """Period of the status message on swarm/<run>/world/status."""
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
@@ -207,6 +209,10 @@ class WorldServer:
         if config.pose_source == "telemetry":
             overrides["start_jitter_m"] = 0.0  # the vehicles start where they stand
         self.env: UavCityEnv = make_env(config.scenario, **overrides)
+        if config.pose_source == "telemetry" and self.env.config.start_region:
+            self.env.close()
+            raise ValueError("pose_source='telemetry' needs fixed starts: the vehicles fly back to them between "
+                             f"episodes, but scenario {self.env.config.scenario!r} draws them from start_region")
         self.stats = ServerStats()
         self.box = ActionBox()
         self._stop = threading.Event()
@@ -338,6 +344,42 @@ class WorldServer:
 
         return on_telemetry
 
+    def returned(self, episode: int) -> set[int]:
+        """UAVs whose gateway reports its vehicle back at its start after ``episode`` (telemetry mode)."""
+        with self._telemetry_lock:
+            return {i for i, body in self._telemetry.items()
+                    if body.get("status") == "returned" and body.get("returned_episode") == episode}
+
+    def _await_return(self, publish_json, episode: int) -> bool:
+        """Between two HITL episodes: each gateway, told by the episode_end just published, retraces its vehicle's
+        path back to its start; meanwhile the world publishes where the vehicles are at its rate (so that no
+        rendered pose jumps), and it resets once every one is back. False if stopped; RuntimeError if a vehicle
+        cannot come back (its gateway landed, lost its link or stopped) or ``return_timeout_s`` runs out."""
+        cfg, env = self.config, self.env
+        n = env.config.n_uavs
+        self.announce(f"episode {episode} over: waiting for the {n} vehicles to fly back to their starts")
+        start = time.monotonic()
+        period = 1.0 / cfg.rate_hz
+        next_tick, last_status = start, 0.0
+        while not self._stop.is_set():
+            publish_json("poses", {**_poses(env, []), "uavs": self._flown_positions(env.possible_agents)})
+            if len(self.returned(episode)) == n:
+                return True
+            with self._telemetry_lock:
+                stuck = {i: body.get("status") for i, body in self._telemetry.items()
+                         if body.get("status") in ("landing", "landed", "link_lost", "failed", "stopped")}
+            now = time.monotonic()
+            if stuck or now - start > cfg.return_timeout_s:
+                back = sorted(self.returned(episode))
+                why = f"vehicles {stuck}" if stuck else f"after {cfg.return_timeout_s:g} s only {back} are back"
+                raise RuntimeError(f"the vehicles did not all come back to their starts for the next episode: {why}")
+            if now - last_status >= cfg.status_every_s:
+                publish_json("status", {**self.stats.to_dict(), "state": "returning"})
+                last_status = now
+            next_tick += period
+            self._stop.wait(max(0.0, next_tick - time.monotonic()))
+        return False
+
     def flying(self) -> set[int]:
         """UAVs whose gateway reports its vehicle in the air, following setpoints (telemetry mode)."""
         with self._telemetry_lock:
@@ -440,6 +482,10 @@ class WorldServer:
                                         "city_seed": int(env.city_seed)})
                 if self._done():
                     break
+                if cfg.pose_source == "telemetry":
+                    if not self._await_return(publish_json, env.episode):
+                        break
+                    next_tick = time.monotonic()  # the return took its own time: no burst of steps to catch up
                 observations, _ = env.reset(seed=episode_seed(cfg.seed, env.episode + 1))
                 self.box.open((env.episode, 0))
                 stats.episode, stats.step = env.episode, 0

@@ -30,10 +30,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "The MAVLink gateway of one UAV: waits for the autopilot, streams setpoints, switches PX4 to OFFBOARD, "
             "arms, climbs to the mission altitude, then turns each action of uav/<I>/action into an absolute local "
-            "NED target (4 m front/back/left/right, 1.6 m up/down; world x east, y north, z up). Holds when "
-            "actions stop, lands after --land-after seconds, stops sending if the autopilot falls silent. With "
-            "--run it joins the run's Zenoh router as gateway<I>; without, it flies the MAVLink side only (take "
-            "off, hold, land). Exit status 0 once landed or stopped by a signal, 1 on failure or a lost link."
+            "NED target (4 m front/back/left/right, 1.6 m up/down; world x east, y north, z up), clamped into the "
+            "geofence (--scenario: the city's bounds and ceiling). Holds when actions stop, lands after "
+            "--land-after seconds, stops sending if the autopilot falls silent, asks for OFFBOARD again if PX4 "
+            "leaves it (--offboard-lost). With --run it joins the run's Zenoh router as gateway<I> and flies back "
+            "to its start after each episode; without, it flies the MAVLink side only (take off, hold, land). "
+            "SIGINT or SIGTERM lands the vehicle and waits for the disarm (--land-timeout) before exiting; a second "
+            "one exits at once. Exit status 0 once landed or stopped, 1 on failure or a lost link."
         ),
     )
     gateway.add_argument("--uav", type=int, required=True, help="index of the UAV this gateway flies")
@@ -45,6 +48,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gateway.add_argument("--altitude", type=float, help="mission altitude above the start, metres (default 10)")
     gateway.add_argument("--action-timeout", type=float, help="seconds without an action before holding (default 2)")
     gateway.add_argument("--land-after", type=float, help="seconds without an action before landing (default 30)")
+    gateway.add_argument(
+        "--scenario",
+        help="scenario name or TOML: the geofence is its city's bounds and ceiling in this UAV's local frame (its "
+        "start is the scenario's start for --uav), and --altitude defaults to that start's height",
+    )
+    gateway.add_argument("--geofence-min", type=float, nargs=3, metavar=("N", "E", "D"),
+                         help="lowest north, east, down of a target, metres from the start-up position")
+    gateway.add_argument("--geofence-max", type=float, nargs=3, metavar=("N", "E", "D"),
+                         help="highest north, east, down of a target, metres from the start-up position")
+    gateway.add_argument("--offboard-lost", choices=("retry", "hold", "land"),
+                         help="when PX4 leaves OFFBOARD in flight: ask again (default), hold or land")
+    gateway.add_argument("--return-step", type=float, metavar="S",
+                         help="seconds per waypoint when flying back to the start between episodes (default 1)")
+    gateway.add_argument("--land-timeout", type=float, metavar="S",
+                         help="longest wait for the disarm after landing on a stop (default 60)")
     gateway.add_argument("--config", type=Path, help="TOML file of GatewayConfig fields; flags override it")
     gateway.add_argument("--run", help="run name: join its Zenoh router as gateway<I> (MAVLink side only without)")
     gateway.add_argument(
@@ -58,7 +76,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a MAVLink vehicle that behaves as PX4 does (offboard rules, modes, acks), for tests and demos",
         description=(
             "Runs one emulated PX4 vehicle: heartbeats with PX4 custom modes, LOCAL_POSITION_NED at 50 Hz, a "
-            "COMMAND_ACK for every command, OFFBOARD only after more than 1 s of setpoints, LOCAL_NED and "
+            "COMMAND_ACK for every command, OFFBOARD once a setpoint is newer than 1 s (COM_OF_LOSS_T), LOCAL_NED and "
             "BODY_NED frames only, Hold after 1 s without setpoints, AUTO.LAND. Stops on SIGINT or SIGTERM."
         ),
     )
@@ -70,6 +88,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     emulator.add_argument("--land-speed", type=float, help="descent speed in AUTO.LAND, m/s (default 0.7)")
     emulator.add_argument("--start", type=float, nargs=3, metavar=("N", "E", "D"), help="start position, local NED m")
     emulator.add_argument("--reject-commands", type=int, metavar="K", help="answer the first K commands rejected")
+    emulator.add_argument(
+        "--offboard-warmup", type=float, metavar="S",
+        help="accept OFFBOARD only after S seconds of setpoints above 2 Hz (the strict rule of older PX4 docs; "
+        "default 0: as PX4's commander does today, a setpoint newer than COM_OF_LOSS_T is enough)",
+    )
     emulator.add_argument("--config", type=Path, help="TOML file of EmulatorConfig fields; flags override it")
     emulator.set_defaults(handler=_emulator)
 
@@ -89,13 +112,31 @@ def _gateway(args: argparse.Namespace) -> int:
         mission_altitude_m=args.altitude,
         action_timeout_s=args.action_timeout,
         land_after_s=args.land_after,
+        offboard_lost=args.offboard_lost,
+        return_step_s=args.return_step,
+        land_timeout_s=args.land_timeout,
+        geofence_min_ned_m=tuple(args.geofence_min) if args.geofence_min else None,
+        geofence_max_ned_m=tuple(args.geofence_max) if args.geofence_max else None,
     )
+    if args.scenario is not None:
+        overrides = {**_scenario_fields(args.scenario, args.uav), **overrides}
     config = GatewayConfig.from_toml(args.config, **overrides) if args.config else GatewayConfig(**overrides)
     _log_to_stderr()
-    stop = threading.Event()
+    stop, abort = threading.Event(), threading.Event()
+
+    def on_signal(*_: Any) -> None:
+        if stop.is_set():
+            print(f"gateway {config.uav}: second signal: stopping at once, without waiting for the landing",
+                  file=sys.stderr, flush=True)
+            abort.set()
+        else:
+            print(f"gateway {config.uav}: stopping: landing first (signal again to stop at once)",
+                  file=sys.stderr, flush=True)
+        stop.set()
+
     try:
-        with _on_signals(lambda *_: stop.set()):
-            final = _fly(config, args, stop)
+        with _on_signals(on_signal):
+            final = _fly(config, args, stop, abort)
     except (GatewayError, ConnectionError) as exc:
         print(f"swarm gateway: error: {exc}", file=sys.stderr)
         return 1
@@ -103,12 +144,27 @@ def _gateway(args: argparse.Namespace) -> int:
     return 0 if final.status in ("landed", "stopped") else 1
 
 
-def _fly(config: GatewayConfig, args: argparse.Namespace, stop: threading.Event) -> Telemetry:
+def _scenario_fields(scenario: str, uav: int) -> dict[str, Any]:
+    """The geofence (the city's bounds and ceiling in UAV ``uav``'s local frame) and mission altitude of a scenario."""
+    from deploy.gateway_config import scenario_geofence
+    from world.config import load_scenario
+
+    world = load_scenario(scenario)
+    if not 0 <= uav < world.n_uavs:
+        raise ValueError(f"--uav {uav} is out of range: scenario {world.scenario!r} has {world.n_uavs} UAVs")
+    if world.start_region:
+        raise ValueError(f"scenario {world.scenario!r} draws its starts at every reset: a gateway needs fixed starts")
+    x, y, z = world.starts[uav]
+    lo, hi = scenario_geofence(world.city_size_m, world.ceiling_m, (x, y), margin_m=world.uav_radius_m)
+    return {"geofence_min_ned_m": lo, "geofence_max_ned_m": hi, "mission_altitude_m": z}
+
+
+def _fly(config: GatewayConfig, args: argparse.Namespace, stop: threading.Event, abort: threading.Event) -> Telemetry:
     if args.run is None:
         from deploy.gateway import Gateway
 
         print(f"gateway {config.uav}: MAVLink side only: no action source, it will hold and land", flush=True)
-        return Gateway(config).run(stop)
+        return Gateway(config).run(stop, abort)
     from deploy.gateway_zenoh import run_gateway
 
     return run_gateway(
@@ -118,6 +174,7 @@ def _fly(config: GatewayConfig, args: argparse.Namespace, stop: threading.Event)
         creds_dir=args.creds_dir or Path("runs") / args.run / "creds",
         stop=stop,
         announce=lambda line: print(line, flush=True),
+        abort=abort,
     )
 
 
@@ -133,6 +190,7 @@ def _emulator(args: argparse.Namespace) -> int:
         land_mps=args.land_speed,
         start_ned_m=tuple(args.start) if args.start else None,
         reject_commands=args.reject_commands,
+        offboard_warmup_s=args.offboard_warmup,
     )
     config = EmulatorConfig.from_toml(args.config, **overrides) if args.config else EmulatorConfig(**overrides)
     _log_to_stderr()

@@ -5,7 +5,7 @@ One role per process identity; its user name in the router's password dictionary
     world        publishes and subscribes every key of the run; sees every agent's presence token
     uav<i>       subscribes to uav/<i>/obs, publishes uav/<i>/action, holds the token uav/<i>/presence
     recorder     subscribes to every key of the run, sees every presence token; publishes nothing
-    gateway<i>   subscribes to uav/<i>/action, publishes uav/<i>/telemetry
+    gateway<i>   subscribes to uav/<i>/action and world/events, publishes uav/<i>/telemetry
     central      subscribes to every UAV's obs, publishes every UAV's action and holds every UAV's token
                  (shared-policy baseline only)
 
@@ -93,7 +93,8 @@ def run_grants(run: str, agents: int, *, gateways: bool = False, central: bool =
     grants.append(Grant(RECORDER_ROLE, subscribe=everything, watch=presence))
     if gateways:
         grants += [
-            Grant(gateway_role(i), subscribe=(action_key(run, i),), publish=(telemetry_key(run, i),))
+            Grant(gateway_role(i), subscribe=(action_key(run, i), world_key(run, "events")),
+                  publish=(telemetry_key(run, i),))
             for i in range(agents)
         ]
     if central:

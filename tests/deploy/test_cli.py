@@ -99,3 +99,58 @@ def test_both_verbs_as_processes_speaking_mavlink_2(tmp_path):
                 process.kill()
             process.wait()
             process.stdout.close()
+
+
+def _gateway_process(port: int, config: Path, *flags: str) -> tuple[subprocess.Popen, queue.Queue[str]]:
+    """`swarm gateway` (MAVLink side only) as a process, its stderr lines in a queue."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    command = [sys.executable, "-m", "swarm.cli", "gateway", "--uav", "0", "--mavlink", f"udpin:127.0.0.1:{port}"]
+    process = subprocess.Popen(
+        [*command, "--config", str(config), *flags], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True,
+    )
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in process.stderr], daemon=True).start()
+    return process, lines
+
+
+def _wait_line(lines: queue.Queue[str], text: str) -> str:
+    while True:
+        line = lines.get(timeout=WAIT_S)
+        if text in line:
+            return line
+
+
+def test_gateway_verb_lands_on_sigint_and_waits_for_the_disarm(vehicle, tmp_path):
+    emulator, port = vehicle(listen=False, **FAST_EMULATOR)
+    config = _toml(tmp_path / "gateway.toml", {**FAST_GATEWAY, "land_after_s": 600.0})
+    process, lines = _gateway_process(port, config)
+    try:
+        _wait_line(lines, "in OFFBOARD, following actions")
+        process.send_signal(signal.SIGINT)
+        out, _ = process.communicate(timeout=WAIT_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0
+    assert out.splitlines()[-1] == "gateway 0: landed"
+    state = emulator.snapshot()
+    assert not state.armed and state.position_ned_m[2] == pytest.approx(0.0, abs=0.05)
+
+
+def test_gateway_verb_second_sigint_stops_at_once(vehicle, tmp_path):
+    emulator, port = vehicle(listen=False, **{**FAST_EMULATOR, "land_mps": 0.2})  # 5 m at 0.2 m/s: 25 s to land
+    config = _toml(tmp_path / "gateway.toml", {**FAST_GATEWAY, "land_after_s": 600.0})
+    process, lines = _gateway_process(port, config)
+    try:
+        _wait_line(lines, "in OFFBOARD, following actions")
+        process.send_signal(signal.SIGINT)
+        _wait_line(lines, "NAV_LAND accepted")
+        process.send_signal(signal.SIGINT)
+        out, _ = process.communicate(timeout=WAIT_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert out.splitlines()[-1] == "gateway 0: stopped"
+    state = emulator.snapshot()
+    assert state.armed and state.position_ned_m[2] < -1.0  # still descending in AUTO.LAND when the gateway left

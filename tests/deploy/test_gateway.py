@@ -153,9 +153,21 @@ def test_an_autopilot_without_a_position_estimate_is_a_clear_error(scripted_auto
     port = free_udp_port()
     gateway = lone_gateway(f"udpin:127.0.0.1:{port}", connect_timeout_s=0.3)
     scripted_autopilot(port, position=(math.nan, math.nan, math.nan))
-    with pytest.raises(GatewayError, match="no LOCAL_POSITION_NED from the autopilot within 0.3 s"):
+    with pytest.raises(GatewayError, match="LOCAL_POSITION_NED without a valid estimate .* within 0.3 s") as error:
         gateway.start()
     assert gateway.telemetry().counters["positions_invalid"] > 0
+    assert "SIH: SYS_AUTOSTART 1100" in str(error.value)
+
+
+def test_no_local_position_at_all_says_what_to_enable(vehicle, lone_gateway):
+    # A PX4 without an estimate (classic HITL with no sensor simulator) sends heartbeats but no LOCAL_POSITION_NED.
+    emulator, port = vehicle(listen=False, local_position=False)
+    gateway = lone_gateway(f"udpin:127.0.0.1:{port}", connect_timeout_s=0.5)
+    with pytest.raises(GatewayError, match="no LOCAL_POSITION_NED from the autopilot within 0.5 s") as error:
+        gateway.start()
+    message = str(error.value)
+    assert "simulation in hardware (SIH: SYS_AUTOSTART 1100" in message and "HIL_SENSOR" in message
+    assert emulator.snapshot().commands == ()  # it never asked for OFFBOARD without a position
 
 
 def test_no_autopilot_is_a_clear_error(lone_gateway):

@@ -14,8 +14,8 @@ from deploy.gateway import GatewayConfig, Telemetry
 from deploy.gateway_zenoh import TELEMETRY_KIND, run_gateway
 from deploy.px4_emulator import EmulatorConfig, Px4Emulator
 from swarm.fabric import open_session
-from swarm.fabric.codec import Action, decode_json_message, encode_action, new_stream_id
-from swarm.fabric.keyspace import action_key, telemetry_key
+from swarm.fabric.codec import Action, decode_json_message, encode_action, encode_json_message, new_stream_id
+from swarm.fabric.keyspace import action_key, telemetry_key, world_key
 from swarm.fabric.router import RouterConfig, serve
 from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, free_udp_port, near, wait_for
 
@@ -44,7 +44,8 @@ def router(tmp_path: Path) -> Iterator[RouterConfig]:
 def test_actions_in_and_telemetry_out_through_the_router(router):
     port = free_udp_port()
     emulator = Px4Emulator(EmulatorConfig(mavlink_url=f"udpout:127.0.0.1:{port}", **FAST_EMULATOR)).start()
-    config = GatewayConfig(mavlink_url=f"udpin:127.0.0.1:{port}", **FAST_GATEWAY)
+    # No failsafe landing during the test, however slowly a loaded machine runs it.
+    config = GatewayConfig(mavlink_url=f"udpin:127.0.0.1:{port}", **{**FAST_GATEWAY, "land_after_s": 60.0})
     stop = threading.Event()
     finals: queue.Queue[Telemetry] = queue.Queue()
     fly = threading.Thread(
@@ -70,6 +71,7 @@ def test_actions_in_and_telemetry_out_through_the_router(router):
             open_session("uav0", RUN, list(router.listen), router.creds_dir) as agent,
             world.declare_subscriber(telemetry_key(RUN, 0), on_telemetry),
             agent.declare_publisher(action_key(RUN, 0)) as actions,
+            world.declare_publisher(world_key(RUN, "events")) as events,
         ):
             fly.start()
             next_body(lambda body: body["status"] == "flying")
@@ -90,9 +92,20 @@ def test_actions_in_and_telemetry_out_through_the_router(router):
             assert body["last_step"] == 1 and body["counters"]["actions_applied"] == 1
             assert body["mode"] == "OFFBOARD" and body["uav"] == 0
             assert body["offset_world_m"] == pytest.approx([4.0, 0.0, ALTITUDE], abs=0.05)
+            # The world's episode_end (gateways may read the world's events) sends the vehicle back to its start.
+            wait_for(lambda: events.matching_status.matching, "the gateway's subscription to the world's events")
+            events.put(encode_json_message(RUN, "events", {"event": "episode_end", "episode": 0, "success": True}))
+            body = next_body(lambda body: body["status"] == "returned")
+            assert body["returned_episode"] == 0 and body["counters"]["returns"] == 1
+            assert emulator.snapshot().position_ned_m == pytest.approx((0.0, 0.0, -ALTITUDE), abs=0.35)
+            actions.put(encode_action(Action(run=RUN, stream=stream, episode=1, step=1, seq=2, action=2)))
+            next_body(lambda body: body["status"] == "flying" and body["last_step"] == 1 and
+                      body["counters"]["actions_applied"] == 2)
     finally:
         stop.set()
         fly.join(WAIT_S)
         emulator.stop()
-    assert finals.get_nowait().status == "stopped"
-    assert emulator.snapshot().position_ned_m == pytest.approx((0.0, 4.0, -ALTITUDE), abs=0.05)
+    # Stopped, the gateway landed its vehicle and waited for the disarm before it returned.
+    assert finals.get_nowait().status == "landed"
+    state = emulator.snapshot()
+    assert not state.armed and state.position_ned_m[2] == pytest.approx(0.0, abs=0.05)
