@@ -123,3 +123,22 @@ def test_no_record_says_why_there_is_no_paths_picture(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert "no paths picture: --no-record" in done.stdout
     assert not (tmp_path / "run" / "paths.png").exists()
+
+
+def test_the_progress_bar_has_a_total_an_eta_and_one_rate(tmp_path):
+    from swarm.launcher import progress_plan
+
+    assert progress_plan(500, None) == (500, "step") and progress_plan(500, 3) == (500, "step")
+    assert progress_plan(None, 3) == (3, "episode") and progress_plan(None, None) == (None, "step")
+    policies = moving_policy(tmp_path / "policies")
+    done = launch(tmp_path, "--mode", "fly", "--policy-dir", str(policies), "--episodes", "3", "--no-record",
+                  "--out", str(tmp_path / "run"))
+    assert done.returncode == 0, done.stdout + done.stderr
+    bar = done.stderr.replace("\r", "\n").splitlines()
+    final = [line for line in bar if re.search(r"\b3/3 \[\d\d:\d\d<\d\d:\d\d, ", line)]
+    assert final, done.stderr
+    assert all(line.count("/s") <= 1 for line in bar), done.stderr
+    assert "steps/s" not in done.stderr
+    trained = launch(tmp_path, "--mode", "train", "--steps", "60", "--out", str(tmp_path / "train"))
+    assert trained.returncode == 0, trained.stdout + trained.stderr
+    assert re.search(r"\b60/60 \[", trained.stderr.replace("\r", "\n")), trained.stderr
