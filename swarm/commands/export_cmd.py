@@ -43,6 +43,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="with --all: also fly N greedy evaluation episodes and keep the summary in the manifest",
     )
+    export.add_argument(
+        "--eval-city-seeds",
+        action="append",
+        default=None,
+        metavar="POOL",
+        help="with --eval: fly N episodes in cities drawn from POOL ('A-B', 'A,B,C', 'fresh'), each POOL its own "
+        "condition in the manifest (e.g. 0-999, the held-out cities); default: the run's own scenario",
+    )
     export.set_defaults(handler=_export)
 
 
@@ -84,11 +92,14 @@ def _export_all(args: argparse.Namespace) -> int:
         raise ValueError(f"--all needs a run folder, and {args.source} is not a folder")
     if args.eval < 0:
         raise ValueError(f"--eval {args.eval} is out of range: 0 or more episodes")
+    if args.eval_city_seeds and not args.eval:
+        raise ValueError("--eval-city-seeds goes with --eval N")
     evaluation = None
     if args.eval:
-        from training.evaluate import evaluate
+        from training.evaluate import evaluate, parse_condition
 
-        evaluation = evaluate(args.source, episodes=args.eval)
+        conditions = [parse_condition(text) for text in args.eval_city_seeds or []]
+        evaluation = evaluate(args.source, episodes=args.eval, conditions=conditions)
     print(json.dumps(export_run(args.source, args.all, action_names=ACTION_NAMES, evaluation=evaluation),
                      sort_keys=True))
     return 0
