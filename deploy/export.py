@@ -184,7 +184,8 @@ def export_run(
         "seed": config.seed,
         "steps": int(record["step"]),
         "policies": names,
-        "config": config.to_dict(),
+        # The run's config says the steps it was started for; a resumed run trained to another count.
+        "config": config.replace(steps=int(record["step"])).to_dict(),
         "software_version": __version__,
     }
     if evaluation is not None:
