@@ -3,7 +3,8 @@
 `frames_per_s` counts frames of whole world steps (motion, collisions, reward and rendering). The
 baseline renders the same city from the same camera poses with PyBullet's camera call at its defaults
 (shadows and segmentation mask on), in the same run; `render_only_frames_per_s` renders those poses
-with the world's own camera call. Figures are medians over repeats.
+with the world's own camera call. Figures are medians over repeats. `reset_ms` is the median time of a
+reset with a new episode seed, which with a city pool (`--scenario s1-wide-fresh`) includes a change of city.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=500, help="world steps per repeat")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resets", type=int, default=40,
+                        help="resets timed with a new episode seed each (with a city pool, a change of city)")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -71,6 +74,11 @@ def run(args: argparse.Namespace) -> dict:
                 f"baseline {baseline[-1]:.0f} frames/s",
                 flush=True,
             )
+        reset_ms = []
+        for k in range(args.resets):
+            start = time.perf_counter()
+            env.reset(seed=args.seed + 1000 + k)
+            reset_ms.append((time.perf_counter() - start) * 1000.0)
     finally:
         env.close()
     fps = statistics.median(frames_per_s)
@@ -85,6 +93,8 @@ def run(args: argparse.Namespace) -> dict:
         "render_only_frames_per_s": round(statistics.median(render_only), 1),
         "baseline_frames_per_s": round(base, 1),
         "ratio_to_baseline": round(fps / base, 2),
+        "reset_ms": round(statistics.median(reset_ms), 2) if reset_ms else None,
+        "city_pool": env.config.city_seeds or None,
         "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
         "goal_frames_per_s": 250,
     }
