@@ -30,9 +30,10 @@ HEARTBEAT in flight whose custom mode is not OFFBOARD (PX4 left it: setpoints lo
 a failsafe) is reported (``offboard_lost``, the ``offboard_losses`` counter) and handled as ``offboard_lost`` says:
 ask for OFFBOARD again while the setpoint stream is current (bounded, then land), switch to Hold, or land.
 
-Episodes: ``return_to_start(episode)`` retraces the targets flown since the last start in reverse (each leg is a leg
-already flown, loops cut out), one waypoint per ``return_step_s`` and only once the vehicle reached the previous
-one, then reports ``returned`` and waits there for the next episode's actions.
+Episodes: ``uav_done(episode)`` (the world ended this UAV's episode) holds where it is, without the no-action
+landing, until the episode ends for every UAV; ``return_to_start(episode)`` retraces the targets flown since the
+last start in reverse (each leg is a leg already flown, loops cut out), one waypoint per ``return_step_s`` and only
+once the vehicle reached the previous one, then reports ``returned`` and waits there for the next episode's actions.
 
 Stopping: ``run(stop, abort)`` lands when ``stop`` is set (NAV_LAND, then waits for the disarm up to
 ``land_timeout_s``); setting ``abort`` as well stops at once.
@@ -112,7 +113,7 @@ class Gateway:
         self._route_next_at = 0.0
         self._return_episode: int | None = None
         self._returned_episode: int | None = None
-        self._returned_at = 0.0
+        self._waiting_since = 0.0
         self._position: Vector | None = None
         self._home: Vector | None = None
         self._target: Vector | None = None
@@ -252,13 +253,26 @@ class Gateway:
                 self._status = "landing"
             self._changed.notify_all()
 
+    def uav_done(self, episode: int) -> bool:
+        """The world ended this UAV's episode: hold (ignoring actions) until ``return_to_start``, however long the
+        other UAVs fly, up to ``return_wait_s``. False if not flying under the gateway's control."""
+        with self._changed:
+            if self._status == "done":
+                return True
+            if self._status not in ("flying", "hold"):
+                return False
+            self._status, self._waiting_since = "done", time.monotonic()
+            log.info("gateway %d: its episode %d is over: holding until every UAV's is", self.config.uav, episode)
+            self._changed.notify_all()
+        return True
+
     def return_to_start(self, episode: int) -> bool:
         """Retrace this episode's flown targets back to its start (see the module's docstring); non-blocking.
         False if the vehicle is not flying under the gateway's control (or already returned for ``episode``)."""
         with self._changed:
             if self._status == "returning" or self._returned_episode == episode:
                 return self._return_episode == episode or self._returned_episode == episode
-            if self._status not in ("flying", "hold", "returned") or not self._waypoints:
+            if self._status not in ("flying", "hold", "done", "returned") or not self._waypoints:
                 log.warning("gateway %d: cannot return to the start while %s", self.config.uav, self._status)
                 return False
             self._route = retrace_route(self._waypoints)
@@ -545,8 +559,8 @@ class Gateway:
                         self._changed.notify_all()
                 elif self._status == "returning":
                     self._retrace_locked(now)
-                elif self._status == "returned" and now - self._returned_at > cfg.return_wait_s:
-                    land_reason = f"no next episode {now - self._returned_at:.0f} s after the return"
+                elif self._status in ("done", "returned") and now - self._waiting_since > cfg.return_wait_s:
+                    land_reason = f"no next episode after {now - self._waiting_since:.0f} s"
                 elif self._status == "landing" and not self._armed:
                     self._status = "landed"
                     log.info("gateway %d: landed and disarmed", cfg.uav)
@@ -626,7 +640,7 @@ class Gateway:
                 self._set_target(self._route.pop(0))
                 self._route_next_at = now + cfg.return_step_s
             return
-        self._status, self._returned_episode, self._returned_at = "returned", self._return_episode, now
+        self._status, self._returned_episode, self._waiting_since = "returned", self._return_episode, now
         self._waypoints = [self._target]
         log.info("gateway %d: back at the start after episode %s", cfg.uav, self._return_episode)
         self._changed.notify_all()

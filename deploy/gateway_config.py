@@ -17,6 +17,7 @@ STATUSES = (
     "starting",
     "flying",
     "hold",
+    "done",
     "returning",
     "returned",
     "autopilot_hold",
@@ -26,9 +27,11 @@ STATUSES = (
     "failed",
     "stopped",
 )
-"""``returning``: retracing the episode's path back to its start; ``returned``: there, waiting for the next episode;
-``autopilot_hold``: OFFBOARD was lost and the gateway put the autopilot in Hold (``offboard_lost = "hold"``)."""
-IN_AIR_STATUSES = frozenset({"flying", "hold", "returning", "returned", "autopilot_hold"})
+"""``done``: the world ended this UAV's episode (arrived, collided, time limit): it holds, ignoring actions, until the
+episode ends for all; ``returning``: retracing the episode's path back to its start; ``returned``: there, waiting for
+the next episode; ``autopilot_hold``: OFFBOARD was lost and the gateway put the autopilot in Hold
+(``offboard_lost = "hold"``)."""
+IN_AIR_STATUSES = frozenset({"flying", "hold", "done", "returning", "returned", "autopilot_hold"})
 """Statuses in which the vehicle is armed in the air under the gateway's control."""
 OFFBOARD_LOST_ACTIONS = ("retry", "hold", "land")
 FINAL_STATUSES = frozenset({"landed", "link_lost", "failed", "stopped"})
@@ -158,8 +161,9 @@ class GatewayConfig:
     return_step_s: float = 1.0
     """Retracing the path back to the start moves the target one waypoint per this many seconds (one world step,
     so that no rendered pose jumps more than one step's motion)."""
-    return_wait_s: float = 600.0
-    """Longest wait at the start for the next episode after a return; then the gateway lands."""
+    return_wait_s: float = 900.0
+    """Longest wait for the next episode, at the start after a return or where its UAV's episode ended; then the
+    gateway lands."""
 
     def __post_init__(self) -> None:
         check_int("uav", self.uav, 0, 9999)

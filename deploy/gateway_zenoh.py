@@ -1,6 +1,6 @@
 """The gateway's Zenoh side: UAV i's actions in from ``swarm/<run>/uav/<i>/action``, its telemetry out on
 ``swarm/<run>/uav/<i>/telemetry``, as the router identity ``gateway<i>`` (which may also read the world's events:
-after each ``episode_end`` it flies its vehicle back to its start).
+its UAV's ``uav_done`` makes it hold until the ``episode_end``, after which it flies its vehicle back to its start).
 
 Actions are decoded by the project's codec (``swarm.fabric.codec.action_intake``): malformed and stale messages are
 dropped and counted there, out-of-range ones by the Gateway. Each (episode, step) moves the vehicle once: a
@@ -67,8 +67,13 @@ def run_gateway(
                 body = decode_json_message(sample.payload.to_bytes(), run=run).body
             except DecodeError:
                 return
-            if body.get("event") == "episode_end" and isinstance(body.get("episode"), int):
-                gateway.return_to_start(body["episode"])
+            episode = body.get("episode")
+            if not isinstance(episode, int):
+                return
+            if body.get("event") == "uav_done" and body.get("uav") == uav:
+                gateway.uav_done(episode)
+            elif body.get("event") == "episode_end":
+                gateway.return_to_start(episode)
 
         with (
             session.declare_subscriber(action_key(run, uav), intake.callback(steer)),

@@ -390,13 +390,21 @@ class Launcher:
             if self.cfg.record is not None:
                 recorder = self._start(self._recorder(), 60.0)
                 self.say(f"recorder (pid {recorder.pid}): {recorder.ready_line}")
-            if self.cfg.hitl:
-                for child in self._vehicles():
-                    self._start(child, 90.0)
-                    self.say(f"{child.name} (pid {child.pid}): {child.ready_line}")
             for uav in uavs:
                 agent = self._start(self._agent(uav, train_toml), 60.0)
                 self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
+            if self.cfg.hitl:
+                # Last before the world, and all at once: a gateway in the air without actions lands after its
+                # land_after_s, so the vehicles take off only once everything but the world is up.
+                vehicles = self._vehicles()
+                for group in ([c for c in vehicles if c.name.startswith("px4-")],
+                              [c for c in vehicles if c.name.startswith("gateway")]):
+                    for child in group:
+                        self.children[child.name] = child
+                        child.start()
+                    for child in group:
+                        child.wait_ready(90.0)
+                        self.say(f"{child.name} (pid {child.pid}): {child.ready_line}")
             self._steps_limit = steps
             self._watch(lambda: self._start(self._world(steps), 60.0))
         finally:

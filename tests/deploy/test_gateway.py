@@ -161,9 +161,9 @@ def test_an_autopilot_without_a_position_estimate_is_a_clear_error(scripted_auto
 
 def test_no_local_position_at_all_says_what_to_enable(vehicle, lone_gateway):
     # A PX4 without an estimate (classic HITL with no sensor simulator) sends heartbeats but no LOCAL_POSITION_NED.
-    emulator, port = vehicle(listen=False, local_position=False)
-    gateway = lone_gateway(f"udpin:127.0.0.1:{port}", connect_timeout_s=0.5)
-    with pytest.raises(GatewayError, match="no LOCAL_POSITION_NED from the autopilot within 0.5 s") as error:
+    emulator, port = vehicle(listen=False, local_position=False, heartbeat_hz=20.0)
+    gateway = lone_gateway(f"udpin:127.0.0.1:{port}", connect_timeout_s=1.0)
+    with pytest.raises(GatewayError, match="no LOCAL_POSITION_NED from the autopilot within 1 s") as error:
         gateway.start()
     message = str(error.value)
     assert "simulation in hardware (SIH: SYS_AUTOSTART 1100" in message and "HIL_SENSOR" in message

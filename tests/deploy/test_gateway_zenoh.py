@@ -94,6 +94,9 @@ def test_actions_in_and_telemetry_out_through_the_router(router):
             assert body["offset_world_m"] == pytest.approx([4.0, 0.0, ALTITUDE], abs=0.05)
             # The world's episode_end (gateways may read the world's events) sends the vehicle back to its start.
             wait_for(lambda: events.matching_status.matching, "the gateway's subscription to the world's events")
+            events.put(encode_json_message(RUN, "events", {"event": "uav_done", "episode": 0, "uav": 1}))  # another
+            events.put(encode_json_message(RUN, "events", {"event": "uav_done", "episode": 0, "uav": 0}))
+            next_body(lambda body: body["status"] == "done")
             events.put(encode_json_message(RUN, "events", {"event": "episode_end", "episode": 0, "success": True}))
             body = next_body(lambda body: body["status"] == "returned")
             assert body["returned_episode"] == 0 and body["counters"]["returns"] == 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -156,6 +157,21 @@ def test_return_to_start_retraces_the_flown_path_then_waits_for_the_next_episode
     assert gateway.telemetry().status == "flying"
     assert gateway.telemetry().target_ned_m == pytest.approx(np.add(path[0], world_to_ned((4.0, 0.0, 0.0))))
     assert gateway.return_to_start(1) and gateway.telemetry().status == "returning"
+
+
+def test_a_uav_done_in_the_world_holds_without_landing_until_the_episode_ends(flight):
+    emulator, gateway = flight(action_timeout_s=0.2, land_after_s=0.5)
+    assert gateway.on_action(0, ACTION["front"])
+    assert gateway.uav_done(0)
+    # Longer than land_after_s without an action: a flying gateway would have landed by now (see
+    # test_no_action_holds_then_lands); a done one holds for the other UAVs' sake.
+    time.sleep(1.5)
+    telemetry = gateway.telemetry()
+    assert telemetry.status == "done" and telemetry.counters["landings_commanded"] == 0
+    assert emulator.snapshot().armed and emulator.snapshot().mode == OFFBOARD
+    assert not gateway.on_action(1, ACTION["front"])
+    assert gateway.return_to_start(0)
+    wait_for(lambda: gateway.telemetry().status == "returned", "the return")
 
 
 def test_return_to_start_is_refused_unless_flying(flight):
