@@ -51,6 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --eval: fly N episodes in cities drawn from POOL ('A-B', 'A,B,C', 'fresh'), each POOL its own "
         "condition in the manifest (e.g. 0-999, the held-out cities); default: the run's own scenario",
     )
+    export.add_argument(
+        "--eval-max-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --eval: time limit of an evaluation episode (default: the scenario's); kept in the manifest",
+    )
     export.set_defaults(handler=_export)
 
 
@@ -92,14 +99,15 @@ def _export_all(args: argparse.Namespace) -> int:
         raise ValueError(f"--all needs a run folder, and {args.source} is not a folder")
     if args.eval < 0:
         raise ValueError(f"--eval {args.eval} is out of range: 0 or more episodes")
-    if args.eval_city_seeds and not args.eval:
-        raise ValueError("--eval-city-seeds goes with --eval N")
+    if (args.eval_city_seeds or args.eval_max_steps is not None) and not args.eval:
+        raise ValueError("--eval-city-seeds and --eval-max-steps go with --eval N")
     evaluation = None
     if args.eval:
         from training.evaluate import evaluate, parse_condition
 
         conditions = [parse_condition(text) for text in args.eval_city_seeds or []]
-        evaluation = evaluate(args.source, episodes=args.eval, conditions=conditions)
+        overrides = {} if args.eval_max_steps is None else {"max_steps": args.eval_max_steps}
+        evaluation = evaluate(args.source, episodes=args.eval, conditions=conditions, overrides=overrides)
     print(json.dumps(export_run(args.source, args.all, action_names=ACTION_NAMES, evaluation=evaluation),
                      sort_keys=True))
     return 0

@@ -233,12 +233,13 @@ def test_all_refuses_what_it_cannot_do(ip_run, tmp_path, capsys):
 def test_all_keeps_an_evaluation_per_city_condition_in_the_manifest(ip_run, tmp_path, capsys):
     out = tmp_path / "pooled"
     argv = ["export", str(ip_run), "--all", str(out), "--eval", "1", "--eval-city-seeds", "0-3",
-            "--eval-city-seeds", "1000"]
+            "--eval-city-seeds", "1000", "--eval-max-steps", "40"]
     assert main(argv) == 0
     evaluation = json.loads((out / "manifest.json").read_text())["evaluation"]
+    assert evaluation["overrides"] == {"max_steps": 40}
     assert [c["condition"] for c in evaluation["conditions"]] == ["city_seeds=0-3", "city_seeds=1000"]
     assert evaluation["episodes"] == 2 and set(evaluation["cities"]) <= {"0", "1", "2", "3", "1000"}
     assert "1000" in evaluation["cities"]
     capsys.readouterr()
     assert main(["export", str(ip_run), "--all", str(tmp_path / "x"), "--eval-city-seeds", "0-3"]) == 2
-    assert "--eval-city-seeds goes with --eval" in capsys.readouterr().err
+    assert "--eval-city-seeds and --eval-max-steps go with --eval N" in capsys.readouterr().err
