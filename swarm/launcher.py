@@ -243,13 +243,14 @@ class Launcher:
         step_s = 1.0 / self.cfg.rate_hz
         speed = max(5.0, 1.25 * world.step_horizontal_m / step_s)
         climb = max(3.0, 1.25 * world.step_vertical_m / step_s)
+        land = max(0.7, 0.7 / step_s)  # PX4's MPC_LAND_SPEED at 1 Hz, faster with a faster world
         children = []
         for i in range(self.cfg.agents):
             if self.cfg.emulate:
                 port = free_port()
                 children.append(Child(f"px4-{i}", [
                     "px4-emulator", "--mavlink", f"udpout:127.0.0.1:{port}", "--speed", f"{speed:g}",
-                    "--climb", f"{climb:g}",
+                    "--climb", f"{climb:g}", "--land-speed", f"{land:g}",
                 ], self.logs / f"px4-{i}.log"))
                 url = f"udpin:127.0.0.1:{port}"
             else:
