@@ -5,9 +5,12 @@ else, so it has no way to reach another UAV. In train mode it runs the same `Uav
 in-process trainer, in the same order, so a lockstep run over Zenoh gives the same actions.
 
 Each (episode, step) is acted on once: a repeat of the last one (the world re-sending a frame) is dropped
-by the intake. A frame that does not follow the last one handled (a step was lost, or the world re-sent
-the current frame to this agent after it rejoined) is a resume: the pending action's outcome is unknown,
-so the chain ends there (``UavStream.cut``) and a new one starts, within the episode. The learner stores
+by the intake. A frame that does not follow the last one handled (a step was lost), or that the world
+re-sent to this agent after it rejoined, is a resume, not a transition: the pending action's outcome is
+unknown, so the chain ends there (``UavStream.cut``) and a new one starts, within the episode; and when the
+re-sent frame is the one the pending action was taken from (the agent restarted from a checkpoint taken at
+that step), that action is sent again and nothing is stored. The frame an agent restarted from a
+checkpoint last acted on is the origin of its replay's pending slot. The learner stores
 the action the world says it applied (hover for an action that came too late), not the one it chose.
 Checkpoints are taken after the action has gone out and written on a thread of their own.
 
@@ -131,7 +134,6 @@ class Policy:
             self.resumed = False
         self._last_key: list[tuple[int, int, int] | None] = [None] * max(1, len(self.streams))
         """Per slot: (world stream, episode, step) of the last observation handled."""
-        self._seen = [False] * len(self._last_key)
 
     def _resume(self) -> bool:
         from training.checkpoint import load_learner
@@ -163,13 +165,20 @@ class Policy:
         if self._greedy is not None:
             return None if (terminated or truncated) else self._greedy(frame)
         stream = self.streams[slot]
+        pending = self.learner.replay.pending(stream.index) if stream.in_episode else None
         last, self._last_key[slot] = self._last_key[slot], key
-        seen, self._seen[slot] = self._seen[slot], True
+        if last is None and pending is not None and pending[0][0] >= 0:
+            last = pending[0]  # restarted from a checkpoint: the frame its last action was taken from
+        if resent and pending is not None and key == pending[0]:
+            # The frame of the pending action again (this agent restarted before the world stepped): the same
+            # action goes out again, and nothing is stored twice.
+            self.resumes += 1
+            return pending[1]
         if not first:
-            if key is None or last is None:
-                follows = seen and key is None
+            if key is None:
+                follows = stream.in_episode
             else:
-                follows = key[:2] == last[:2] and key[2] == last[2] + 1
+                follows = last is not None and key[:2] == last[:2] and key[2] == last[2] + 1
             if resent or not follows or not stream.in_episode:
                 # A resume (a restart, a lost step, a re-sent frame): the pending action's outcome is unknown.
                 if stream.in_episode:

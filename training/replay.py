@@ -82,8 +82,6 @@ class ReplayBuffer:
         """Frames written so far; the next frame gets this serial."""
         self.last_serial = [NO_SERIAL] * num_streams
         """Per stream: the serial of its latest frame in the current episode, or NO_SERIAL."""
-        self.previous_serial = [NO_SERIAL] * num_streams
-        """Per stream: the serial of the frame before its latest one in the chain, or NO_SERIAL (not saved)."""
 
     @property
     def nbytes(self) -> int:
@@ -133,6 +131,17 @@ class ReplayBuffer:
         if terminated:
             self.last_serial[stream] = NO_SERIAL
 
+    def pending(self, stream: int) -> tuple[tuple[int, int, int], int] | None:
+        """(origin, action) of ``stream``'s latest frame when an action was taken from it and awaits its outcome."""
+        serial = self.last_serial[stream]
+        if serial == NO_SERIAL:
+            return None
+        slot = serial % self.capacity
+        if self.serials[slot] != serial or self.flags[slot] & (HAS_ACTION | COMPLETE) != HAS_ACTION:
+            return None
+        origin = self.origins[slot]
+        return (int(origin[0]), int(origin[1]), int(origin[2])), int(self.actions[slot])
+
     def cut(self, stream: int) -> None:
         """End ``stream``'s chain at its latest frame: the action taken there lost its outcome.
 
@@ -145,18 +154,11 @@ class ReplayBuffer:
             slot = serial % self.capacity
             if self.serials[slot] == serial and self.flags[slot] & HAS_ACTION and not self.flags[slot] & COMPLETE:
                 self.flags[slot] = 0
-                previous = self.previous_serial[stream]
-                before = previous % self.capacity
-                if (
-                    previous != NO_SERIAL
-                    and self.serials[before] == previous
-                    and self.next_serials[before] == serial
-                    and self.flags[before] & COMPLETE
-                    and not self.flags[before] & TERMINATED
-                ):
-                    self.flags[before] |= TRUNCATED
+                # The step before, found by its link (a cut is rare: one scan of the ring).
+                for before in np.flatnonzero(self.next_serials == serial):
+                    if self.flags[before] & COMPLETE and not self.flags[before] & TERMINATED:
+                        self.flags[before] |= TRUNCATED
         self.last_serial[stream] = NO_SERIAL
-        self.previous_serial[stream] = NO_SERIAL
 
     def _write(self, stream: int, frame: np.ndarray) -> int:
         if frame.shape != self.frame_shape or frame.dtype != np.uint8:
@@ -170,7 +172,6 @@ class ReplayBuffer:
         self.next_serials[slot] = NO_SERIAL
         self.origins[slot] = -1
         previous = self.last_serial[stream]
-        self.previous_serial[stream] = previous
         # The predecessor may be gone only in a ring smaller than one episode.
         if previous != NO_SERIAL and self.serials[previous % self.capacity] == previous:
             self.next_serials[previous % self.capacity] = serial
@@ -270,7 +271,6 @@ class ReplayBuffer:
             getattr(self, key)[...] = np.asarray(state[key])
         # Checkpoints written before origins were kept have none.
         self.origins[...] = np.asarray(state["origins"]) if "origins" in state else -1
-        self.previous_serial = [NO_SERIAL] * self.num_streams
 
     def live_serials(self) -> tuple[int, int]:
         """The serial range [first, end) of the frames stored now."""

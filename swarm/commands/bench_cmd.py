@@ -12,6 +12,7 @@ BENCHES = {
     "learner": "bench.learner",
     "transport": "bench.transport",
     "record": "bench.record",
+    "chaos": "bench.chaos",
 }
 
 

@@ -225,3 +225,37 @@ def test_a_checkpoint_is_written_after_the_action_and_off_the_agents_thread(tmp_
     policy.close()
     restored = Policy(AgentConfig(mode="train", train_config=train_toml, checkpoint_dir=tmp_path / "agents"))
     assert restored.resumed and restored.learner.transitions == 3  # close() wrote the final one
+
+
+def test_an_agent_restarted_from_a_checkpoint_resumes_its_pending_step_without_storing_it_twice(
+    tmp_path, train_toml
+):
+    def policy() -> Policy:
+        return Policy(AgentConfig(mode="train", train_config=train_toml, checkpoint_dir=tmp_path / "agents",
+                                  checkpoint_every=10_000))
+
+    first = policy()
+    first.act(0, frame(0), 0.0, False, False, True, 0, key=(5, 2, 0))
+    pending_action = first.act(0, frame(1), 1.0, False, False, False, 1, key=(5, 2, 1), applied=3)
+    first.close()  # checkpointed with the action for (2, 1) waiting for its outcome
+
+    # The world re-sends (2, 1) to the restarted agent: the same action goes out, nothing is stored.
+    again = policy()
+    written = again.learner.replay.write_count
+    assert again.act(0, frame(1), 1.0, False, False, False, 1, key=(5, 2, 1), resent=True) == pending_action
+    assert again.learner.replay.write_count == written
+    # The next frame follows the pending one: a real transition, with the action the world applied.
+    again.act(0, frame(2), 2.0, False, False, False, 2, key=(5, 2, 2), applied=HOVER)
+    replay = again.learner.replay
+    origins = [tuple(int(v) for v in o) for o in replay.origins[: len(replay)]]
+    assert origins == [(5, 2, 0), (5, 2, 1), (5, 2, 2)]
+    assert replay.flags[1] & COMPLETE and replay.actions[1] == HOVER and replay.next_serials[1] == 2
+    assert again.resumes == 1
+
+    # Restarted, but the world had moved on two steps: a resume, the pending action is dropped.
+    later = policy()
+    later.act(0, frame(4), 2.0, False, False, False, 4, key=(5, 2, 4), applied=HOVER)
+    replay = later.learner.replay
+    assert not replay.flags[1] & HAS_ACTION and replay.flags[0] & TRUNCATED and replay.next_serials[1] == -1
+    assert [tuple(int(v) for v in replay.origins[s]) for s in range(3)] == [(5, 2, 0), (5, 2, 1), (5, 2, 4)]
+    assert later.resumes == 1

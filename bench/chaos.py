@@ -1,0 +1,407 @@
+"""Chaos: a lockstep training session under faults and a flood, and the exactly-once invariants after it.
+
+A `swarm launch --mode train` session (the launcher's processes, recorded) runs while a driver, in order:
+measures the world's steps/s with no fault (``before``); floods one agent's own action key, with that
+agent's credentials, with valid actions for future steps and with garbage (``during``); measures again
+(``after``); then SIGKILLs agents at random steps (``--kills`` times; the launcher restarts each from its
+checkpoint and it rejoins) and kills the recorder once (a second recorder, started at once, goes on into a
+second file). The world is not restarted: the launcher ends a session whose world exits, and a new world
+starts its run over from episode 0, so a world restart inside one session is not something it supports.
+
+Checked once the session is over, from each agent's final checkpoint, the recordings and the world's trace:
+
+- ``duplicates``: each agent's replay holds each (world stream, episode, step) at most once;
+- ``wrong_actions``: every stored action whose outcome is known equals the action the world applied, as the
+  world's trace says and as the recorded observation of the next step says;
+- ``recording_drops``: sequence numbers of the world's and the agents' messages missing from both
+  recordings, outside the recorder's own downtime (the flood's own messages are not counted: a router may
+  drop a flooder's messages);
+- ``crashes``: processes that exited on their own with an error, or tracebacks in their logs.
+
+Goals: 0 violations, 0 crashes, ``flood_ratio`` (steps/s during the flood over before) >= 0.9.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import signal
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--kills", type=int, default=5, help="agents SIGKILLed at random steps (default 5)")
+    parser.add_argument("--window-s", type=float, default=15.0, help="length of each steps/s window (before, "
+                        "during and after the flood)")
+    parser.add_argument("--flood-rate", type=float, default=2000.0,
+                        help="flood messages per second, half valid future actions, half garbage")
+    parser.add_argument("--flood-uav", type=int, default=0, help="the agent whose key is flooded")
+    parser.add_argument("--lockstep-timeout-s", type=float, default=2.0)
+    parser.add_argument("--checkpoint-every", type=int, default=200, help="agent checkpoints, in transitions")
+    parser.add_argument("--warmup-steps", type=int, default=300,
+                        help="world steps before the first window (learning has started, rates have settled)")
+    parser.add_argument("--max-steps", type=int, default=1_000_000, help="world steps at most (the session ends "
+                        "when the driver is done)")
+    parser.add_argument("--buffer-size", type=int, default=20_000,
+                        help="each learner's replay (the check covers what it holds at the end)")
+    parser.add_argument("--out", type=Path, default=None, help="keep the run folder here")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    if args.kills < 0 or args.window_s <= 0 or args.flood_rate <= 0:
+        raise ValueError("--kills must be >= 0, --window-s and --flood-rate > 0")
+    with tempfile.TemporaryDirectory(prefix="bench-chaos-") as scratch:
+        work = Path(args.out or scratch)
+        return Chaos(args, work).run()
+
+
+class Chaos:
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        from swarm.launcher import LaunchConfig, Launcher
+        from world import load_scenario
+
+        self.args = args
+        self.work = work
+        self.rng = random.Random(args.seed)
+        self.agents = load_scenario(args.scenario).n_uavs
+        if not 0 <= args.flood_uav < self.agents:
+            raise ValueError(f"--flood-uav {args.flood_uav} is not a UAV of {args.scenario} (0..{self.agents - 1})")
+        self.out = work / "run"
+        self.recordings = [self.out / "session.mcap", self.out / "session-2.mcap"]
+        self.trace = self.out / "trace.jsonl"
+        self.cfg = LaunchConfig(
+            scenario=args.scenario, agents=self.agents, mode="train", steps=args.max_steps, seed=args.seed,
+            run="chaos", out=self.out, lockstep_timeout_s=args.lockstep_timeout_s,
+            checkpoint_every=args.checkpoint_every, restart_agents=True, record=self.recordings[0], trace=self.trace,
+            train_overrides={"learning_starts": 50, "buffer_size": args.buffer_size, "torch_threads": 1},
+        )
+        self.launcher = Launcher(self.cfg, say=lambda line: None, progress=False)
+        self.samples: list[tuple[float, int]] = []
+        self.flood_streams: set[int] = set()
+        self.flood_sent = {"valid": 0, "garbage": 0}
+        self.killed: list[dict[str, Any]] = []
+        self.recorder_kills = 0
+
+    # --- the session ---------------------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        failure: list[BaseException] = []
+
+        def session() -> None:
+            try:
+                self.launcher.run()
+            except BaseException as exc:  # noqa: BLE001 - reported as a crash
+                failure.append(exc)
+
+        thread = threading.Thread(target=session, daemon=True, name="launcher")
+        thread.start()
+        rates: dict[str, float] = {}
+        try:
+            warmup = self.args.warmup_steps
+            self._wait(lambda: self._steps() >= warmup, 600.0, f"the session's first {warmup} steps", thread)
+            rates["before"] = self._rate_over(self.args.window_s, thread)
+            flooding = threading.Event()
+            flooder = threading.Thread(target=self._flood, args=(flooding,), daemon=True, name="flood")
+            flooding.set()
+            flooder.start()
+            try:
+                rates["during"] = self._rate_over(self.args.window_s, thread)
+            finally:
+                flooding.clear()
+                flooder.join(30.0)
+            rates["after"] = self._rate_over(self.args.window_s, thread)
+            self._faults(thread)
+            self._wait_steps(30, thread)
+        finally:
+            self.launcher.stop()
+            thread.join(120.0)
+        status = dict(self.launcher.status)
+        checks = self._check(failure, status)
+        during, before = rates.get("during", 0.0), rates.get("before", 0.0)
+        violations = checks["duplicates"] + checks["wrong_actions"] + checks["recording_drops"]
+        figures = {
+            "steps_per_s_before": round(before, 2),
+            "steps_per_s_during_flood": round(during, 2),
+            "steps_per_s_after": round(rates.get("after", 0.0), 2),
+            "flood_ratio": round(during / before, 3) if before else None,
+            "flood_sent": dict(self.flood_sent),
+            "future_actions_dropped": status.get("future_actions_dropped"),
+            "world_dropped": status.get("dropped"),
+            "late_actions": status.get("late_actions"),
+            "missed_actions": status.get("missed_actions"),
+            "total_steps": status.get("total_steps"),
+            "episodes": status.get("episodes_done"),
+            "kills": len(self.killed),
+            "restarts": self.launcher.restarts,
+            "recorder_kills": self.recorder_kills,
+            "world_restarts": 0,
+            "world_restart": "not supported by the launcher: a session ends when its world exits",
+            "violations": violations,
+            **checks,
+            "scenario": self.args.scenario,
+            "agents": self.agents,
+            "goal_flood_ratio": 0.9,
+        }
+        print(
+            f"steps/s before {before:.1f}, during the flood {during:.1f}, after {figures['steps_per_s_after']:.1f}; "
+            f"{len(self.killed)} agent kills, {self.recorder_kills} recorder kill; {violations} violations, "
+            f"{checks['crashes']} crashes",
+            flush=True,
+        )
+        return figures
+
+    def _steps(self) -> int:
+        return int(self.launcher.status.get("total_steps") or 0)
+
+    def _sample(self) -> None:
+        steps = self._steps()
+        if steps and (not self.samples or self.samples[-1][1] != steps):
+            self.samples.append((time.monotonic(), steps))
+
+    def _wait(self, condition, timeout_s: float, what: str, thread: threading.Thread) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if not thread.is_alive():
+                raise RuntimeError(f"the session ended while waiting for {what}; see {self.out / 'logs'}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"timed out waiting for {what}; see {self.out / 'logs'}")
+            self._sample()
+            time.sleep(0.05)
+        self._sample()
+
+    def _wait_steps(self, steps: int, thread: threading.Thread) -> None:
+        target = self._steps() + steps
+        self._wait(lambda: self._steps() >= target, 300.0, f"{steps} more steps", thread)
+
+    def _rate_over(self, seconds: float, thread: threading.Thread) -> float:
+        """The world's steps/s over the next ``seconds``, from its status messages."""
+        self._wait(lambda: True, 1.0, "", thread)
+        start = len(self.samples) - 1
+        end_at = time.monotonic() + seconds
+        self._wait(lambda: time.monotonic() >= end_at, seconds + 60.0, "the end of a window", thread)
+        (t0, s0), (t1, s1) = self.samples[start], self.samples[-1]
+        return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+
+    # --- faults --------------------------------------------------------------------------------------
+
+    def _flood(self, flooding: threading.Event) -> None:
+        """Valid future actions and garbage on one agent's own action key, with that agent's credentials."""
+        import zenoh
+
+        from swarm.fabric import codec, keyspace, open_session
+
+        run, uav = self.cfg.run, self.args.flood_uav
+        stream = codec.new_stream_id()
+        self.flood_streams.add(stream)
+        rng = random.Random(self.args.seed + 1)
+        batch = 50
+        period = batch / self.args.flood_rate
+        with open_session(f"uav{uav}", run, [self.launcher.connect], self.launcher.creds) as session:
+            publisher = session.declare_publisher(
+                keyspace.action_key(run, uav), congestion_control=zenoh.CongestionControl.DROP
+            )
+            seq = ahead = 0
+            next_at = time.monotonic()
+            while flooding.is_set():
+                status = self.launcher.status
+                episode, step = int(status.get("episode") or 0), int(status.get("step") or 0)
+                for k in range(batch):
+                    if k % 2 == 0:
+                        seq += 1
+                        # Steps beyond the next one, rising, so that the world's intake does not drop them as stale.
+                        ahead = max(ahead + 1, step + 3 + rng.randrange(100))
+                        message = codec.Action(run, stream, episode, ahead, seq, rng.randrange(7))
+                        publisher.put(codec.encode_action(message))
+                        self.flood_sent["valid"] += 1
+                    else:
+                        publisher.put(rng.randbytes(rng.randrange(1, 300)))
+                        self.flood_sent["garbage"] += 1
+                next_at += period
+                time.sleep(max(0.0, next_at - time.monotonic()))
+
+    def _faults(self, thread: threading.Thread) -> None:
+        """SIGKILL agents at random steps, each restarted before the next; the recorder once, after the second."""
+        for k in range(self.args.kills):
+            self._wait_steps(self.rng.randrange(10, 60), thread)
+            name = f"uav{self.rng.randrange(self.agents)}" if self.cfg.policy == "ip" else "central"
+            child = self.launcher.children[name]
+            old_pid, restarts = child.pid, self.launcher.restarts
+            child.signal(signal.SIGKILL)
+            self.killed.append({"agent": name, "pid": old_pid, "step": self._steps()})
+            self._wait(lambda r=restarts, c=child, p=old_pid: self.launcher.restarts > r and c.pid != p, 60.0,
+                       f"{name}'s restart", thread)
+            self._wait(child.ready.is_set, 120.0, f"{name} to be ready again", thread)
+            if k == 1:
+                self._kill_recorder(thread)
+        if self.args.kills < 2:
+            self._kill_recorder(thread)
+
+    def _kill_recorder(self, thread: threading.Thread) -> None:
+        from swarm.processes import Child
+
+        first = self.launcher.children["recorder"]
+        first.signal(signal.SIGKILL)
+        first.process.wait(30.0)
+        self.recorder_kills += 1
+        args = list(first.args)
+        args[args.index("--out") + 1] = str(self.recordings[1])
+        second = Child("recorder-2", args, self.out / "logs" / "recorder-2.log")
+        self.launcher.children[second.name] = second  # stopped with the others at the end
+        second.start()
+        self._wait(second.ready.is_set, 60.0, "the second recorder", thread)
+
+    # --- the invariants ------------------------------------------------------------------------------
+
+    def _check(self, failure: list[BaseException], status: dict[str, Any]) -> dict[str, Any]:
+        crashes = len(failure)
+        crash_lines = [f"launcher: {exc}" for exc in failure]
+        for child in self.launcher.children.values():
+            text = child.log_path.read_text(errors="replace") if child.log_path.exists() else ""
+            tracebacks = text.count("Traceback (most recent call last)")
+            if tracebacks:
+                crashes += tracebacks
+                crash_lines.append(f"{child.name}: {tracebacks} traceback(s) in {child.log_path}")
+        for name, child in self.launcher.children.items():
+            # Every process alive at the end was stopped by the launcher, and must have exited cleanly.
+            killed_first = name == "recorder"
+            if not killed_first and child.returncode() != 0:
+                crash_lines.append(f"{name} exited with status {child.returncode()}: {child.last_lines(3)}")
+                crashes += 1
+        applied_wire, seqs, downtime = self._read_recordings()
+        applied_trace = self._read_trace()
+        duplicates = wrong = checked = unverified = 0
+        stored = {}
+        for uav in range(self.agents):
+            path = self.out / "agents" / f"uav{uav}" / "learner.pt"
+            if not path.exists():
+                crash_lines.append(f"uav{uav} left no checkpoint")
+                crashes += 1
+                continue
+            d, w, c, u, n = _check_replay(path, uav, applied_wire, applied_trace)
+            duplicates, wrong, checked, unverified = duplicates + d, wrong + w, checked + c, unverified + u
+            stored[f"uav{uav}"] = n
+        drops, in_downtime = _drops(seqs, downtime, self.flood_streams)
+        return {
+            "duplicates": duplicates,
+            "wrong_actions": wrong,
+            "actions_checked": checked,
+            "actions_unverified": unverified,
+            "stored_frames": stored,
+            "recording_drops": drops,
+            "drops_in_recorder_downtime": in_downtime,
+            "crashes": crashes,
+            "crash_details": crash_lines,
+        }
+
+    def _read_recordings(self):
+        """From both recordings: the applied action of each (uav, stream, episode, step), and the sequence
+        numbers seen per (key, stream) in each file."""
+        from swarm.fabric import codec
+        from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_messages
+        from swarm.recording.schemas import CODEC_ENCODING, parse_key
+
+        run = self.cfg.run
+        applied: dict[tuple[int, int, int, int], int] = {}
+        seqs: list[dict[tuple[str, int], set[int]]] = []
+        for path in self.recordings:
+            seen: dict[tuple[str, int], set[int]] = {}
+            seqs.append(seen)
+            if not path.exists():
+                continue
+            for item in read_messages(path, ReadStatus()):
+                if not isinstance(item, RecordedMessage):
+                    continue
+                parsed = parse_key(item.topic, run)
+                if parsed is None:
+                    continue
+                area, uav, name = parsed
+                try:
+                    if item.message_encoding == CODEC_ENCODING and name == "obs":
+                        msg = codec.decode_observation(item.data)
+                        if msg.applied is not None:
+                            applied[(uav, msg.stream, msg.episode, msg.step - 1)] = msg.applied
+                        stream, seq = msg.stream, msg.seq
+                    elif item.message_encoding == CODEC_ENCODING and name == "action":
+                        msg = codec.decode_action(item.data)
+                        stream, seq = msg.stream, msg.seq
+                    elif area == "world":
+                        body = json.loads(item.data)["body"]
+                        stream, seq = body["stream"], body["seq"]
+                    else:
+                        continue
+                except (codec.DecodeError, ValueError, KeyError, TypeError):
+                    continue
+                seen.setdefault((item.topic, stream), set()).add(seq)
+        return applied, seqs, None
+
+    def _read_trace(self) -> dict[tuple[int, int, int], int]:
+        """The world's own record: the action applied to each UAV at each (episode, step)."""
+        out: dict[tuple[int, int, int], int] = {}
+        if not self.trace.exists():
+            return out
+        for line in self.trace.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except ValueError:
+                continue  # the last line of a world that was stopped mid-write
+            for agent, action in record["actions"].items():
+                out[(int(agent.rsplit("_", 1)[1]), record["episode"], record["step"])] = action
+        return out
+
+
+def _check_replay(path: Path, uav: int, applied_wire: dict, applied_trace: dict) -> tuple[int, int, int, int, int]:
+    """(duplicates, wrong actions, actions checked, actions not verifiable, tagged frames) of one replay."""
+    import numpy as np
+
+    from training.checkpoint import read_learner_file
+    from training.replay import COMPLETE, HAS_ACTION
+
+    arrays = read_learner_file(path)["replay_arrays"]
+    origins = arrays["origins"].numpy()
+    flags = arrays["flags"].numpy()
+    actions = arrays["actions"].numpy()
+    tagged = np.flatnonzero(origins[:, 0] >= 0)
+    keys = [tuple(int(v) for v in origins[s]) for s in tagged]
+    duplicates = len(keys) - len(set(keys))
+    wrong = checked = unverified = 0
+    for slot, (stream, episode, step) in zip(tagged, keys, strict=True):
+        if not (flags[slot] & HAS_ACTION and flags[slot] & COMPLETE):
+            continue
+        truths = [t for t in (applied_trace.get((uav, episode, step)),
+                              applied_wire.get((uav, stream, episode, step))) if t is not None]
+        if not truths:
+            unverified += 1
+            continue
+        checked += 1
+        wrong += any(int(actions[slot]) != t for t in truths)
+    return duplicates, wrong, checked, unverified, len(keys)
+
+
+def _drops(seqs: list[dict[tuple[str, int], set[int]]], _downtime, flood_streams: set[int]) -> tuple[int, int]:
+    """Sequence numbers missing from both files (but the flood's): (outside the downtime, inside it).
+
+    A number missing between a sender's last one in the first file and its first one in the second lies in
+    the recorder's downtime, as does one before a sender's first number when that sender first shows in the
+    second file (it started while no recorder ran).
+    """
+    first, second = seqs[0], seqs[1] if len(seqs) > 1 else {}
+    outside = inside = 0
+    for key in set(first) | set(second):
+        if key[1] in flood_streams:
+            continue
+        a, b = first.get(key, set()), second.get(key, set())
+        seen = a | b
+        missing = [s for s in range(1, max(seen) + 1) if s not in seen]
+        for s in missing:
+            if (a and b and max(a) < s < min(b)) or (not a and s < min(b)):
+                inside += 1
+            else:
+                outside += 1
+    return outside, inside
