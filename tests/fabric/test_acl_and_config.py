@@ -36,7 +36,9 @@ def test_grants():
         "uav1", ("swarm/r1/uav/1/obs",), ("swarm/r1/uav/1/action",), token=("swarm/r1/uav/1/presence",)
     )
     assert grants["recorder"] == acl.Grant("recorder", ("swarm/r1/**",), (), watch=presence)
-    assert grants["gateway2"] == acl.Grant("gateway2", ("swarm/r1/uav/2/action",), ("swarm/r1/uav/2/telemetry",))
+    assert grants["gateway2"] == acl.Grant(
+        "gateway2", ("swarm/r1/uav/2/action", "swarm/r1/world/events"), ("swarm/r1/uav/2/telemetry",)
+    )
     assert grants["central"] == acl.Grant(
         "central", ("swarm/r1/uav/*/obs",), ("swarm/r1/uav/*/action",), token=presence
     )
