@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -68,3 +69,48 @@ def launch_start() -> tuple[float, float, float]:
     from world import load_scenario
 
     return load_scenario("tiny").starts[0]
+
+
+def test_launch_hitl_gives_each_gateway_its_scenario_and_the_world_step(tmp_path):
+    launch = LaunchConfig(scenario="s1", agents=3, mode="fly", out=tmp_path / "run", hitl=True, emulate=True,
+                          rate_hz=2.0)
+    vehicles = {child.name: child.args for child in Launcher(launch, say=lambda line: None)._vehicles()}
+    assert sorted(vehicles) == ["gateway0", "gateway1", "gateway2", "px4-0", "px4-1", "px4-2"]
+    for i in range(3):
+        args = vehicles[f"gateway{i}"]
+        # The geofence comes from the scenario's city in this UAV's own frame (swarm gateway --scenario).
+        assert args[args.index("--scenario") + 1] == "s1" and args[args.index("--uav") + 1] == str(i)
+        assert args[args.index("--return-step") + 1] == "0.5"
+        emulator = vehicles[f"px4-{i}"]
+        assert float(emulator[emulator.index("--speed") + 1]) >= 4.0 * 2.0  # a 4 m step within a 0.5 s tick
+
+
+class FakeGateway:
+    """A gateway process that lands on its first SIGINT (``landing_signals`` = 1) or only stops on the second."""
+
+    def __init__(self, name: str, landing_signals: int) -> None:
+        self.name, self.landing_signals, self.signals, self.stopped = name, landing_signals, [], False
+
+    def alive(self) -> bool:
+        return len(self.signals) < self.landing_signals
+
+    def signal(self, signum: int) -> None:
+        self.signals.append(signum)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        self.stopped = True
+
+
+def test_launcher_lands_the_gateways_with_one_sigint_and_a_second_stop_sends_another(tmp_path):
+    launcher = Launcher(LaunchConfig(scenario="tiny", agents=1, mode="fly", out=tmp_path / "run"), say=lambda _: None)
+    landed = FakeGateway("gateway0", landing_signals=1)
+    launcher.children = {"gateway0": landed}
+    launcher._land_vehicles(["gateway0"])
+    assert landed.signals == [signal.SIGINT] and landed.stopped  # one SIGINT: it lands and waits for the disarm
+    # Ctrl-C twice: the launcher's second stop() passes a second SIGINT on, which stops a gateway at once.
+    slow = FakeGateway("gateway0", landing_signals=2)
+    launcher.children = {"gateway0": slow}
+    launcher.stop()
+    launcher.stop()
+    launcher._land_vehicles(["gateway0"])
+    assert slow.signals == [signal.SIGINT, signal.SIGINT] and slow.stopped
