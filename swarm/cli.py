@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "swarm.commands.launch_cmd",
     "swarm.commands.bench_pong_cmd",
     "swarm.commands.record_cmd",
+    "swarm.commands.view_cmd",
 )
 
 

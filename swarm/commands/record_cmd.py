@@ -170,14 +170,25 @@ def _register_replay(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--wait-agents-s", type=float, default=30.0, help="republish: longest wait for the agents of the recorded UAVs"
     )
+    parser.add_argument(
+        "--view",
+        action="store_true",
+        help="serve the recording to Foxglove over its WebSocket protocol, with play, pause, seek and speed "
+        "(the live view's topics: docs/foxglove-layout.json applies)",
+    )
+    parser.add_argument(
+        "--listen", default="127.0.0.1:8765", metavar="HOST:PORT", help="view: where Foxglove connects"
+    )
     parser.set_defaults(handler=_replay)
 
 
 def _replay(args: argparse.Namespace) -> int:
     from swarm.recording.render import write_summary_png, write_video
 
-    if not (args.video or args.png or args.republish):
-        raise ValueError("nothing to do: give --video, --png and/or --republish")
+    if not (args.video or args.png or args.republish or args.view):
+        raise ValueError("nothing to do: give --video, --png, --republish and/or --view")
+    if args.view and args.republish:
+        raise ValueError("--view and --republish each run until stopped: give one of them")
     if args.republish and args.creds_dir is None:
         raise ValueError("--republish needs --creds-dir")
     if args.video:
@@ -196,6 +207,24 @@ def _replay(args: argparse.Namespace) -> int:
             print(f"  {line}")
     if args.republish:
         return _republish(args)
+    if args.view:
+        return _serve(args)
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from swarm.processes import install_stop_handlers
+    from swarm.view.served import RecordingServer, ServeConfig
+
+    cfg = ServeConfig(recording=args.file, listen=args.listen, speed=args.speed)
+    server = RecordingServer(cfg, announce=lambda line: print(line, flush=True))
+    install_stop_handlers(server.stop)
+    try:
+        done = server.run()
+    except OSError as exc:
+        print(f"swarm replay: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"served {sum(done['sent'].values())} messages, {len(done['seeks'])} seeks", flush=True)
     return 0
 
 

@@ -354,3 +354,27 @@ def city_scene(city: Any, n_uavs: int, beacon_height_m: float, time_ns: int) -> 
             )
         )
     return {"deletions": [], "entities": entities}
+
+
+def trail_scene(paths: dict[int, Sequence[Sequence[float]]], time_ns: int) -> dict[str, Any]:
+    """A foxglove.SceneUpdate with one line strip per UAV through the positions it has flown this episode (entity
+    ``trail_<i>``, in the world frame, in the UAV's marker colour); a UAV with an empty path has its trail deleted."""
+    from world.scene import UAV_RGBA
+
+    entities, deletions = [], []
+    for uav, points in sorted(paths.items()):
+        if not points:
+            deletions.append({"timestamp": stamp(time_ns), "type": 0, "id": f"trail_{uav}"})
+            continue
+        line = {
+            "type": 0,
+            "pose": _box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), {})["pose"],
+            "thickness": 0.4,
+            "scale_invariant": False,
+            "points": [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in points],
+            "color": _rgba(UAV_RGBA[uav % len(UAV_RGBA)]),
+            "colors": [],
+            "indices": [],
+        }
+        entities.append(_entity(f"trail_{uav}", WORLD_FRAME, time_ns, lines=[line]))
+    return {"deletions": deletions, "entities": entities}

@@ -1,0 +1,247 @@
+"""The viewer process: a running session served live to Foxglove, as the read-only ``recorder`` role.
+
+Zenoh callbacks only copy a sample into a bounded queue that drops its oldest item when full; one thread turns
+the queue into messages with a ``SessionRecorder`` over ``LiveChannels`` and hands them to foxglove-sdk's
+WebSocket server, which keeps at most ``backlog`` messages per client and drops the oldest for a slow one. So a
+slow or absent client, or a slow viewer, loses frames here, never in the world: nothing the viewer does makes the
+router wait. A message's log time is the router's timestamp of it (when the world's publication reached the
+router), or its arrival here when it has none.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from swarm.fabric import DEFAULT_ENDPOINT, keyspace
+from swarm.recording.schemas import camera_topic, parse_key
+
+DEFAULT_LISTEN = "127.0.0.1:8765"
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """(host, port) of 'HOST:PORT' (port 0: any free port); ValueError otherwise."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host or not port.isdecimal() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"listen address {text!r} is not HOST:PORT with a port in 0..65535, e.g. {DEFAULT_LISTEN}")
+    return host.strip("[]"), int(port)
+
+
+@dataclass(frozen=True)
+class ViewerConfig:
+    """The viewer process: which run, where it meets the router, where Foxglove connects."""
+
+    run: str
+    """Run name: the viewer subscribes to swarm/<run>/**."""
+    creds_dir: Path
+    """Folder of the run's credentials (the recorder role's file: the viewer only reads)."""
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    """Router endpoints."""
+    listen: str = DEFAULT_LISTEN
+    """HOST:PORT of the Foxglove WebSocket server (port 0: a free one, said in the ready line)."""
+    scenario: str | None = None
+    """Scenario name or TOML path: the city and UAV count known before the world's world_start event."""
+    agents: int | None = None
+    """UAVs to subscribe to from the start (their actions); others are found as they appear."""
+    queue_size: int = 256
+    """Samples waiting for the viewer's thread; beyond it the oldest is dropped (about 25 steps of 3 UAVs)."""
+    backlog: int = 64
+    """Messages foxglove-sdk buffers per client; beyond it the oldest is dropped for that client."""
+
+    def __post_init__(self) -> None:
+        keyspace.validate_run_name(self.run)
+        parse_listen(self.listen)
+        for name in ("queue_size", "backlog"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} is out of range: an integer >= 1 is allowed")
+        if self.agents is not None and (isinstance(self.agents, bool) or self.agents < 1):
+            raise ValueError(f"agents={self.agents!r} is out of range: None or an integer >= 1 is allowed")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["creds_dir"] = str(self.creds_dir)
+        return out
+
+
+class DropOldest:
+    """A bounded FIFO for Zenoh callbacks: ``put`` never waits; when full, the oldest item is dropped."""
+
+    def __init__(self, size: int) -> None:
+        self._items: collections.deque = collections.deque(maxlen=size)
+        self._ready = threading.Condition()
+        self.received = 0
+        self.dropped = 0
+
+    def put(self, item: Any) -> None:
+        with self._ready:
+            if len(self._items) == self._items.maxlen:
+                self.dropped += 1
+            self._items.append(item)
+            self.received += 1
+            self._ready.notify()
+
+    def get(self, timeout_s: float) -> Any | None:
+        """The oldest item, or None after ``timeout_s`` without one."""
+        with self._ready:
+            if not self._items:
+                self._ready.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+
+def start_foxglove_server(listen: str, context: Any, *, name: str, backlog: int, **options: Any) -> Any:
+    """foxglove-sdk's WebSocket server on ``listen``; OSError (one line) if it cannot listen there."""
+    import foxglove as fox
+
+    host, port = parse_listen(listen)
+    try:
+        return fox.start_server(
+            name=name, host=host, port=port, context=context, message_backlog_size=backlog, **options
+        )
+    except RuntimeError as exc:
+        reason = str(exc).removeprefix("FoxgloveError: ")
+        raise OSError(f"cannot serve Foxglove on {host}:{port}: {reason}") from None
+
+
+def sample_time_ns(sample: Any) -> int:
+    """When the router stamped the sample (its arrival there from the world), else now."""
+    stamp = sample.timestamp
+    if stamp is None:
+        return time.time_ns()
+    return int(stamp.get_time().timestamp() * 1e9)
+
+
+@dataclass
+class ViewerReport:
+    received: int = 0
+    """Samples the Zenoh callbacks got."""
+    dropped: int = 0
+    """Samples dropped from the full queue before the viewer's thread took them."""
+    sent: dict[str, int] = dataclasses.field(default_factory=dict)
+    """Messages handed to the server per served topic."""
+
+    def line(self) -> str:
+        return (
+            f"viewer: {self.received} samples received, {self.dropped} dropped at the viewer, "
+            f"{sum(self.sent.values())} messages served on {len(self.sent)} topics"
+        )
+
+
+class Viewer:
+    """Serves one run live until ``stop()``; ``run()`` returns what it received, dropped and served."""
+
+    def __init__(self, cfg: ViewerConfig, announce: Callable[[str], None] = print) -> None:
+        self.cfg = cfg
+        self.announce = announce
+        self._stop = threading.Event()
+        self.inbox = DropOldest(cfg.queue_size)
+        self.port: int | None = None
+        self.latencies_ns: collections.deque = collections.deque(maxlen=100_000)
+        """Router stamp -> handed to the server, of each camera message."""
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> ViewerReport:
+        import foxglove as fox
+
+        from swarm.fabric import open_session
+        from swarm.recording.recorder import SessionRecorder
+        from swarm.view.channels import LiveChannels
+
+        cfg = self.cfg
+        cameras = {camera_topic(i) for i in range(64)}
+
+        def on_sent(topic: str, log_time_ns: int) -> None:
+            if topic in cameras:
+                self.latencies_ns.append(time.time_ns() - log_time_ns)
+
+        with open_session("recorder", cfg.run, list(cfg.connect), cfg.creds_dir) as session:
+            context = fox.Context()
+            channels = LiveChannels(context, cfg.run, on_sent=on_sent)
+            listener = _ResendOnSubscribe(channels)
+            server = start_foxglove_server(
+                cfg.listen, context, name=f"uav-swarm {cfg.run}", backlog=cfg.backlog, server_listener=listener
+            )
+            self.port = server.port
+            try:
+                recorder = SessionRecorder(channels, cfg.run, config=cfg.to_dict())
+                self._serve(session, recorder, channels, server)
+            finally:
+                server.stop()
+        return ViewerReport(self.inbox.received, self.inbox.dropped, dict(channels.counts))
+
+    def _serve(self, session: Any, recorder: Any, channels: Any, server: Any) -> None:
+        import zenoh
+
+        cfg = self.cfg
+        inbox = self.inbox
+        if cfg.scenario is not None:
+            from world import load_scenario
+
+            recorder.use_world_config(load_scenario(cfg.scenario).to_dict(), time.time_ns(), source="scenario")
+        if cfg.agents is not None:
+            recorder.uavs.update(range(cfg.agents))
+
+        def intake(source: str, sample: Any) -> None:
+            key = str(sample.key_expr)
+            data, size = recorder.clip(key, sample.payload.to_bytes())
+            inbox.put((source, key, (data, size), sample_time_ns(sample)))
+
+        def on_token(sample: Any) -> None:
+            inbox.put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
+
+        subscribers = [session.declare_subscriber(keyspace.run_keyexpr(cfg.run), lambda s: intake("run", s))]
+        subscribers.append(
+            session.liveliness().declare_subscriber(keyspace.presence_keyexpr(cfg.run), on_token, history=True)
+        )
+        exact: set[int] = set()
+
+        def subscribe_new_uavs() -> None:
+            # The access control shows a UAV's publications only to exact subscriptions (see swarm.fabric.acl).
+            for uav in sorted(recorder.uavs - exact):
+                for key in (keyspace.action_key(cfg.run, uav), keyspace.telemetry_key(cfg.run, uav)):
+                    subscribers.append(session.declare_subscriber(key, lambda s: intake("exact", s)))
+                exact.add(uav)
+
+        subscribe_new_uavs()
+        self.announce(f"ready: viewer run={cfg.run} ws://{parse_listen(cfg.listen)[0]}:{server.port}")
+        try:
+            while not self._stop.is_set():
+                item = inbox.get(0.1)
+                channels.tick()
+                if item is None:
+                    continue
+                source, key, payload, t = item
+                if source == "token":
+                    uav = keyspace.parse_presence_key(key, cfg.run)
+                    if uav is not None:
+                        recorder.on_presence(uav, payload, t)
+                    continue
+                parsed = parse_key(key, cfg.run)
+                exact_copy = parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry")
+                if source == "run" and exact_copy:
+                    continue  # actions and telemetry: the exact subscription's copy is the one used
+                data, size = payload
+                recorder.on_sample(key, data, t, size=size)
+                if recorder.uavs - exact:
+                    subscribe_new_uavs()
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+
+
+class _ResendOnSubscribe:
+    """foxglove-sdk server listener: a client that subscribes to the city or the trails is sent the last one."""
+
+    def __init__(self, channels: Any) -> None:
+        self.channels = channels
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.channels.resend(channel.topic)
