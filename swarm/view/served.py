@@ -125,7 +125,7 @@ class RecordingSource:
         specs: dict[int, SchemaSpec] = {}
         reader = make_reader(stream)
         for schema, channel, message in reader.iter_messages(
-            topics=list(topics) if topics else None, start_time=start_ns, log_time_order=True
+            topics=list(topics) if topics else None, starting_at=start_ns, log_time_order=True
         ):
             spec = None
             if schema is not None:
