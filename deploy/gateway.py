@@ -245,7 +245,15 @@ class Gateway:
         with self._lock:
             if self._status not in IN_AIR_STATUSES:
                 raise GatewayError(f"cannot land while {self._status}")
-        self._command(MAV.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, 0, 0, 0, what="NAV_LAND")
+            # From now on a HEARTBEAT in AUTO.LAND is the landing asked for, not OFFBOARD lost.
+            self._offboard_since = math.inf
+        try:
+            self._command(MAV.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, 0, 0, 0, what="NAV_LAND")
+        except GatewayError:
+            with self._lock:
+                if not self._offboard_lost:
+                    self._offboard_since = time.monotonic() + OFFBOARD_SETTLE_S
+            raise
         with self._changed:
             self._counters["landings_commanded"] += 1
             self._streaming = False

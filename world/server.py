@@ -367,7 +367,8 @@ class WorldServer:
                 return True
             with self._telemetry_lock:
                 stuck = {i: body.get("status") for i, body in self._telemetry.items()
-                         if body.get("status") in ("landing", "landed", "link_lost", "failed", "stopped")}
+                         if body.get("status") in ("autopilot_hold", "landing", "landed", "link_lost", "failed",
+                                                   "stopped")}
             now = time.monotonic()
             if stuck or now - start > cfg.return_timeout_s:
                 back = sorted(self.returned(episode))
