@@ -75,6 +75,8 @@ class LaunchConfig:
     """If set, the world writes every step's actions and rewards there (JSON lines)."""
     record: Path | None = None
     """If set, a recorder process writes the whole session to this MCAP file."""
+    view: str | None = None
+    """If set (HOST:PORT), a viewer process serves the session live to Foxglove there."""
     hitl: bool = False
     """Hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4, and the world (real time)
     renders each camera where the autopilot actually flew."""
@@ -223,6 +225,12 @@ class Launcher:
         if self.cfg.hitl:
             args.append("--gateways")
         return Child("router", args, self.logs / "router.log")
+
+    def _viewer(self) -> Child:
+        cfg = self.cfg
+        args = ["view", "--run", cfg.run, "--creds-dir", str(self.creds), "--connect", self.connect, "--listen",
+                str(cfg.view), "--agents", str(cfg.agents), "--scenario", str(cfg.scenario)]
+        return Child("viewer", args, self.logs / "viewer.log")
 
     def _recorder(self) -> Child:
         cfg = self.cfg
@@ -391,6 +399,9 @@ class Launcher:
             if self.cfg.record is not None:
                 recorder = self._start(self._recorder(), 60.0)
                 self.say(f"recorder (pid {recorder.pid}): {recorder.ready_line}")
+            if self.cfg.view is not None:
+                viewer = self._start(self._viewer(), 60.0)
+                self.say(f"viewer (pid {viewer.pid}): {viewer.ready_line}")
             for uav in uavs:
                 agent = self._start(self._agent(uav, train_toml), 60.0)
                 self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
@@ -531,7 +542,7 @@ class Launcher:
         bar.refresh()
 
     def _stop_all(self) -> None:
-        last = ("world", "recorder", "router")
+        last = ("world", "recorder", "viewer", "router")
         gateways = [n for n in self.children if n.startswith("gateway")]
         emulators = [n for n in self.children if n.startswith("px4-")]
         first = ["world"] + [n for n in self.children if n not in (*last, *gateways, *emulators)]
@@ -540,7 +551,7 @@ class Launcher:
             if child is not None:
                 child.stop()
         self._land_vehicles(gateways)
-        for name in [*emulators, "recorder", "router"]:
+        for name in [*emulators, "recorder", "viewer", "router"]:
             child = self.children.get(name)
             if child is not None:
                 child.stop()

@@ -58,6 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="record the whole session to an MCAP file (a recorder process, read-only role); "
                         "fly mode records to OUT/session.mcap unless --no-record")
     parser.add_argument("--no-record", action="store_true", help="fly mode: no session recording")
+    parser.add_argument("--view", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                        help="serve the session live to Foxglove (swarm view) at HOST:PORT, default 127.0.0.1:8765")
     parser.add_argument("--hitl", action="store_true",
                         help="hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4; the world "
                         "runs in real time (--rate, default 1 Hz) and renders where each autopilot flew")
@@ -90,6 +92,10 @@ def _launch(args: argparse.Namespace) -> int:
         episodes = None
     if args.record is not None and args.no_record:
         raise ValueError("--record and --no-record contradict each other: give one")
+    if args.view is not None:
+        from swarm.view.live import parse_listen
+
+        parse_listen(args.view)
     latest = None
     if args.out is not None:
         out = args.out
@@ -117,6 +123,7 @@ def _launch(args: argparse.Namespace) -> int:
         rate_hz=rate,
         checkpoint_every=args.checkpoint_every,
         record=record,
+        view=args.view,
         hitl=args.hitl,
         emulate=args.emulate,
         mavlink=mavlink,
