@@ -23,6 +23,7 @@ from collections.abc import Callable
 from typing import Any
 
 import foxglove as fox
+from foxglove.websocket import ServerListener
 
 from swarm.fabric import codec
 from swarm.recording import foxglove
@@ -160,3 +161,13 @@ class LiveChannels:
             self.channel(TRAILS_TOPIC, SCENE_SCHEMA, "json")
         made = self._channels[TRAILS_TOPIC]
         self._log(made, foxglove.encode(foxglove.trail_scene(self._paths, log_time_ns)), log_time_ns)
+
+
+class ResendOnSubscribe(ServerListener):
+    """foxglove-sdk server listener: a client that subscribes to the city or the trails is sent the last one."""
+
+    def __init__(self, channels: LiveChannels) -> None:
+        self.channels = channels
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.channels.resend(channel.topic)

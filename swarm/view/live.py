@@ -153,7 +153,7 @@ class Viewer:
 
         from swarm.fabric import open_session
         from swarm.recording.recorder import SessionRecorder
-        from swarm.view.channels import LiveChannels
+        from swarm.view.channels import LiveChannels, ResendOnSubscribe
 
         cfg = self.cfg
         cameras = {camera_topic(i) for i in range(64)}
@@ -165,7 +165,7 @@ class Viewer:
         with open_session("recorder", cfg.run, list(cfg.connect), cfg.creds_dir) as session:
             context = fox.Context()
             channels = LiveChannels(context, cfg.run, on_sent=on_sent)
-            listener = _ResendOnSubscribe(channels)
+            listener = ResendOnSubscribe(channels)
             server = start_foxglove_server(
                 cfg.listen, context, name=f"uav-swarm {cfg.run}", backlog=cfg.backlog, server_listener=listener
             )
@@ -236,12 +236,3 @@ class Viewer:
             for subscriber in subscribers:
                 subscriber.undeclare()
 
-
-class _ResendOnSubscribe:
-    """foxglove-sdk server listener: a client that subscribes to the city or the trails is sent the last one."""
-
-    def __init__(self, channels: Any) -> None:
-        self.channels = channels
-
-    def on_subscribe(self, client: Any, channel: Any) -> None:
-        self.channels.resend(channel.topic)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import zstandard
+from foxglove.websocket import ServerListener
 from mcap.exceptions import McapError
 
 from swarm.recording.mcap_io import SchemaSpec
@@ -295,7 +296,7 @@ class RecordingServer:
         return {"sent": dict(channels.counts), "seeks": list(playback.seeks)}
 
 
-class _Listener:
+class _Listener(ServerListener):
     """foxglove-sdk server listener: playback requests to the player; city and trails sent again on subscribe."""
 
     def __init__(self, playback: Playback) -> None:

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.foxglove_client import Data, FoxgloveClient
 from swarm.processes import Child
 from tests.fabric.router_harness import WAIT_S, free_port, wait_matched
 from tests.recording.recording_support import RELIABLE, frame_for, stopped_at_exit, synthetic_episodes
-from tests.view.foxglove_client import Data, FoxgloveClient
 
 STEPS = 12
 
@@ -56,7 +56,7 @@ def test_a_client_sees_cameras_transforms_and_trails_of_the_running_session(star
                 client.subscribe("/uav_0/camera", "/tf/uav_0", "/trails")
                 got: dict[str, list[Data]] = {}
                 deadline = time.monotonic() + WAIT_S * 3
-                while time.monotonic() < deadline and not all(len(got.get(t, [])) >= 3 for t in client._wanted):
+                while time.monotonic() < deadline and not all(len(got.get(t, [])) >= 3 for t in client.wanted):
                     data = client.poll(1.0)
                     if isinstance(data, Data):
                         got.setdefault(data.topic, []).append(data)

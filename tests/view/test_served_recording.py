@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.foxglove_client import PAUSE, PLAY, Data, FoxgloveClient, PlaybackState
 from swarm.recording.mcap_io import McapFileWriter
 from swarm.recording.recorder import SessionRecorder
 from swarm.recording.schemas import LIBRARY
 from swarm.view.served import RecordingServer, ServeConfig
 from tests.fabric.router_harness import WAIT_S
 from tests.recording.recording_support import frame_for, synthetic_episodes
-from tests.view.foxglove_client import PAUSE, PLAY, Data, FoxgloveClient, PlaybackState
 
 T0 = 1_700_000_000 * 10**9
 TICK_NS = 5_000_000

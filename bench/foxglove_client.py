@@ -1,5 +1,5 @@
-"""A client of the Foxglove WebSocket protocol as foxglove-sdk serves it (subprotocol foxglove.sdk.v1), written
-from the protocol's description: JSON text frames (serverInfo, advertise, subscribe), binary data frames.
+"""A client of the Foxglove WebSocket protocol as foxglove-sdk serves it (subprotocol foxglove.sdk.v1), for `swarm bench
+view` and the tests: JSON text frames (serverInfo, advertise, subscribe), binary data frames.
 
 Binary server frames: opcode 1 message data (u32 subscription id, u64 log time ns, payload), 2 time (u64 ns),
 5 playback state (u8 status, u64 current time, f32 speed, u8 did_seek, u32 length + request id).
@@ -50,7 +50,8 @@ class FoxgloveClient:
     server_info: dict = field(default_factory=dict)
     channels: dict[str, dict] = field(default_factory=dict)
     _subscriptions: dict[int, str] = field(default_factory=dict)
-    _wanted: set[str] = field(default_factory=set)
+    wanted: set[str] = field(default_factory=set)
+    """Topics to subscribe to once advertised ("*": every topic)."""
 
     def __enter__(self) -> FoxgloveClient:
         self._stack = contextlib.ExitStack()
@@ -67,11 +68,12 @@ class FoxgloveClient:
 
     def subscribe(self, *topics: str) -> None:
         """Subscribe to each topic now if advertised, else as soon as it is."""
-        self._wanted.update(topics)
+        self.wanted.update(topics)
         self._subscribe_advertised()
 
     def _subscribe_advertised(self) -> None:
-        new = [t for t in self._wanted if t in self.channels and t not in self._subscriptions.values()]
+        wanted = set(self.channels) if "*" in self.wanted else self.wanted
+        new = [t for t in wanted if t in self.channels and t not in self._subscriptions.values()]
         if not new:
             return
         subscriptions = []

@@ -1,0 +1,199 @@
+"""Live view cost: steps/s of a fly-mode session with `swarm view` and a connected Foxglove client, over without.
+
+Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twice: without a viewer, then with a
+viewer started as `swarm launch --view` starts it and a Foxglove WebSocket client (bench/foxglove_client.py) in
+this process subscribed to every channel it advertises. Both sessions are recorded, as fly mode records by default,
+so the ratio is the viewer's own cost. steps/s is the world's stepping rate between its first and last status
+messages that report steps. Reported: the median ``view_ratio`` (goal >= 0.95); ``latency_p50_ms`` and
+``latency_p95_ms`` (goal <= 50) from the world's publication (the router's timestamp of a camera frame, which
+the viewer serves as the frame's log time) to the frame's arrival at the client, over every camera frame the
+client got; ``dropped_at_viewer`` (samples the viewer's bounded queue dropped, worst repeat); then the last
+viewed session's recording is served as `swarm replay --view` serves it and sought ``--seeks`` times to random
+times: ``seek_max_s`` and ``seek_p50_s`` (goal <= 1 s) from the seek request to the first message at or after the
+time sought, at the client (the city scene, sent at once on a seek, is not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import re
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
+    parser.add_argument("--steps", type=int, default=600, help="world steps per session")
+    parser.add_argument("--repeats", type=int, default=2, help="pairs of sessions; the median ratio is reported")
+    parser.add_argument("--seeks", type=int, default=20, help="seeks in the served recording")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy-dir", type=Path, default=None, help="folder with uav<i>.pt (default: untrained)")
+    parser.add_argument("--out", type=Path, default=None, help="keep run folders and recordings here")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from bench.record import _untrained_policies
+    from world import load_scenario
+
+    if args.steps < 10 or args.repeats < 1 or args.seeks < 1:
+        raise ValueError("--steps must be >= 10, --repeats and --seeks >= 1")
+    agents = load_scenario(args.scenario).n_uavs
+    with tempfile.TemporaryDirectory(prefix="bench-view-") as scratch:
+        work = Path(args.out or scratch)
+        policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
+        plain, viewed, ratios, latencies, dropped = [], [], [], [], []
+        for repeat in range(args.repeats):
+            rate_plain, _ = _session(args, agents, policies, work / f"plain-{repeat}", view=False)
+            rate_view, seen = _session(args, agents, policies, work / f"view-{repeat}", view=True)
+            plain.append(rate_plain)
+            viewed.append(rate_view)
+            ratios.append(rate_view / rate_plain)
+            latencies += seen["latencies_ms"]
+            dropped.append(seen["dropped"])
+            print(
+                f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_view:.1f} viewed, "
+                f"{len(seen['latencies_ms'])} camera frames at the client, {seen['dropped']} dropped at the viewer",
+                flush=True,
+            )
+        seeks = _seeks(work / f"view-{args.repeats - 1}" / "session.mcap", args.seeks, args.seed)
+    latencies.sort()
+    return {
+        "view_ratio": round(statistics.median(ratios), 3),
+        "steps_per_s_plain": round(statistics.median(plain), 2),
+        "steps_per_s_viewed": round(statistics.median(viewed), 2),
+        "latency_p50_ms": round(_quantile(latencies, 0.5), 2),
+        "latency_p95_ms": round(_quantile(latencies, 0.95), 2),
+        "camera_frames": len(latencies),
+        "dropped_at_viewer": max(dropped),
+        "seek_p50_s": round(statistics.median(seeks), 4),
+        "seek_max_s": round(max(seeks), 4),
+        "seeks": len(seeks),
+        "scenario": args.scenario,
+        "agents": agents,
+        "steps": args.steps,
+        "repeats": args.repeats,
+    }
+
+
+def _quantile(values: list[float], q: float) -> float:
+    if not values:
+        raise RuntimeError("the client got no camera frame")
+    return values[min(len(values) - 1, int(q * len(values)))]
+
+
+def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *, view: bool) -> tuple[float, dict]:
+    """One recorded fly-mode session: the world's steps/s, and with ``view`` what the client saw."""
+    from swarm.launcher import LaunchConfig, Launcher, free_port
+
+    port = free_port()
+    cfg = LaunchConfig(
+        scenario=args.scenario,
+        agents=agents,
+        mode="fly",
+        steps=args.steps,
+        seed=args.seed,
+        run="bench",
+        out=out,
+        policy_dir=policies,
+        restart_agents=False,
+        record=out / "session.mcap",
+        view=f"127.0.0.1:{port}" if view else None,
+    )
+    launcher = Launcher(cfg, say=lambda line: None, progress=False)
+    result: list[dict] = []
+    thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
+    thread.start()
+    latencies: list[float] = []
+    stop_client = threading.Event()
+    client: threading.Thread | None = None
+    samples: list[tuple[float, int]] = []
+    while thread.is_alive():
+        viewer = launcher.children.get("viewer")
+        if view and client is None and viewer is not None and viewer.ready.is_set():
+            client = threading.Thread(target=_watch, args=(port, latencies, stop_client), daemon=True)
+            client.start()
+        steps = int(launcher.status.get("total_steps") or 0)
+        if steps and (not samples or samples[-1][1] != steps):
+            samples.append((time.monotonic(), steps))
+        thread.join(0.02)
+    stop_client.set()
+    if client is not None:
+        client.join(10.0)
+    if not result:
+        raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
+    if len(samples) < 2:
+        raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
+    (t0, s0), (t1, s1) = samples[0], samples[-1]
+    seen = {"latencies_ms": latencies, "dropped": 0}
+    if view:
+        found = re.search(r"(\d+) dropped at the viewer", (out / "logs" / "viewer.log").read_text())
+        seen["dropped"] = int(found.group(1)) if found else -1
+    return (s1 - s0) / (t1 - t0), seen
+
+
+def _watch(port: int, latencies: list[float], stop: threading.Event) -> None:
+    """A Foxglove client subscribed to everything; camera frames' publish-to-arrival latency, in ms."""
+    from websockets.exceptions import ConnectionClosed
+
+    from bench.foxglove_client import Data, FoxgloveClient
+
+    with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
+        client.subscribe("*")
+        while not stop.is_set():
+            try:
+                data = client.poll(0.2)
+            except ConnectionClosed:
+                return  # the viewer stopped with the session
+            if isinstance(data, Data) and data.topic.endswith("/camera"):
+                latencies.append((time.time_ns() - data.log_time_ns) / 1e6)
+
+
+def _seeks(recording: Path, count: int, seed: int) -> list[float]:
+    """Seconds from each seek request to the first message at or after the time sought, at the client."""
+    from bench.foxglove_client import PAUSE, PLAY, Data, FoxgloveClient, PlaybackState
+    from swarm.view.channels import LATCHED_TOPICS
+    from swarm.view.served import RecordingServer, ServeConfig
+
+    lines: list[str] = []
+    server = RecordingServer(ServeConfig(recording=recording, listen="127.0.0.1:0"), announce=lines.append)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    took = []
+    try:
+        deadline = time.monotonic() + 60.0
+        while not lines and thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        port = int(re.search(r"ws://[^:]+:(\d+)", lines[0]).group(1))
+        source = server.playback.source
+        rng = random.Random(seed)
+        with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
+            client.subscribe("*")
+            deadline = time.monotonic() + 30.0
+            while (client.poll(0.5) is not None or not client.channels) and time.monotonic() < deadline:
+                pass  # until the advertisements and the subscriptions' first answers are in
+            for n in range(count):
+                client.request(PAUSE, request_id=f"pause-{n}")
+                while client.poll(0.3) is not None:
+                    pass  # drained: nothing sent before the seek is left on the way
+                target = rng.randint(source.start_ns, source.end_ns)
+                started = time.monotonic()
+                client.request(PLAY, speed=1.0, seek_ns=target, request_id=f"seek-{n}")
+                while True:
+                    got = client.poll(5.0)
+                    if got is None:
+                        raise RuntimeError(f"no message after a seek to {target}")
+                    if isinstance(got, Data) and got.log_time_ns >= target and got.topic not in LATCHED_TOPICS:
+                        took.append(time.monotonic() - started)
+                        break
+                    if isinstance(got, PlaybackState) and got.status == "ended":
+                        took.append(time.monotonic() - started)
+                        break
+    finally:
+        server.stop()
+        thread.join(10.0)
+    return took
