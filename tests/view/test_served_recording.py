@@ -97,3 +97,25 @@ def test_a_client_plays_and_seeks_a_served_recording(tmp_path):
         thread.join(WAIT_S)
     assert not thread.is_alive()
     assert len(server.playback.seeks) == 3
+
+
+def test_a_recording_cut_short_is_served_up_to_its_last_complete_chunk(tmp_path):
+    from swarm.view.served import RecordingSource
+
+    path = tmp_path / "session.mcap"
+    recorder = SessionRecorder(McapFileWriter(path, library=LIBRARY, chunk_size=8192), "r1")
+    for i, (key, payload) in enumerate(synthetic_episodes("r1", 2, STEPS, episodes=EPISODES)):
+        recorder.on_sample(key, payload, T0 + i * TICK_NS)
+    recorder.finish()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.7)])  # a killed recorder: no index, no footer
+
+    full, partial = RecordingSource(path), RecordingSource(cut)
+    assert (full.indexed, partial.indexed) == (True, False)
+    assert partial.start_ns == full.start_ns and partial.end_ns < full.end_ns
+    assert [c.data for c in partial.cities] == [c.data for c in full.cities if c.log_time_ns <= partial.end_ns]
+    seek = (partial.start_ns + partial.end_ns) // 2
+    after_cut = [(m.topic, m.log_time_ns, m.data) for m in partial.messages(seek)]
+    indexed = [(m.topic, m.log_time_ns, m.data) for m in full.messages(seek) if m.log_time_ns <= partial.end_ns]
+    assert after_cut and sorted(after_cut) == sorted(indexed)
+    assert min(t for _, t, _ in after_cut) >= seek
