@@ -7,7 +7,8 @@ so the ratio is the viewer's own cost. steps/s is the world's stepping rate betw
 messages that report steps. Reported: the median ``view_ratio`` (goal >= 0.95); ``latency_p50_ms`` and
 ``latency_p95_ms`` (goal <= 50) from the world's publication (the router's timestamp of a camera frame, which
 the viewer serves as the frame's log time) to the frame's arrival at the client, over every camera frame the
-client got; ``dropped_at_viewer`` (samples the viewer's bounded queue dropped, worst repeat); then the last
+client got, and ``viewer_send_p95_ms`` (worst repeat) to the frame's hand-over to the server, as the viewer measures
+it; ``dropped_at_viewer`` (samples the viewer's bounded queue dropped, worst repeat); then the last
 viewed session's recording is served as `swarm replay --view` serves it and sought ``--seeks`` times to random
 times: ``seek_max_s`` and ``seek_p50_s`` (goal <= 1 s) from the seek request to the first message at or after the
 time sought, at the client (the city scene, sent at once on a seek, is not counted).
@@ -46,7 +47,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bench-view-") as scratch:
         work = Path(args.out or scratch)
         policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
-        plain, viewed, ratios, latencies, dropped = [], [], [], [], []
+        plain, viewed, ratios, latencies, dropped, send_p95 = [], [], [], [], [], []
         for repeat in range(args.repeats):
             rate_plain, _ = _session(args, agents, policies, work / f"plain-{repeat}", view=False)
             rate_view, seen = _session(args, agents, policies, work / f"view-{repeat}", view=True)
@@ -55,6 +56,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             ratios.append(rate_view / rate_plain)
             latencies += seen["latencies_ms"]
             dropped.append(seen["dropped"])
+            if seen["send_p95_ms"] is not None:
+                send_p95.append(seen["send_p95_ms"])
             print(
                 f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_view:.1f} viewed, "
                 f"{len(seen['latencies_ms'])} camera frames at the client, {seen['dropped']} dropped at the viewer",
@@ -69,6 +72,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "latency_p50_ms": round(_quantile(latencies, 0.5), 2),
         "latency_p95_ms": round(_quantile(latencies, 0.95), 2),
         "camera_frames": len(latencies),
+        "viewer_send_p95_ms": max(send_p95) if send_p95 else None,
         "dropped_at_viewer": max(dropped),
         "seek_p50_s": round(statistics.median(seeks), 4),
         "seek_max_s": round(max(seeks), 4),
@@ -129,10 +133,13 @@ def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *
     if len(samples) < 2:
         raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
     (t0, s0), (t1, s1) = samples[0], samples[-1]
-    seen = {"latencies_ms": latencies, "dropped": 0}
+    seen: dict[str, Any] = {"latencies_ms": latencies, "dropped": 0, "send_p95_ms": None}
     if view:
-        found = re.search(r"(\d+) dropped at the viewer", (out / "logs" / "viewer.log").read_text())
+        log = (out / "logs" / "viewer.log").read_text()
+        found = re.search(r"(\d+) dropped at the viewer", log)
         seen["dropped"] = int(found.group(1)) if found else -1
+        found = re.search(r"publish to send p50 [\d.]+ ms, p95 ([\d.]+) ms", log)
+        seen["send_p95_ms"] = float(found.group(1)) if found else None
     return (s1 - s0) / (t1 - t0), seen
 
 

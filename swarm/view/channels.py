@@ -10,7 +10,8 @@ JSON encoding and with the same schemas as in a recording. Served topics differ 
     swarm/<run>/world/<topic>               served as /world/<topic> (so a layout does not depend on the run name)
     swarm/<run>/uav/<i>/telemetry           served as /uav_<i>/telemetry
     /trails                                 added: a foxglove.SceneUpdate with each UAV's path this episode,
-                                            from the world's poses
+                                            from the world's poses, at most every TRAILS_EVERY_NS of log time
+                                            (and at each new episode): a path's cost grows with its length
 
 The city and the trails are sent again to a client that subscribes to them, since it would otherwise wait for the
 next episode to see the city.
@@ -31,6 +32,8 @@ from swarm.recording.mcap_io import SchemaSpec
 from swarm.recording.schemas import CITY_TOPIC, CODEC_ENCODING, SCENE_SCHEMA, parse_key
 
 TRAILS_TOPIC = "/trails"
+TRAILS_EVERY_NS = 200_000_000
+"""Shortest log time between two trail updates."""
 LATCHED_TOPICS = (CITY_TOPIC, TRAILS_TOPIC)
 """Topics whose last message a newly subscribed client is sent at once."""
 
@@ -66,6 +69,7 @@ class LiveChannels:
         self._poses_key = f"swarm/{run}/world/poses"
         self._paths: dict[int, list[tuple[float, float, float]]] = {}
         self._trail_episode: Any = None
+        self._trails_logged_ns: int | None = None
 
     # --- the McapFileWriter side that SessionRecorder uses ---
 
@@ -129,6 +133,7 @@ class LiveChannels:
             self._log_trails(log_time_ns)
         self._paths = {}
         self._trail_episode = None
+        self._trails_logged_ns = None
 
     def _log(self, made: fox.Channel, data: bytes, log_time_ns: int) -> None:
         made.log(data, log_time=log_time_ns)
@@ -147,12 +152,17 @@ class LiveChannels:
             points = {int(name.removeprefix("uav_")): tuple(float(v) for v in xyz) for name, xyz in uavs.items()}
         except (codec.DecodeError, KeyError, TypeError, ValueError, AttributeError):
             return  # the recorder notes a poses message it cannot use; the trails skip it
-        if episode != self._trail_episode:
+        new_episode = episode != self._trail_episode
+        if new_episode:
             self._paths = {uav: [] for uav in self._paths}  # emptied, so that the old trails are deleted once
             self._trail_episode = episode
         for uav, xyz in points.items():
             if len(xyz) == 3:
                 self._paths.setdefault(uav, []).append(xyz)
+        last = self._trails_logged_ns
+        if not (new_episode or last is None or log_time_ns - last >= TRAILS_EVERY_NS or log_time_ns < last):
+            return
+        self._trails_logged_ns = log_time_ns
         self._log_trails(log_time_ns)
         self._paths = {uav: path for uav, path in self._paths.items() if path}
 

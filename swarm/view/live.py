@@ -125,11 +125,16 @@ class ViewerReport:
     """Samples dropped from the full queue before the viewer's thread took them."""
     sent: dict[str, int] = dataclasses.field(default_factory=dict)
     """Messages handed to the server per served topic."""
+    send_latency_ms: tuple[float, float] | None = None
+    """(p50, p95) of camera frames from the router's timestamp to their hand-over to the server."""
 
     def line(self) -> str:
+        latency = ""
+        if self.send_latency_ms is not None:
+            latency = f"; publish to send p50 {self.send_latency_ms[0]:.2f} ms, p95 {self.send_latency_ms[1]:.2f} ms"
         return (
             f"viewer: {self.received} samples received, {self.dropped} dropped at the viewer, "
-            f"{sum(self.sent.values())} messages served on {len(self.sent)} topics"
+            f"{sum(self.sent.values())} messages served on {len(self.sent)} topics{latency}"
         )
 
 
@@ -175,7 +180,11 @@ class Viewer:
                 self._serve(session, recorder, channels, server)
             finally:
                 server.stop()
-        return ViewerReport(self.inbox.received, self.inbox.dropped, dict(channels.counts))
+        latencies = sorted(self.latencies_ns)
+        quantiles = None
+        if latencies:
+            quantiles = tuple(latencies[min(len(latencies) - 1, int(q * len(latencies)))] / 1e6 for q in (0.5, 0.95))
+        return ViewerReport(self.inbox.received, self.inbox.dropped, dict(channels.counts), quantiles)
 
     def _serve(self, session: Any, recorder: Any, channels: Any, server: Any) -> None:
         import zenoh

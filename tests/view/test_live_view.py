@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import re
 import subprocess
 import sys
 import threading
@@ -65,6 +66,9 @@ def test_a_client_sees_cameras_transforms_and_trails_of_the_running_session(star
             stop.set()
             publisher.join(WAIT_S)
         assert viewer.stop() == 0
+    report = (tmp_path / "viewer.log").read_text().strip().splitlines()[-1]
+    assert re.fullmatch(r"viewer: \d+ samples received, \d+ dropped at the viewer, \d+ messages served on \d+ "
+                        r"topics; publish to send p50 [\d.]+ ms, p95 [\d.]+ ms", report), report
     assert {t: len(got.get(t, [])) >= 3 for t in ("/uav_0/camera", "/tf/uav_0", "/trails")} == dict.fromkeys(
         ("/uav_0/camera", "/tf/uav_0", "/trails"), True
     ), {t: len(v) for t, v in got.items()}
