@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from bench.foxglove_client import Data, FoxgloveClient
+from swarm.fabric import codec
 from swarm.processes import Child
 from tests.fabric.router_harness import WAIT_S, free_port, wait_matched
 from tests.recording.recording_support import RELIABLE, frame_for, stopped_at_exit, synthetic_episodes
@@ -29,8 +30,9 @@ def viewer_child(router, port: int, log: Path) -> Child:
     return child
 
 
-def publish_as_world(router, stop: threading.Event) -> None:
-    """The world's side of synthetic episodes (observations, poses, target, events), paced, until ``stop``."""
+def publish_as_world(router, stop: threading.Event, frames: set[bytes]) -> None:
+    """The world's side of synthetic episodes (observations, poses, target, events), paced, until ``stop``; the
+    pixels of every uav_0 frame sent go to ``frames``."""
     with router.session("world") as world:
         publishers = {}
         for key, payload in synthetic_episodes(router.run, 2, STEPS, episodes=1000):
@@ -41,6 +43,8 @@ def publish_as_world(router, stop: threading.Event) -> None:
             if key not in publishers:
                 publishers[key] = world.declare_publisher(key, **RELIABLE)
                 wait_matched(publishers[key])
+            if key.endswith("/uav/0/obs"):
+                frames.add(codec.decode_observation(payload).frame.tobytes())
             publishers[key].put(payload)
             time.sleep(0.004)
 
@@ -50,7 +54,8 @@ def test_a_client_sees_cameras_transforms_and_trails_of_the_running_session(star
     port = free_port()
     with stopped_at_exit(viewer_child(router, port, tmp_path / "viewer.log")) as viewer:
         stop = threading.Event()
-        publisher = threading.Thread(target=publish_as_world, args=(router, stop), daemon=True)
+        sent_frames: set[bytes] = set()
+        publisher = threading.Thread(target=publish_as_world, args=(router, stop, sent_frames), daemon=True)
         publisher.start()
         try:
             with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
@@ -77,7 +82,7 @@ def test_a_client_sees_cameras_transforms_and_trails_of_the_running_session(star
     assert "/world/events" in channels and "/world/poses" in channels
     assert not any(topic.startswith("swarm/") for topic in channels)  # codec channels are not served
 
-    sent_frames = {frame_for(0, step, 0).tobytes() for step in range(STEPS + 1)}
+    assert {frame_for(0, step, 0).tobytes() for step in range(STEPS + 1)} <= sent_frames
     for data in got["/uav_0/camera"]:
         image = data.json()
         assert (image["frame_id"], image["width"], image["height"], image["encoding"]) == ("uav_0", 84, 84, "rgb8")
