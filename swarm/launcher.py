@@ -78,8 +78,9 @@ class LaunchConfig:
     view: str | None = None
     """If set (HOST:PORT), a viewer process serves the session live to Foxglove there."""
     hitl: bool = False
-    """Hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4, and the world (real time)
-    renders each camera where the autopilot actually flew."""
+    """Hardware in the loop: a MAVLink gateway per UAV flies its actions with PX4 inside the scenario's city (its
+    geofence), and the world (real time) renders each camera where the autopilot actually flew; between episodes
+    the vehicles fly back to their starts, and at the end every gateway lands its vehicle."""
     emulate: bool = False
     """HITL against one PX4 emulator per UAV instead of real autopilots."""
     mavlink: dict[int, str] = field(default_factory=dict)
