@@ -51,7 +51,7 @@ class LaunchConfig:
     run: str = "swarm"
     """Run name: the key prefix and the folder under runs/."""
     out: Path = Path("runs/swarm")
-    """Run folder: credentials, configs, agent checkpoints, logs."""
+    """Run folder: credentials, configs, agent checkpoints, logs (`swarm launch` gives each launch a new one)."""
     policy_dir: Path | None = None
     """Fly mode: folder with uav<i>.pt (exported policies or learner checkpoints) for each UAV, or central.pt
     with --policy sp; None: the policies shipped for the scenario (agents/policies)."""
