@@ -5,8 +5,10 @@ measures the world's steps/s with no fault (``before``); floods one agent's own 
 agent's credentials, with valid actions for future steps and with garbage (``during``); measures again
 (``after``); then SIGKILLs agents at random steps (``--kills`` times; the launcher restarts each from its
 checkpoint and it rejoins) and kills the recorder once (a second recorder, started at once, goes on into a
-second file). The world is not restarted: the launcher ends a session whose world exits, and a new world
-starts its run over from episode 0, so a world restart inside one session is not something it supports.
+second file). After each restart the driver waits until every agent answers again (a restarted agent first
+catches up on the learner updates due while it was away). The world is not restarted: the launcher ends a
+session whose world exits, and a new world starts its run over from episode 0, so a world restart inside
+one session is not something it supports.
 
 Checked once the session is over, from each agent's final checkpoint, the recordings and the world's trace:
 
@@ -49,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="world steps before the first window (learning has started, rates have settled)")
     parser.add_argument("--max-steps", type=int, default=1_000_000, help="world steps at most (the session ends "
                         "when the driver is done)")
+    parser.add_argument("--train-every", type=int, default=None,
+                        help="environment steps between learner updates (default: the preset's); a restarted agent "
+                        "catches up on the updates due while it was away before it answers again")
     parser.add_argument("--buffer-size", type=int, default=20_000,
                         help="each learner's replay (the check covers what it holds at the end)")
     parser.add_argument("--out", type=Path, default=None, help="keep the run folder here")
@@ -80,7 +85,8 @@ class Chaos:
             scenario=args.scenario, agents=self.agents, mode="train", steps=args.max_steps, seed=args.seed,
             run="chaos", out=self.out, lockstep_timeout_s=args.lockstep_timeout_s,
             checkpoint_every=args.checkpoint_every, restart_agents=True, record=self.recordings[0], trace=self.trace,
-            train_overrides={"learning_starts": 50, "buffer_size": args.buffer_size, "torch_threads": 1},
+            train_overrides={"learning_starts": 50, "buffer_size": args.buffer_size, "torch_threads": 1,
+                             **({} if args.train_every is None else {"train_every": args.train_every})},
         )
         self.launcher = Launcher(self.cfg, say=lambda line: None, progress=False)
         self.samples: list[tuple[float, int]] = []
@@ -238,10 +244,24 @@ class Chaos:
             self._wait(lambda r=restarts, c=child, p=old_pid: self.launcher.restarts > r and c.pid != p, 60.0,
                        f"{name}'s restart", thread)
             self._wait(child.ready.is_set, 120.0, f"{name} to be ready again", thread)
+            self._wait_answering(thread)
             if k == 1:
                 self._kill_recorder(thread)
         if self.args.kills < 2:
             self._kill_recorder(thread)
+
+    def _wait_answering(self, thread: threading.Thread) -> None:
+        """Until every agent answers again: 10 world steps without a missed action."""
+        mark: list[tuple[int, int]] = []
+
+        def settled() -> bool:
+            steps, missed = self._steps(), int(self.launcher.status.get("missed_actions") or 0)
+            if not mark or missed != mark[0][1]:
+                mark[:] = [(steps, missed)]
+                return False
+            return steps - mark[0][0] >= 10
+
+        self._wait(settled, 600.0, "every agent to answer again", thread)
 
     def _kill_recorder(self, thread: threading.Thread) -> None:
         from swarm.processes import Child
