@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from swarm.fabric.keyspace import validate_run_name
 from swarm.processes import Child
 
 POLICIES = ("ip", "sp")
@@ -91,6 +92,7 @@ class LaunchConfig:
     """If set, a symbolic link made to point at ``out`` once the session starts (runs/latest)."""
 
     def __post_init__(self) -> None:
+        validate_run_name(self.run)
         _check_int("agents", self.agents, 1)
         _check_int("steps", self.steps, 1, optional=True)
         _check_int("episodes", self.episodes, 1, optional=True)

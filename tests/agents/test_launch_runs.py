@@ -36,6 +36,8 @@ def launch(cwd: Path, *args: str, timeout: float = 180) -> subprocess.CompletedP
         (["--mode", "fly", "--rate", "nan"], "rate_hz=nan is out of range"),
         (["--mode", "train", "--checkpoint-every", "0"], "checkpoint_every=0 is out of range"),
         (["--mode", "fly", "--port", "70000"], "port=70000 is out of range"),
+        (["--mode", "fly", "--run", "a/b"], "run name 'a/b' contains /"),
+        (["--mode", "train", "--run", ".."], "run name '..' cannot be used as a folder name"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_starts_or_is_written(tmp_path, flags, message):
