@@ -11,7 +11,9 @@ client got, and ``viewer_send_p95_ms`` (worst repeat) to the frame's hand-over t
 it; ``dropped_at_viewer`` (samples the viewer's bounded queue dropped, worst repeat); then the last
 viewed session's recording is served as `swarm replay --view` serves it and sought ``--seeks`` times to random
 times: ``seek_max_s`` and ``seek_p50_s`` (goal <= 1 s) from the seek request to the first message at or after the
-time sought, at the client (the city scene, sent at once on a seek, is not counted).
+time sought, at the client (the city scene, sent at once on a seek, is not counted). ``viewer_cpu_ms_per_step``: the
+viewer process's CPU time per world step while the world stepped, a cost that a busy machine does not blur as it
+blurs rates.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bench-view-") as scratch:
         work = Path(args.out or scratch)
         policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
-        plain, viewed, ratios, latencies, dropped, send_p95 = [], [], [], [], [], []
+        plain, viewed, ratios, latencies, dropped, send_p95, cpu = [], [], [], [], [], [], []
         for repeat in range(args.repeats):
             rate_plain, _ = _session(args, agents, policies, work / f"plain-{repeat}", view=False)
             rate_view, seen = _session(args, agents, policies, work / f"view-{repeat}", view=True)
@@ -56,11 +58,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             ratios.append(rate_view / rate_plain)
             latencies += seen["latencies_ms"]
             dropped.append(seen["dropped"])
+            cpu.append(seen["cpu_ms_per_step"])
             if seen["send_p95_ms"] is not None:
                 send_p95.append(seen["send_p95_ms"])
             print(
                 f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_view:.1f} viewed, "
-                f"{len(seen['latencies_ms'])} camera frames at the client, {seen['dropped']} dropped at the viewer",
+                f"{len(seen['latencies_ms'])} camera frames at the client, {seen['dropped']} dropped at the viewer, "
+                f"viewer {seen['cpu_ms_per_step']:.2f} CPU ms/step",
                 flush=True,
             )
         seeks = _seeks(work / f"view-{args.repeats - 1}" / "session.mcap", args.seeks, args.seed)
@@ -74,6 +78,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "camera_frames": len(latencies),
         "viewer_send_p95_ms": max(send_p95) if send_p95 else None,
         "dropped_at_viewer": max(dropped),
+        "viewer_cpu_ms_per_step": round(statistics.median(cpu), 3),
         "seek_p50_s": round(statistics.median(seeks), 4),
         "seek_max_s": round(max(seeks), 4),
         "seeks": len(seeks),
@@ -116,14 +121,21 @@ def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *
     stop_client = threading.Event()
     client: threading.Thread | None = None
     samples: list[tuple[float, int]] = []
+    cpu = [0.0, 0.0]
+    """The viewer's CPU seconds at the first status that reports steps, and once the world has stopped."""
     while thread.is_alive():
         viewer = launcher.children.get("viewer")
         if view and client is None and viewer is not None and viewer.ready.is_set():
             client = threading.Thread(target=_watch, args=(port, latencies, stop_client), daemon=True)
             client.start()
-        steps = int(launcher.status.get("total_steps") or 0)
+        status = launcher.status
+        steps = int(status.get("total_steps") or 0)
         if steps and (not samples or samples[-1][1] != steps):
             samples.append((time.monotonic(), steps))
+            if viewer is not None and len(samples) == 1:
+                cpu[0] = _cpu_s(viewer)
+        if viewer is not None and status.get("state") == "stopped" and not cpu[1] and viewer.alive():
+            cpu[1] = _cpu_s(viewer)
         thread.join(0.02)
     stop_client.set()
     if client is not None:
@@ -133,7 +145,8 @@ def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *
     if len(samples) < 2:
         raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
     (t0, s0), (t1, s1) = samples[0], samples[-1]
-    seen: dict[str, Any] = {"latencies_ms": latencies, "dropped": 0, "send_p95_ms": None}
+    seen: dict[str, Any] = {"latencies_ms": latencies, "dropped": 0, "send_p95_ms": None,
+                            "cpu_ms_per_step": 1000.0 * (cpu[1] - cpu[0]) / (s1 - s0)}
     if view:
         log = (out / "logs" / "viewer.log").read_text()
         found = re.search(r"(\d+) dropped at the viewer", log)
@@ -141,6 +154,13 @@ def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *
         found = re.search(r"publish to send p50 [\d.]+ ms, p95 ([\d.]+) ms", log)
         seen["send_p95_ms"] = float(found.group(1)) if found else None
     return (s1 - s0) / (t1 - t0), seen
+
+
+def _cpu_s(child: Any) -> float:
+    import psutil
+
+    times = psutil.Process(child.pid).cpu_times()
+    return times.user + times.system
 
 
 def _watch(port: int, latencies: list[float], stop: threading.Event) -> None:
