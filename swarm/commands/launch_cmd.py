@@ -93,9 +93,12 @@ def _launch(args: argparse.Namespace) -> int:
     if args.record is not None and args.no_record:
         raise ValueError("--record and --no-record contradict each other: give one")
     if args.view is not None:
-        from swarm.view.live import parse_listen
+        from swarm.view.live import check_free
 
-        parse_listen(args.view)
+        try:
+            check_free(args.view)
+        except OSError as exc:
+            raise ValueError(f"--view {args.view}: {exc}") from None
     latest = None
     if args.out is not None:
         out = args.out

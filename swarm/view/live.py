@@ -22,6 +22,9 @@ from typing import Any
 from swarm.fabric import DEFAULT_ENDPOINT, keyspace
 from swarm.recording.schemas import camera_topic, parse_key
 
+CAMERA_SUFFIX = camera_topic(0).removeprefix("/uav_0")
+"""How every camera topic ends (/uav_<i>/camera)."""
+
 DEFAULT_LISTEN = "127.0.0.1:8765"
 
 
@@ -31,6 +34,18 @@ def parse_listen(text: str) -> tuple[str, int]:
     if not sep or not host or not port.isdecimal() or not 0 <= int(port) <= 65535:
         raise ValueError(f"listen address {text!r} is not HOST:PORT with a port in 0..65535, e.g. {DEFAULT_LISTEN}")
     return host.strip("[]"), int(port)
+
+
+def check_free(listen: str) -> None:
+    """OSError (one line) if nothing can listen on ``listen`` now: a port in use, an address not of this host."""
+    import socket
+
+    host, port = parse_listen(listen)
+    try:
+        with socket.create_server((host, port)):
+            pass
+    except OSError as exc:
+        raise OSError(f"cannot serve Foxglove on {host}:{port}: {exc.strerror or exc}") from None
 
 
 @dataclass(frozen=True)
@@ -161,10 +176,9 @@ class Viewer:
         from swarm.view.channels import LiveChannels, ResendOnSubscribe
 
         cfg = self.cfg
-        cameras = {camera_topic(i) for i in range(64)}
 
         def on_sent(topic: str, log_time_ns: int) -> None:
-            if topic in cameras:
+            if topic.endswith(CAMERA_SUFFIX):
                 self.latencies_ns.append(time.time_ns() - log_time_ns)
 
         with open_session("recorder", cfg.run, list(cfg.connect), cfg.creds_dir) as session:

@@ -133,3 +133,19 @@ def test_a_listen_address_is_host_and_port(text):
 
     with pytest.raises(ValueError, match="HOST:PORT"):
         parse_listen(text)
+
+
+def test_launch_refuses_a_view_port_in_use_before_starting_anything(tmp_path):
+    import socket
+
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        taken = busy.getsockname()[1]
+        result = subprocess.run(
+            [sys.executable, "-m", "swarm.cli", "launch", "--scenario", "tiny", "--agents", "1", "--mode", "fly",
+             "--out", str(tmp_path / "run"), "--view", f"127.0.0.1:{taken}"],
+            capture_output=True, text=True, timeout=WAIT_S * 3,
+        )
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith(f"swarm launch: error: --view 127.0.0.1:{taken}: ") and "in use" in lines[0]
+    assert not (tmp_path / "run").exists()
