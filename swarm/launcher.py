@@ -457,6 +457,7 @@ class Launcher:
             "finished": inspection.finished,
             "dropped": sum(inspection.dropped.values()),
             "malformed": inspection.malformed,
+            "undrawn": inspection.undrawn,
         }
 
     def _start(self, child: Child, ready_s: float) -> Child:
@@ -595,6 +596,8 @@ def coverage_line(recording: dict[str, Any]) -> str:
     else:
         parts.append("finished" if recording.get("finished") else "NOT finished")
         parts.append(f"{recording.get('dropped', 0)} dropped, {recording.get('malformed', 0)} malformed messages")
+        if recording.get("undrawn"):
+            parts.append(f"{recording['undrawn']} recorded but not drawn")
     if recording.get("recorder_exit") is not None:
         parts.append(f"the recorder exited early with status {recording['recorder_exit']}")
     return "; ".join(parts)

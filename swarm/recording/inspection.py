@@ -15,7 +15,7 @@ from typing import Any
 from swarm.fabric import codec
 from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_header, read_messages
 from swarm.recording.recorder import SequenceTracker
-from swarm.recording.schemas import CODEC_ENCODING, FORMAT_VERSION, RECORDING_FORMAT, parse_key
+from swarm.recording.schemas import CODEC_ENCODING, FORMAT_VERSION, MALFORMED_TOPIC, RECORDING_FORMAT, parse_key
 
 
 def require_recording(path: Path) -> dict[str, str]:
@@ -61,6 +61,9 @@ class Inspection:
     dropped: dict[str, int] = field(default_factory=dict)
     before_start: dict[str, int] = field(default_factory=dict)
     malformed: int = 0
+    """Messages the recorder could not decode or that were too large (kept clipped under /malformed)."""
+    undrawn: int = 0
+    """Messages recorded on their key whose derived channels the recorder could not write (its notes)."""
     undecodable: int = 0
     """Observations and actions on the lossless channels that this software's codec cannot decode."""
     world_config: bool = False
@@ -98,6 +101,7 @@ class Inspection:
             "dropped_by_key": self.dropped,
             "before_start": sum(self.before_start.values()),
             "malformed": self.malformed,
+            "undrawn": self.undrawn,
             "undecodable": self.undecodable,
             "world_config": self.world_config,
         }
@@ -126,7 +130,7 @@ class Inspection:
                 lines.append(f"  episode {episode['episode']}: not ended in the recording ({episode['steps']} steps)")
         lines.append(
             f"dropped {sum(self.dropped.values())} (sequence numbers never seen), before start "
-            f"{sum(self.before_start.values())}, malformed {self.malformed}"
+            f"{sum(self.before_start.values())}, malformed {self.malformed}, not drawn {self.undrawn}"
         )
         if self.undecodable:
             lines.append(
@@ -156,6 +160,9 @@ def inspect_recording(path: Path) -> Inspection:
             found.world_config = found.world_config or item[0].startswith("world_config.")
             continue
         _count(found, item)
+        if item.topic == MALFORMED_TOPIC:
+            _count_malformed(found, item)
+            continue
         parsed = parse_key(item.topic, run) if run else None
         if parsed is None:
             continue
@@ -169,8 +176,19 @@ def inspect_recording(path: Path) -> Inspection:
     found.episodes = [episodes[k] for k in sorted(episodes)]
     found.dropped = sequences.dropped
     found.before_start = sequences.before_start
-    found.malformed = found.channels.get("/malformed", {}).get("messages", 0)
     return found
+
+
+def _count_malformed(found: Inspection, item: RecordedMessage) -> None:
+    """A /malformed message: a note about a message recorded on its key (fault 'derived'), or a malformed one."""
+    try:
+        fault = json.loads(item.data).get("fault")
+    except (ValueError, AttributeError):
+        fault = None
+    if fault == "derived":
+        found.undrawn += 1
+    else:
+        found.malformed += 1
 
 
 def _count(found: Inspection, item: RecordedMessage) -> None:

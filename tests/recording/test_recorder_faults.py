@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from swarm.fabric import codec, keyspace
+from swarm.recording.inspection import inspect_recording
 from swarm.recording.mcap_io import McapFileWriter
 from swarm.recording.recorder import MALFORMED_KEEP_BYTES, SessionRecorder
 from swarm.recording.schemas import LIBRARY, MALFORMED_TOPIC, camera_topic, reward_topic
@@ -50,6 +51,8 @@ def test_a_frame_it_cannot_draw_is_recorded_byte_for_byte_and_counted(tmp_path):
     assert [json.loads(m.data)["step"] for m in topics[reward_topic(0)]] == [0, 1]
     assert report.dropped == {key: 0}
     assert "not drawn 1" in "\n".join(report.lines())
+    found = inspect_recording(path)
+    assert (found.malformed, found.undrawn) == (0, 1) and "malformed 0, not drawn 1" in found.text()
 
 
 def test_an_error_in_a_derived_channel_does_not_escape(tmp_path, monkeypatch):
