@@ -15,13 +15,14 @@ FIRST_PARTY = ("world", "training", "agents", "deploy", "bench", "swarm")
 
 
 def package_of(module: str) -> str | None:
-    """The layout's node of a dotted module name: swarm.fabric, swarm.recording, or swarm.commands for the rest."""
+    """The layout's node of a dotted module name: swarm.fabric, swarm.recording, swarm.view, or swarm.commands for
+    the rest."""
     parts = module.split(".")
     if parts[0] not in FIRST_PARTY:
         return None
     if parts[0] != "swarm":
         return parts[0]
-    if len(parts) > 1 and parts[1] in ("fabric", "recording"):
+    if len(parts) > 1 and parts[1] in ("fabric", "recording", "view"):
         return f"swarm.{parts[1]}"
     if len(parts) == 1:
         return "swarm"  # the package root: only its version string
@@ -123,6 +124,7 @@ def test_the_fabric_imports_no_other_package_and_the_processes_only_the_fabric_o
     for package in ("agents", "deploy", "training"):
         assert not graph[package] & {"swarm.recording", "swarm.launcher", "swarm.commands"}, (package, graph[package])
     assert not graph["swarm.recording"] & {"swarm.launcher", "swarm.commands"}
+    assert graph["swarm.view"] <= {"swarm", "swarm.fabric", "swarm.recording", "world"}, graph["swarm.view"]
 
 
 def test_the_action_set_is_defined_once():
