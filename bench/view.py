@@ -1,19 +1,19 @@
 """Live view cost: steps/s of a fly-mode session with `swarm view` and a connected Foxglove client, over without.
 
-Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twice: without a viewer, then with a
-viewer started as `swarm launch --view` starts it and a Foxglove WebSocket client (bench/foxglove_client.py) in
-this process subscribed to every channel it advertises. Both sessions are recorded, as fly mode records by default,
-so the ratio is the viewer's own cost. steps/s is the world's stepping rate between its first and last status
-messages that report steps. Reported: the median ``view_ratio`` (goal >= 0.95); ``latency_p50_ms`` and
-``latency_p95_ms`` (goal <= 50) from the world's publication (the router's timestamp of a camera frame, which
-the viewer serves as the frame's log time) to the frame's arrival at the client, over every camera frame the
-client got, and ``viewer_send_p95_ms`` (worst repeat) to the frame's hand-over to the server, as the viewer measures
-it; ``dropped_at_viewer`` (samples the viewer's bounded queue dropped, worst repeat); then the last
-viewed session's recording is served as `swarm replay --view` serves it and sought ``--seeks`` times to random
-times: ``seek_max_s`` and ``seek_p50_s`` (goal <= 1 s) from the seek request to the first message at or after the
-time sought, at the client (the city scene, sent at once on a seek, is not counted). ``viewer_cpu_ms_per_step``: the
-viewer process's CPU time per world step while the world stepped, a cost that a busy machine does not blur as it
-blurs rates.
+Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twice, without a viewer and with a
+viewer started as `swarm launch --view` starts it (which of the two goes first alternates between repeats), and a
+Foxglove WebSocket client (bench/foxglove_client.py) in this process subscribed to every channel it advertises. Both
+sessions are recorded, as fly mode records by default, so the ratio is the viewer's own cost. steps/s is the world's
+stepping rate between its first and last status messages that report steps. Reported: the median ``view_ratio``
+(goal >= 0.95); ``latency_p50_ms`` and ``latency_p95_ms`` (goal <= 50) from the world's publication (the router's
+timestamp of a camera frame, which the viewer serves as the frame's log time) to the frame's arrival at the client,
+over every camera frame the client got, and ``viewer_send_p95_ms`` (worst repeat) to the frame's hand-over to the
+server, as the viewer measures it; ``dropped_at_viewer`` (samples the viewer's bounded queue dropped, worst repeat);
+then the last viewed session's recording is served as `swarm replay --view` serves it and sought ``--seeks`` times
+to random times: ``seek_max_s`` and ``seek_p50_s`` (goal <= 1 s) from the seek request to the first message at or
+after the time sought, at the client (the city scene, sent at once on a seek, is not counted).
+``viewer_cpu_ms_per_step``: the viewer process's CPU time per world step while the world stepped, a cost that a busy
+machine does not blur as it blurs rates.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Any
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
     parser.add_argument("--steps", type=int, default=600, help="world steps per session")
-    parser.add_argument("--repeats", type=int, default=2, help="pairs of sessions; the median ratio is reported")
+    parser.add_argument("--repeats", type=int, default=4, help="pairs of sessions; the median ratio is reported")
     parser.add_argument("--seeks", type=int, default=20, help="seeks in the served recording")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy-dir", type=Path, default=None, help="folder with uav<i>.pt (default: untrained)")
@@ -51,8 +51,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
         plain, viewed, ratios, latencies, dropped, send_p95, cpu = [], [], [], [], [], [], []
         for repeat in range(args.repeats):
+            # Alternating which kind goes first, so that a drift in the machine's load favours neither.
+            if repeat % 2:
+                rate_view, seen = _session(args, agents, policies, work / f"view-{repeat}", view=True)
             rate_plain, _ = _session(args, agents, policies, work / f"plain-{repeat}", view=False)
-            rate_view, seen = _session(args, agents, policies, work / f"view-{repeat}", view=True)
+            if not repeat % 2:
+                rate_view, seen = _session(args, agents, policies, work / f"view-{repeat}", view=True)
             plain.append(rate_plain)
             viewed.append(rate_view)
             ratios.append(rate_view / rate_plain)
