@@ -1,14 +1,14 @@
 """Chaos: a lockstep training session under faults and a flood, and the exactly-once invariants after it.
 
 A `swarm launch --mode train` session (the launcher's processes, recorded) runs while a driver, in order:
-measures the world's steps/s with no fault (``before``); floods one agent's own action key, with that
-agent's credentials, with valid actions for future steps and with garbage (``during``); measures again
-(``after``); then SIGKILLs agents at random steps (``--kills`` times; the launcher restarts each from its
-checkpoint and it rejoins) and kills the recorder once (a second recorder, started at once, goes on into a
-second file). After each restart the driver waits until every agent answers again (a restarted agent first
-catches up on the learner updates due while it was away). The world is not restarted: the launcher ends a
-session whose world exits, and a new world starts its run over from episode 0, so a world restart inside
-one session is not something it supports.
+measures the world's steps/s with no fault (``before``), then while it floods one agent's own action key,
+with that agent's credentials, with valid actions for future steps and with garbage (``during``),
+``--rounds`` times in turn; measures again (``after``); then SIGKILLs agents at random steps (``--kills``
+times; the launcher restarts each from its checkpoint and it rejoins) and kills the recorder once (a
+second recorder, started at once, goes on into a second file). After each restart the driver waits until
+every agent answers again (a restarted agent first catches up on the learner updates due while it was
+away). The world is not restarted: the launcher ends a session whose world exits, and a new world starts
+its run over from episode 0, so a world restart inside one session is not something it supports.
 
 Checked once the session is over, from each agent's final checkpoint, the recordings and the world's trace:
 
@@ -20,7 +20,8 @@ Checked once the session is over, from each agent's final checkpoint, the record
   drop a flooder's messages);
 - ``crashes``: processes that exited on their own with an error, or tracebacks in their logs.
 
-Goals: 0 violations, 0 crashes, ``flood_ratio`` (steps/s during the flood over before) >= 0.9.
+Goals: 0 violations, 0 crashes, ``flood_ratio`` (the median over rounds of steps/s during the flood over
+steps/s just before it) >= 0.9.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import argparse
 import json
 import random
 import signal
+import statistics
 import tempfile
 import threading
 import time
@@ -40,8 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--kills", type=int, default=5, help="agents SIGKILLed at random steps (default 5)")
-    parser.add_argument("--window-s", type=float, default=15.0, help="length of each steps/s window (before, "
+    parser.add_argument("--window-s", type=float, default=10.0, help="length of each steps/s window (before, "
                         "during and after the flood)")
+    parser.add_argument("--rounds", type=int, default=3, help="pairs of windows (quiet, then flooded); the medians "
+                        "and the median ratio of each pair are reported")
     parser.add_argument("--flood-rate", type=float, default=2000.0,
                         help="flood messages per second, half valid future actions, half garbage")
     parser.add_argument("--flood-uav", type=int, default=0, help="the agent whose key is flooded")
@@ -60,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    if args.kills < 0 or args.window_s <= 0 or args.flood_rate <= 0:
-        raise ValueError("--kills must be >= 0, --window-s and --flood-rate > 0")
+    if args.kills < 0 or args.rounds < 1 or args.window_s <= 0 or args.flood_rate <= 0:
+        raise ValueError("--kills must be >= 0, --rounds >= 1, --window-s and --flood-rate > 0")
     with tempfile.TemporaryDirectory(prefix="bench-chaos-") as scratch:
         work = Path(args.out or scratch)
         return Chaos(args, work).run()
@@ -108,21 +112,27 @@ class Chaos:
 
         thread = threading.Thread(target=session, daemon=True, name="launcher")
         thread.start()
-        rates: dict[str, float] = {}
+        before: list[float] = []
+        during: list[float] = []
+        cpu_quiet: dict[str, list[float]] = {}
+        cpu_flood: dict[str, list[float]] = {}
+        after = 0.0
         try:
             warmup = self.args.warmup_steps
             self._wait(lambda: self._steps() >= warmup, 600.0, f"the session's first {warmup} steps", thread)
-            rates["before"] = self._rate_over(self.args.window_s, thread)
-            flooding = threading.Event()
-            flooder = threading.Thread(target=self._flood, args=(flooding,), daemon=True, name="flood")
-            flooding.set()
-            flooder.start()
-            try:
-                rates["during"] = self._rate_over(self.args.window_s, thread)
-            finally:
-                flooding.clear()
-                flooder.join(30.0)
-            rates["after"] = self._rate_over(self.args.window_s, thread)
+            # Quiet and flooded windows alternate, so that a drift of the machine's load weighs on both alike.
+            for _ in range(self.args.rounds):
+                before.append(self._rate_over(self.args.window_s, thread, cpu_quiet))
+                flooding = threading.Event()
+                flooder = threading.Thread(target=self._flood, args=(flooding,), daemon=True, name="flood")
+                flooding.set()
+                flooder.start()
+                try:
+                    during.append(self._rate_over(self.args.window_s, thread, cpu_flood))
+                finally:
+                    flooding.clear()
+                    flooder.join(30.0)
+            after = self._rate_over(self.args.window_s, thread)
             self._faults(thread)
             self._wait_steps(30, thread)
         finally:
@@ -130,13 +140,17 @@ class Chaos:
             thread.join(120.0)
         status = dict(self.launcher.status)
         checks = self._check(failure, status)
-        during, before = rates.get("during", 0.0), rates.get("before", 0.0)
+        ratios = [d / b for b, d in zip(before, during, strict=False) if b > 0]
         violations = checks["duplicates"] + checks["wrong_actions"] + checks["recording_drops"]
         figures = {
-            "steps_per_s_before": round(before, 2),
-            "steps_per_s_during_flood": round(during, 2),
-            "steps_per_s_after": round(rates.get("after", 0.0), 2),
-            "flood_ratio": round(during / before, 3) if before else None,
+            "steps_per_s_before": round(statistics.median(before), 2) if before else None,
+            "steps_per_s_during_flood": round(statistics.median(during), 2) if during else None,
+            "steps_per_s_after": round(after, 2),
+            "flood_ratio": round(statistics.median(ratios), 3) if ratios else None,
+            "windows": {"before": [round(r, 2) for r in before], "during": [round(r, 2) for r in during]},
+            # Share of a core each process took, median over the quiet and over the flooded windows.
+            "cores_quiet": _medians(cpu_quiet),
+            "cores_flood": _medians(cpu_flood),
             "flood_sent": dict(self.flood_sent),
             "future_actions_dropped": status.get("future_actions_dropped"),
             "world_dropped": status.get("dropped"),
@@ -156,7 +170,8 @@ class Chaos:
             "goal_flood_ratio": 0.9,
         }
         print(
-            f"steps/s before {before:.1f}, during the flood {during:.1f}, after {figures['steps_per_s_after']:.1f}; "
+            f"steps/s before {figures['steps_per_s_before']}, during the flood {figures['steps_per_s_during_flood']}, "
+            f"after {figures['steps_per_s_after']}; "
             f"{len(self.killed)} agent kills, {self.recorder_kills} recorder kill; {violations} violations, "
             f"{checks['crashes']} crashes",
             flush=True,
@@ -186,14 +201,37 @@ class Chaos:
         target = self._steps() + steps
         self._wait(lambda: self._steps() >= target, 300.0, f"{steps} more steps", thread)
 
-    def _rate_over(self, seconds: float, thread: threading.Thread) -> float:
-        """The world's steps/s over the next ``seconds``, from its status messages."""
+    def _rate_over(self, seconds: float, thread: threading.Thread, cpu: dict[str, list[float]] | None = None) -> float:
+        """The world's steps/s over the next ``seconds``, from its status messages; each process's share of a
+        core over the window is appended to ``cpu``."""
         self._wait(lambda: True, 1.0, "", thread)
         start = len(self.samples) - 1
         end_at = time.monotonic() + seconds
+        cpu_start, clock_start = self._cpu_s(), time.monotonic()
         self._wait(lambda: time.monotonic() >= end_at, seconds + 60.0, "the end of a window", thread)
+        cpu_end, elapsed = self._cpu_s(), time.monotonic() - clock_start
+        if cpu is not None:
+            for name in cpu_start.keys() & cpu_end.keys():
+                cpu.setdefault(name, []).append((cpu_end[name] - cpu_start[name]) / elapsed)
         (t0, s0), (t1, s1) = self.samples[start], self.samples[-1]
         return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+
+    def _cpu_s(self) -> dict[str, float]:
+        """CPU seconds so far of each process of the session (and of this driver, which floods)."""
+        import os
+
+        import psutil
+
+        out = {}
+        for name, child in list(self.launcher.children.items()):
+            try:
+                times = psutil.Process(child.pid).cpu_times()
+            except (psutil.Error, TypeError):
+                continue
+            out[f"{name}:{child.pid}"] = times.user + times.system
+        times = psutil.Process(os.getpid()).cpu_times()
+        out["driver"] = times.user + times.system
+        return out
 
     # --- faults --------------------------------------------------------------------------------------
 
@@ -374,6 +412,13 @@ class Chaos:
             for agent, action in record["actions"].items():
                 out[(int(agent.rsplit("_", 1)[1]), record["episode"], record["step"])] = action
         return out
+
+
+def _medians(cpu: dict[str, list[float]]) -> dict[str, float]:
+    by_name: dict[str, list[float]] = {}
+    for key, values in cpu.items():
+        by_name.setdefault(key.split(":")[0], []).extend(values)
+    return {name: round(statistics.median(values), 3) for name, values in sorted(by_name.items())}
 
 
 def _check_replay(path: Path, uav: int, applied_wire: dict, applied_trace: dict) -> tuple[int, int, int, int, int]:

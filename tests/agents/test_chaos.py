@@ -12,8 +12,8 @@ def test_a_short_chaos_session_keeps_every_invariant(tmp_path):
     parser = argparse.ArgumentParser()
     chaos.add_arguments(parser)
     args = parser.parse_args(
-        ["--scenario", "tiny", "--kills", "5", "--window-s", "2", "--flood-rate", "1000", "--buffer-size", "5000",
-         "--warmup-steps", "60", "--checkpoint-every", "50", "--train-every", "50",
+        ["--scenario", "tiny", "--kills", "5", "--window-s", "2", "--rounds", "1", "--flood-rate", "1000",
+         "--buffer-size", "5000", "--warmup-steps", "60", "--checkpoint-every", "50", "--train-every", "50",
          "--out", str(tmp_path)]
     )
     figures = chaos.run(args)
