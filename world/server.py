@@ -156,6 +156,9 @@ class ActionBox:
                 self._latest[uav] = action
                 self.late += 1
                 return
+            if self._current is not None and key < self._current:
+                self._latest[uav] = action  # real time: an answer to a step already ticked is still the latest
+                return
             if not self._admits(key):
                 self.future_dropped += 1
                 return

@@ -122,6 +122,10 @@ def test_the_action_box_keeps_only_the_current_and_next_step():
         box.offer(0, 0, step + 1, 2)
         assert box.size() <= 3  # this step, the next, and the next episode's first (offered above)
         assert box.take_latest() == {0: 2}
+    box.open((0, 2000))
+    box.offer(0, 0, 1999, 5)  # an answer that came after the tick is still the latest action
+    assert box.take_latest() == {0: 5} and box.size() <= 1
+    assert box.future_dropped == 10_000 - 1
 
 
 def test_the_world_says_which_action_it_applied_marks_resent_frames_and_drops_a_flood(start_router):
