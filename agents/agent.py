@@ -187,6 +187,9 @@ class Policy:
                 if terminated or truncated:
                     return None
                 first = True
+        elif stream.in_episode:
+            stream.cut()  # a new episode began while the last one's end never came
+            self.resumes += 1
         action = stream.step(
             frame, reward, terminated, truncated, first, env_step=run_step, applied=applied, origin=key
         )

@@ -263,3 +263,13 @@ def test_an_agent_restarted_from_a_checkpoint_resumes_its_pending_step_without_s
     assert not replay.flags[1] & HAS_ACTION and replay.flags[0] & TRUNCATED and replay.next_serials[1] == -1
     assert [tuple(int(v) for v in replay.origins[s]) for s in range(3)] == [(5, 2, 0), (5, 2, 1), (5, 2, 4)]
     assert later.resumes == 1
+
+
+def test_a_new_episode_whose_previous_end_never_came_cuts_the_chain(tmp_path, train_toml):
+    policy = Policy(AgentConfig(mode="train", train_config=train_toml, checkpoint_dir=tmp_path / "agents"))
+    policy.act(0, frame(0), 0.0, False, False, True, 0, key=(5, 0, 0))
+    policy.act(0, frame(1), 1.0, False, False, False, 1, key=(5, 0, 1), applied=2)
+    policy.act(0, frame(2), 0.0, False, False, True, 9, key=(5, 1, 0))  # episode 0's last steps were lost
+    replay = policy.learner.replay
+    assert replay.flags[0] & TRUNCATED and not replay.flags[1] & HAS_ACTION
+    assert replay.next_serials[1] == -1 and replay.flags[2] & HAS_ACTION and policy.resumes == 1
