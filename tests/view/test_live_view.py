@@ -149,3 +149,41 @@ def test_launch_refuses_a_view_port_in_use_before_starting_anything(tmp_path):
     assert result.returncode == 2 and len(lines) == 1, result.stderr
     assert lines[0].startswith(f"swarm launch: error: --view 127.0.0.1:{taken}: ") and "in use" in lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_launch_view_serves_a_fly_session_to_a_client_and_stops_the_viewer(tmp_path):
+    from swarm.launcher import LaunchConfig, Launcher
+    from tests.agents.test_fly_cli import moving_policy
+
+    port = free_port()
+    cfg = LaunchConfig(scenario="tiny", agents=1, mode="fly", steps=60, run="lv", out=tmp_path / "run",
+                       policy_dir=moving_policy(tmp_path / "policies"), restart_agents=False,
+                       view=f"127.0.0.1:{port}")
+    launcher = Launcher(cfg, say=lambda line: None, progress=False)
+    result: list[dict] = []
+    session = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
+    session.start()
+    got: dict[str, list[Data]] = {}
+    deadline = time.monotonic() + 120
+    while not ("viewer" in launcher.children and launcher.children["viewer"].ready.is_set()):
+        assert session.is_alive() and time.monotonic() < deadline, "the viewer never got ready"
+        time.sleep(0.05)
+    from websockets.exceptions import ConnectionClosed
+
+    with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
+        client.subscribe("/uav_0/camera", "/tf/uav_0", "/city")
+        try:
+            while session.is_alive() and time.monotonic() < deadline:
+                data = client.poll(0.5)
+                if isinstance(data, Data):
+                    got.setdefault(data.topic, []).append(data)
+        except ConnectionClosed:
+            pass  # the launcher stopped the viewer at the end of the session
+    session.join(30)
+    assert result and result[0]["status"]["total_steps"] == 60
+    assert launcher.children["viewer"].returncode() == 0
+    assert {"/uav_0/camera", "/tf/uav_0", "/city"} <= set(got), {t: len(v) for t, v in got.items()}
+    image = got["/uav_0/camera"][-1].json()
+    assert np.frombuffer(base64.b64decode(image["data"]), np.uint8).size == 84 * 84 * 3
+    city = got["/city"][0].json()
+    assert {e["id"] for e in city["entities"]} >= {"ground", "buildings", "target_zone", "target", "uav_0"}
