@@ -75,6 +75,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     plot.add_argument("--title", default=None, help="figure title")
     plot.set_defaults(handler=_plot)
 
+    teach = subparsers.add_parser(
+        "distill",
+        help="teach one pixel policy per UAV from a privileged route planner (DAgger), into a run folder",
+        description="Distil a privileged teacher (a route planner that sees the city map, its own UAV's pose and "
+        "the target, never another UAV) into one C51-Duel network per UAV that sees only its camera. Each "
+        "iteration flies episodes of the scenario, mixing the teacher's moves (probability beta**k) with the "
+        "policies' own, labels every frame with the teacher's move, and trains each UAV's network on its own "
+        "frames (cross-entropy on the Q-values, random-shift augmentation). The folder is a run folder: "
+        "swarm eval, swarm export, swarm generalization and swarm launch --mode fly take it; a snapshot is kept "
+        "after each iteration.",
+    )
+    teach.add_argument("--scenario", default="s1-wide", help="scenario to fly (default s1-wide: 16 cities)")
+    teach.add_argument("--city-seeds", default="", metavar="POOL",
+                       help="fly this pool of cities instead of the scenario's ('A-B', 'A,B,C', 'fresh')")
+    teach.add_argument("--out", type=Path, required=True, help="new run folder, e.g. runs/NAME")
+    teach.add_argument("--iterations", type=int, default=10, help="DAgger iterations (default 10)")
+    teach.add_argument("--episodes", type=int, default=16, help="episodes flown per iteration (default 16)")
+    teach.add_argument("--updates", type=int, default=400, help="gradient steps per UAV per iteration (default 400)")
+    teach.add_argument("--beta", type=float, default=0.5, help="teacher mixing: beta**k at iteration k (default 0.5)")
+    teach.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+    teach.add_argument("--max-steps", type=int, default=300, help="time limit of a collection episode (default 300)")
+    teach.set_defaults(handler=_distill)
+
     curve = subparsers.add_parser(
         "generalization",
         help="success on training cities and on held-out cities against steps, from a run's snapshots (PNG)",
@@ -187,6 +210,16 @@ def _plot(args: argparse.Namespace) -> int:
     from training.plots import plot_runs
 
     print(plot_runs(args.runs, args.out, labels=args.label, title=args.title, say=print))
+    return 0
+
+
+def _distill(args: argparse.Namespace) -> int:
+    from training.distill import DistillConfig, distill
+
+    config = DistillConfig(scenario=args.scenario, city_seeds=args.city_seeds, seed=args.seed,
+                           iterations=args.iterations, episodes_per_iteration=args.episodes,
+                           updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps)
+    print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 
 

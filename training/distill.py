@@ -1,0 +1,242 @@
+"""Distillation of a privileged teacher into pixel policies, one per UAV, with DAgger.
+
+Each UAV's policy is a C51-Duel network (the same ``QNetwork`` the learners train, so ``swarm eval``,
+``swarm export`` and ``swarm launch --mode fly`` take it as they take a trained one) that sees only that
+UAV's camera. The teacher (``training.teacher.RouteTeacher``) plans with the city map, the UAV's own pose
+and the target, and never sees another UAV; it is only the label: what the policy flies on is pixels.
+
+Iteration k flies ``episodes_per_iteration`` episodes of the scenario (each drawing its city and starts
+from its seed): at every step each UAV takes the teacher's move with probability ``beta ** k`` and its own
+policy's otherwise, and the teacher's move is stored as the label of the frame the UAV saw (DAgger: the
+policy is taught in the states it reaches itself, not only along the teacher's routes). Then each UAV's
+network takes ``updates_per_iteration`` steps of cross-entropy between its Q-values (as logits) and the
+labels, on batches drawn from everything its UAV has seen, each frame randomly shifted (DrQ). The run
+folder is a training run folder (``config.toml``, ``checkpoint.json``, learner checkpoints) with a snapshot
+after each iteration and ``distill.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from training.checkpoint import atomic_write, save_learner
+from training.config import make_config
+from training.learner import Learner, random_shift
+from training.metrics import EpisodeTally, Window
+from training.networks import PACKED_FRAME_BYTES, pack_frames
+from training.runtime import configure_torch
+from training.teacher import RouteTeacher
+from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, SNAPSHOT_DIR
+from world import episode_seed, load_scenario
+from world.env import UavCityEnv
+
+DISTILL_FILE = "distill.toml"
+LOG_FILE = "distill.csv"
+LOG_COLUMNS = ("iteration", "env_steps", "episodes", "beta", "success_rate", "teacher_agreement", "frames_per_uav",
+               "loss", "seconds")
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """A distillation run: the world it flies, how many DAgger iterations, and how each network learns."""
+
+    scenario: str = "s1-wide"
+    """Scenario flown (its city pool and start region are what the policies learn to fly)."""
+    city_seeds: str = ""
+    """Another pool of cities than the scenario's own (``"fresh"``, ``"1000-1063"``); empty: the scenario's."""
+    seed: int = 0
+    """Run seed: networks, episode seeds, mixing and batch draws all derive from it."""
+    iterations: int = 10
+    """DAgger iterations (fly, then learn)."""
+    episodes_per_iteration: int = 16
+    """Episodes flown per iteration."""
+    beta: float = 0.5
+    """Teacher-mixing base: iteration k takes the teacher's move with probability beta ** k (1 at first)."""
+    updates_per_iteration: int = 400
+    """Gradient steps of each UAV's network per iteration."""
+    batch_size: int = 64
+    learning_rate: float = 3e-4
+    augment_pad: int = 4
+    """Random shift of each training frame, in pixels (0: none)."""
+    max_steps: int = 300
+    """Time limit of a collection episode."""
+    max_frames: int = 60_000
+    """Frames kept per UAV (the oldest go first); 21 KB each."""
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
+                     "max_frames"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} = {value!r} is out of range: an integer >= 1 is allowed")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**31):
+            raise ValueError(f"seed = {self.seed!r} is out of range: 0 .. 2**31 - 1")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta = {self.beta!r} is out of range: 0 .. 1")
+        if not (math.isfinite(self.learning_rate) and 0 < self.learning_rate <= 1):
+            raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
+        if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
+            raise ValueError(f"augment_pad = {self.augment_pad!r} is out of range: 0 .. 16")
+
+
+class Distiller:
+    """Runs a distillation into ``run_dir`` (a new folder)."""
+
+    def __init__(self, config: DistillConfig, run_dir: Path, announce: Any = print) -> None:
+        configure_torch(1)
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.announce = announce
+        if (self.run_dir / CONFIG_FILE).exists() or (self.run_dir / DISTILL_FILE).exists():
+            raise ValueError(f"{self.run_dir} already holds a run: choose another folder")
+        pool = {"city_seeds": config.city_seeds} if config.city_seeds else {}
+        self.world = load_scenario(config.scenario, max_steps=config.max_steps, **pool)
+        self.env = UavCityEnv(self.world)
+        self.agents = list(self.env.possible_agents)
+        self.train_config = make_config("c51-duel", "cpu", scenario=config.scenario, seed=config.seed,
+                                        augment="shift" if config.augment_pad else "none",
+                                        augment_pad=config.augment_pad)
+        self.learners = [Learner(self.train_config, config.seed + i) for i in range(len(self.agents))]
+        self.optimizers = [torch.optim.Adam(ln.online.parameters(), lr=config.learning_rate) for ln in self.learners]
+        self.frames = [np.empty((0, PACKED_FRAME_BYTES), dtype=np.uint8) for _ in self.agents]
+        """Each UAV's stored frames (packed), a ring of ``max_frames`` grown as needed."""
+        self.labels = [np.empty(0, dtype=np.int64) for _ in self.agents]
+        self.count = [0] * len(self.agents)
+        self.next = [0] * len(self.agents)
+        self.rng = np.random.default_rng([config.seed, 7])
+        self.env_steps = 0
+        self.episodes = 0
+
+    def run(self) -> dict[str, Any]:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / DISTILL_FILE).write_text(
+            "".join(f"{k} = {json.dumps(v)}\n" for k, v in dataclasses.asdict(self.config).items()))
+        with open(self.run_dir / LOG_FILE, "w", newline="") as handle:
+            csv.writer(handle).writerow(LOG_COLUMNS)
+        row: dict[str, Any] = {}
+        try:
+            for iteration in range(self.config.iterations):
+                start = time.perf_counter()
+                beta = self.config.beta ** iteration
+                flown = self._collect(beta)
+                loss = self._learn()
+                row = {"iteration": iteration, "env_steps": self.env_steps, "episodes": self.episodes, "beta": beta,
+                       **flown, "frames_per_uav": self.count[0], "loss": loss,
+                       "seconds": time.perf_counter() - start}
+                with open(self.run_dir / LOG_FILE, "a", newline="") as handle:
+                    csv.writer(handle).writerow([_cell(row[c]) for c in LOG_COLUMNS])
+                self._save(snapshot=True)
+                self.announce(f"iteration {iteration}: {self.env_steps} steps, beta {beta:.3f}, success while "
+                              f"collecting {flown['success_rate']:.2f}, agreement with the teacher "
+                              f"{flown['teacher_agreement']:.2f}, loss {loss:.3f}")
+        finally:
+            self.env.close()
+        return row
+
+    # --- flying ----------------------------------------------------------------------------------------
+
+    def _collect(self, beta: float) -> dict[str, float]:
+        successes, agree, decisions = 0, 0, 0
+        for _ in range(self.config.episodes_per_iteration):
+            observations, _ = self.env.reset(seed=episode_seed(self.config.seed, self.episodes))
+            self.episodes += 1
+            teachers = {a: RouteTeacher(self.world, self.env.city, self.env.positions[i])
+                        for i, a in enumerate(self.agents)}
+            tally, step = EpisodeTally(), 0
+            while self.env.agents:
+                actions = {}
+                for agent in self.env.agents:
+                    i = self.agents.index(agent)
+                    label = teachers[agent].action(self.env.positions[i], self.env.target_xy)
+                    own = self.learners[i].greedy_action(observations[agent])
+                    self._store(i, observations[agent], label)
+                    agree += own == label
+                    decisions += 1
+                    actions[agent] = label if self.rng.random() < beta else own
+                observations, rewards, terms, truncs, infos = self.env.step(actions)
+                step += 1
+                self.env_steps += 1
+                tally.add_step(rewards, terms, truncs, infos, step)
+            successes += tally.success
+        return {"success_rate": successes / self.config.episodes_per_iteration,
+                "teacher_agreement": agree / max(decisions, 1)}
+
+    def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
+        slot = self.next[uav]
+        if slot >= len(self.frames[uav]):  # grow by doubling up to max_frames
+            size = min(self.config.max_frames, max(1024, 2 * len(self.frames[uav])))
+            grown = np.empty((size, PACKED_FRAME_BYTES), dtype=np.uint8)
+            grown[: len(self.frames[uav])] = self.frames[uav]
+            labels = np.empty(size, dtype=np.int64)
+            labels[: len(self.labels[uav])] = self.labels[uav]
+            self.frames[uav], self.labels[uav] = grown, labels
+        self.frames[uav][slot] = pack_frames(frame)
+        self.labels[uav][slot] = int(label)
+        self.count[uav] = max(self.count[uav], slot + 1)
+        self.next[uav] = (slot + 1) % self.config.max_frames
+
+    # --- learning --------------------------------------------------------------------------------------
+
+    def _learn(self) -> float:
+        losses = []
+        for i, learner in enumerate(self.learners):
+            n = self.count[i]
+            if not n:
+                continue
+            net, optimizer = learner.online, self.optimizers[i]
+            for _ in range(self.config.updates_per_iteration):
+                rows = self.rng.integers(n, size=min(self.config.batch_size, n))
+                batch = random_shift(self.frames[i][rows], self.config.augment_pad, learner.augment_rng)
+                target = torch.from_numpy(self.labels[i][rows])
+                loss = F.cross_entropy(net.q_values(torch.from_numpy(batch)), target)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                losses.append(float(loss.item()))
+            learner.target.load_state_dict(net.state_dict())
+        return float(np.mean(losses[-50:])) if losses else float("nan")
+
+    # --- run folder ------------------------------------------------------------------------------------
+
+    def _save(self, *, snapshot: bool) -> None:
+        config = self.train_config.replace(steps=max(self.env_steps, 1))
+        config.write_toml(self.run_dir / CONFIG_FILE)
+        files = []
+        for i, learner in enumerate(self.learners):
+            learner.config = config
+            path = self.run_dir / "checkpoints" / f"learner_{i}-{self.env_steps:010d}.pt"
+            save_learner(learner, path, run_dir=self.run_dir, frames_dir=Path("replay") / f"learner_{i}", segments=[])
+            files.append(path.relative_to(self.run_dir).as_posix())
+            if snapshot:
+                folder = self.run_dir / SNAPSHOT_DIR / f"{self.env_steps:010d}"
+                folder.mkdir(parents=True, exist_ok=True)
+                (folder / f"learner_{i}.pt").write_bytes(path.read_bytes())
+        record = {"format": RUN_FORMAT, "version": RUN_VERSION, "step": self.env_steps, "algo": config.algo,
+                  "policy": config.policy, "learners": files, "episode": self.episodes, "episode_actions": [],
+                  "feed_crc": {}, "window": Window().to_dict(), "recent": [],
+                  "distilled": {"teacher": "RouteTeacher", "config": dataclasses.asdict(self.config)}}
+        atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
+        keep = set(files)
+        for path in (self.run_dir / "checkpoints").glob("learner_*.pt"):
+            if path.relative_to(self.run_dir).as_posix() not in keep:
+                path.unlink()
+
+
+def _cell(value: Any) -> Any:
+    return f"{value:.6g}" if isinstance(value, float) else value
+
+
+def distill(config: DistillConfig, run_dir: Path, announce: Any = print) -> dict[str, Any]:
+    """Distil the teacher into one pixel policy per UAV of ``config.scenario``; returns the last log row."""
+    return Distiller(config, run_dir, announce).run()

@@ -1,0 +1,148 @@
+"""A privileged teacher: plans a route for one UAV from the city map, its own pose and the target.
+
+It never sees another UAV. It flies at its take-off altitude band (10 m in the s1 family: above every villa,
+below the ceiling, so only the tall buildings and walls are in the way) on the lattice of the world's moves
+anchored at the UAV's start (4 m steps east, west, north, south), and at every step takes the move that
+starts the shortest lattice route to the cells from which the target is within reach. Edges are checked
+against the buildings grown by the UAV's radius and a margin, along the whole move. A UAV below its band
+climbs first.
+
+``swarm distill`` uses it to label what a pixel policy sees (``training.distill``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from swarm.fabric.actions import ACTION_NAMES, HOVER
+
+UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "back", "left", "right"))
+MOVES = ((FRONT, 1, 0), (LEFT, 0, 1), (RIGHT, 0, -1), (BACK, -1, 0))
+"""Lattice moves in order of preference on ties: east first (where the target zone is)."""
+MARGIN_M = 0.15
+"""Clearance kept beyond the UAV's radius from every building, on every planned move."""
+REACH_SLACK_M = 1.0
+"""A cell is a goal when the target is within the arrival radius less this (the target moves meanwhile); where
+no cell is that close, the free cells nearest to the target are."""
+
+
+class RouteTeacher:
+    """The teacher of one UAV for one episode: ``action(position, target_xy)`` after each step."""
+
+    def __init__(self, config, city, start: np.ndarray) -> None:
+        self.config = config
+        step = float(config.step_horizontal_m)
+        sx, sy = city.size_m
+        start = np.asarray(start, dtype=np.float64)
+        self.altitude = float(start[2])
+        radius = float(config.uav_radius_m) + MARGIN_M
+        # Lattice anchored at the start: every horizontal move keeps a UAV on it.
+        self.xs = start[0] + step * np.arange(-int(start[0] // step), int((sx - start[0]) // step) + 1)
+        self.ys = start[1] + step * np.arange(-int(start[1] // step), int((sy - start[1]) // step) + 1)
+        self.xs = self.xs[(self.xs > radius) & (self.xs < sx - radius)]
+        self.ys = self.ys[(self.ys > radius) & (self.ys < sy - radius)]
+        self.step = step
+        tall = city.box_max[:, 2] + radius > self.altitude - 0.8  # what is in the way at the band's bottom
+        lo = city.box_min[tall, :2] - radius
+        hi = city.box_max[tall, :2] + radius
+        gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
+        points = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        free = ~_inside_any(points, lo, hi)
+        self.free = free.reshape(gx.shape)
+        nx, ny = self.free.shape
+        # edges[k][i, j]: the move MOVES[k] from cell (i, j) stays clear along its whole segment
+        self.edges = []
+        for _, di, dj in MOVES:
+            ok = np.zeros_like(self.free)
+            src_i = slice(max(0, -di), nx - max(0, di))
+            src_j = slice(max(0, -dj), ny - max(0, dj))
+            dst_i = slice(max(0, di), nx - max(0, -di))
+            dst_j = slice(max(0, dj), ny - max(0, -dj))
+            both = self.free[src_i, src_j] & self.free[dst_i, dst_j]
+            a = np.stack([gx[src_i, src_j].ravel(), gy[src_i, src_j].ravel()], axis=1)
+            b = np.stack([gx[dst_i, dst_j].ravel(), gy[dst_i, dst_j].ravel()], axis=1)
+            clear = ~_segments_hit(a, b, lo, hi)
+            ok[src_i, src_j] = both & clear.reshape(both.shape)
+            self.edges.append(ok)
+
+    def cell(self, position: np.ndarray) -> tuple[int, int] | None:
+        i = int(np.argmin(np.abs(self.xs - position[0]))) if len(self.xs) else -1
+        j = int(np.argmin(np.abs(self.ys - position[1]))) if len(self.ys) else -1
+        if i < 0 or j < 0 or abs(self.xs[i] - position[0]) > 0.5 or abs(self.ys[j] - position[1]) > 0.5:
+            return None
+        return i, j
+
+    def distances(self, target_xy: np.ndarray) -> np.ndarray:
+        """Lattice moves from every cell to the nearest goal cell (inf where none is reachable)."""
+        reach = float(self.config.arrival_radius_m) - REACH_SLACK_M
+        gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
+        away = np.where(self.free, np.hypot(gx - target_xy[0], gy - target_xy[1]), np.inf)
+        goal = away <= max(reach, float(away.min()) + 1e-9)
+        dist = np.full(self.free.shape, np.inf)
+        queue = deque(zip(*np.nonzero(goal), strict=True))
+        for i, j in queue:
+            dist[i, j] = 0.0
+        nx, ny = self.free.shape
+        while queue:
+            i, j = queue.popleft()
+            for k, (_, di, dj) in enumerate(MOVES):
+                # a cell (pi, pj) that moves by (di, dj) into (i, j)
+                pi, pj = i - di, j - dj
+                if 0 <= pi < nx and 0 <= pj < ny and dist[pi, pj] == np.inf and self.edges[k][pi, pj]:
+                    dist[pi, pj] = dist[i, j] + 1.0
+                    queue.append((pi, pj))
+        return dist
+
+    def action(self, position: np.ndarray, target_xy: np.ndarray) -> int:
+        """The teacher's move for a UAV at ``position`` with the target at ``target_xy``."""
+        position = np.asarray(position, dtype=np.float64)
+        if position[2] < self.altitude - 0.8:
+            return UP
+        here = self.cell(position)
+        if here is None:
+            return _towards(position, target_xy)
+        dist = self.distances(np.asarray(target_xy, dtype=np.float64))
+        i, j = here
+        if dist[i, j] == 0.0:
+            return _towards(position, target_xy)
+        best, best_action = dist[i, j], HOVER
+        nx, ny = dist.shape
+        for k, (action, di, dj) in enumerate(MOVES):
+            ni, nj = i + di, j + dj
+            if 0 <= ni < nx and 0 <= nj < ny and self.edges[k][i, j] and dist[ni, nj] < best:
+                best, best_action = dist[ni, nj], action
+        return best_action if best < np.inf else FRONT
+
+
+def _towards(position: np.ndarray, target_xy: np.ndarray) -> int:
+    dx, dy = target_xy[0] - position[0], target_xy[1] - position[1]
+    if abs(dx) >= abs(dy):
+        return FRONT if dx > 0 else BACK
+    return LEFT if dy > 0 else RIGHT
+
+
+def _inside_any(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    if not len(lo):
+        return np.zeros(len(points), dtype=bool)
+    inside = (points[:, None, :] >= lo[None]) & (points[:, None, :] <= hi[None])
+    return inside.all(axis=2).any(axis=1)
+
+
+def _segments_hit(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Whether each 2D segment a->b meets any of the boxes (slab test, segments x boxes at once)."""
+    if not len(lo) or not len(a):
+        return np.zeros(len(a), dtype=bool)
+    d = (b - a)[:, None, :]
+    p = a[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo[None] - p) / d
+        t2 = (hi[None] - p) / d
+    still = d == 0
+    inside = (p >= lo[None]) & (p <= hi[None])
+    t_near = np.where(still, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    t_far = np.where(still, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    enter = t_near.max(axis=2)
+    leave = t_far.min(axis=2)
+    return ((enter <= leave) & (leave >= 0.0) & (enter <= 1.0)).any(axis=1)
