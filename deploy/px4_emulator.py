@@ -10,6 +10,15 @@ It runs in a thread (``Px4Emulator(config).start()`` ... ``stop()``) or in the f
   (AUTO.LOITER) on the ground.
 - ``LOCAL_POSITION_NED`` at ``position_hz`` (30 Hz or more); with ``local_position=False`` none at all and no
   OFFBOARD, as a PX4 without a position estimate (classic HITL with no sensor simulator).
+- The other streams PX4 sends on an onboard link (``mavlink_main.cpp``, ``streams_mode_onboard``; each rate is a
+  config field, 0 turns the stream off): ``EXTENDED_SYS_STATE`` (5 Hz), landed state ON_GROUND when landed, else
+  IN_AIR, or LANDING in AUTO.LAND (``streams/EXTENDED_SYS_STATE.hpp``), VTOL state UNDEFINED; ``HOME_POSITION``
+  (0.5 Hz), the home that PX4's commander sets at boot and again at each arming on the ground: local x, y, z and
+  its latitude, longitude and altitude from ``origin_lla`` (the local frame's origin) moved by that offset; none
+  without a position estimate, as ``streams/HOME_POSITION.hpp`` sends only a valid home; ``SYS_STATUS`` (5 Hz):
+  gyro, accelerometer, magnetometer, barometer, GPS and AHRS present, enabled and healthy (GPS and AHRS
+  unhealthy without a position estimate), no battery (voltage UINT16_MAX, current and remaining -1). PX4's
+  onboard link also streams attitude, IMU and many more, which a gateway does not read: not sent here.
 - ``COMMAND_LONG`` (``mavlink_receiver.cpp`` then ``Commander.cpp``): a target other than its own system, or a
   component other than its own or 0, is acked FAILED; a command from its own system *and* component is ignored
   (no ack); every other command gets one ``COMMAND_ACK``:
@@ -33,7 +42,8 @@ It runs in a thread (``Px4Emulator(config).start()`` ... ``stop()``) or in the f
 - Flying: straight toward the position setpoint (or along a velocity setpoint) at no more than ``speed_mps``
   horizontally and ``climb_mps`` vertically; Hold keeps the position it was entered at; AUTO.LAND descends at
   ``land_mps``. On the ground (its start z) it disarms after ``disarm_land_s`` once it has flown
-  (``COM_DISARM_LAND``) or ``disarm_preflight_s`` after arming if it never took off (``COM_DISARM_PRFLT``).
+  (``COM_DISARM_LAND``) or ``disarm_preflight_s`` after arming if it never took off (``COM_DISARM_PRFLT``), as
+  ``Commander::handleAutoDisarm`` does; either set to 0 turns that auto-disarm off, as in PX4.
   Disarmed, it sits on the ground. Acceleration setpoints count as proof of life but are flown as a hold.
 
 Test hooks: ``reject_next_commands(k)`` answers the next k commands TEMPORARILY_REJECTED without acting;
@@ -98,6 +108,15 @@ _ACCELERATION_BITS = (
 _ANY_VELOCITY_IGNORED = sum(_VELOCITY_BITS)
 _ANY_ACCELERATION_IGNORED = sum(_ACCELERATION_BITS)
 NAN3 = (math.nan, math.nan, math.nan)
+EARTH_RADIUS_M = 6_371_000.0
+_POSITION_SENSORS = MAV.MAV_SYS_STATUS_SENSOR_GPS | MAV.MAV_SYS_STATUS_AHRS
+_SENSORS = (
+    MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | MAV.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | MAV.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _POSITION_SENSORS
+)
 
 COUNTERS = (
     "setpoints_accepted",
@@ -133,8 +152,17 @@ class EmulatorConfig:
     """Descent speed in AUTO.LAND (PX4 ``MPC_LAND_SPEED``)."""
     heartbeat_hz: float = 1.0
     """HEARTBEAT rate (PX4 sends 1 Hz)."""
-    position_hz: float = 50.0
-    """LOCAL_POSITION_NED rate, 30 Hz or more."""
+    position_hz: float = 30.0
+    """LOCAL_POSITION_NED rate, 30 Hz or more (PX4's onboard link: 30 Hz)."""
+    extended_sys_state_hz: float = 5.0
+    """EXTENDED_SYS_STATE rate (PX4's onboard link: 5 Hz); 0: not sent."""
+    home_position_hz: float = 0.5
+    """HOME_POSITION rate (PX4's onboard link: 0.5 Hz); 0: not sent."""
+    sys_status_hz: float = 5.0
+    """SYS_STATUS rate (PX4's onboard link: 5 Hz); 0: not sent."""
+    origin_lla: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    """Latitude and longitude (degrees) and altitude (m AMSL) of the local frame's origin, for HOME_POSITION
+    (PX4 SITL's default home)."""
     offboard_loss_s: float = 1.0
     """Seconds without a setpoint after which OFFBOARD gives way to Hold (PX4 ``COM_OF_LOSS_T``)."""
     offboard_min_rate_hz: float = 2.0
@@ -145,9 +173,9 @@ class EmulatorConfig:
     local_position: bool = True
     """Whether it has a position estimate: False sends no LOCAL_POSITION_NED and refuses OFFBOARD."""
     disarm_land_s: float = 2.0
-    """Seconds on the ground after a flight before it disarms (PX4 ``COM_DISARM_LAND``)."""
+    """Seconds on the ground after a flight before it disarms (PX4 ``COM_DISARM_LAND``); 0: never."""
     disarm_preflight_s: float = 10.0
-    """Seconds armed on the ground without taking off before it disarms (PX4 ``COM_DISARM_PRFLT``)."""
+    """Seconds armed on the ground without taking off before it disarms (PX4 ``COM_DISARM_PRFLT``); 0: never."""
     reject_commands: int = 0
     """The first this many commands are answered TEMPORARILY_REJECTED without acting (for retry tests)."""
 
@@ -159,8 +187,12 @@ class EmulatorConfig:
         object.__setattr__(self, "start_ned_m", check_vector("start_ned_m", self.start_ned_m))
         for name in ("speed_mps", "climb_mps", "land_mps", "heartbeat_hz", "offboard_loss_s", "offboard_min_rate_hz"):
             check_positive(name, getattr(self, name))
-        for name in ("offboard_warmup_s", "disarm_land_s", "disarm_preflight_s"):
+        for name in ("offboard_warmup_s", "disarm_land_s", "disarm_preflight_s", "extended_sys_state_hz",
+                     "home_position_hz", "sys_status_hz"):
             check_non_negative(name, getattr(self, name))
+        object.__setattr__(self, "origin_lla", check_vector("origin_lla", self.origin_lla))
+        if not (-90.0 <= self.origin_lla[0] <= 90.0 and -180.0 <= self.origin_lla[1] <= 180.0):
+            raise ValueError(f"origin_lla={self.origin_lla!r} is out of range: latitude -90..90, longitude -180..180")
         check_positive("position_hz", self.position_hz)
         if self.position_hz < 30:
             raise ValueError(f"position_hz={self.position_hz!r} is out of range: 30 Hz or more is allowed")
@@ -197,6 +229,10 @@ class EmulatorState:
     """(frame, type_mask, x, y, z) of the last accepted SET_POSITION_TARGET_LOCAL_NED."""
     peers: dict[tuple[int, int], tuple[int, int]]
     """(system, component) -> (MAV_TYPE, MAV_AUTOPILOT) of every HEARTBEAT heard."""
+    landed_state: int
+    """MAV_LANDED_STATE, as EXTENDED_SYS_STATE says."""
+    home_ned_m: tuple[float, float, float]
+    """The home position (set at boot and at each arming on the ground), local NED."""
 
 
 class Px4Emulator:
@@ -217,6 +253,7 @@ class Px4Emulator:
         self._armed_at = 0.0
         self._mode = HOLD
         self._hold_point = config.start_ned_m
+        self._home = config.start_ned_m
         self._setpoint: Setpoint | None = None
         self._last_setpoint: tuple[int, int, float, float, float] | None = None
         self._stream_since: float | None = None
@@ -246,12 +283,20 @@ class Px4Emulator:
         """Run the vehicle in this thread until ``stop()``; closes the link on the way out."""
         conn = self._open()
         try:
-            period_position = 1.0 / self.config.position_hz
-            period_heartbeat = 1.0 / self.config.heartbeat_hz
-            last = next_position = next_heartbeat = time.monotonic()
+            cfg = self.config
+            rates = (
+                (cfg.position_hz, self._send_position),
+                (cfg.heartbeat_hz, self._send_heartbeat),
+                (cfg.extended_sys_state_hz, self._send_extended_sys_state),
+                (cfg.home_position_hz, self._send_home_position),
+                (cfg.sys_status_hz, self._send_sys_status),
+            )
+            streams = [(1.0 / hz, send) for hz, send in rates if hz > 0]
+            last = time.monotonic()
+            due = [last] * len(streams)
             while not self._stop.is_set():
                 now = time.monotonic()
-                conn.select(max(0.0, min(next_position, next_heartbeat, now + MAX_TICK_S) - now))
+                conn.select(max(0.0, min(*due, now + MAX_TICK_S) - now))
                 for _ in range(MAX_MESSAGES_PER_TICK):
                     msg = conn.recv_msg()
                     if msg is None:
@@ -263,12 +308,11 @@ class Px4Emulator:
                 with self._lock:
                     self._advance(now - last, now)
                     last = now
-                    if now >= next_position:
-                        self._send_position(now)
-                        next_position = px4.next_tick(next_position, period_position, now)
-                    if now >= next_heartbeat:
-                        self._send_heartbeat()
-                        next_heartbeat = px4.next_tick(next_heartbeat, period_heartbeat, now)
+                    for k, (period, send) in enumerate(streams):
+                        if now >= due[k]:
+                            if not self._silent:
+                                send(now)
+                            due[k] = px4.next_tick(due[k], period, now)
         finally:
             conn.close()
 
@@ -319,6 +363,8 @@ class Px4Emulator:
                 commands=tuple(self._commands),
                 last_setpoint=self._last_setpoint,
                 peers=dict(self._peers),
+                landed_state=self._landed_state(),
+                home_ned_m=self._home,
             )
 
     # ----------------------------------------------------------------- input
@@ -432,6 +478,8 @@ class Px4Emulator:
             return MAV.MAV_RESULT_TEMPORARILY_REJECTED
         if action:
             self._armed, self._armed_at, self._has_flown, self._landed_since = True, now, False, None
+            if self._landed():
+                self._home = self._position  # PX4's commander sets home again at each arming on the ground
             log.info("armed")
         else:
             self._disarm("command")
@@ -519,11 +567,12 @@ class Px4Emulator:
             return
         if self._landed_since is None:
             self._landed_since = now
+        land_s, preflight_s = self.config.disarm_land_s, self.config.disarm_preflight_s
         if self._has_flown:
-            if now - self._landed_since >= self.config.disarm_land_s:
+            if land_s > 0 and now - self._landed_since >= land_s:
                 self._counters["auto_disarms"] += 1
                 self._disarm("landed")
-        elif now - self._armed_at >= self.config.disarm_preflight_s:
+        elif preflight_s > 0 and now - self._armed_at >= preflight_s:
             self._counters["auto_disarms"] += 1
             self._disarm("no take-off after arming")
 
@@ -533,18 +582,39 @@ class Px4Emulator:
         armed = MAV.MAV_MODE_FLAG_SAFETY_ARMED if self._armed else 0
         return MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _AUTO_FLAGS | armed
 
-    def _send_heartbeat(self) -> None:
-        if self._silent:
-            return
+    def _send_heartbeat(self, now: float) -> None:
         status = MAV.MAV_STATE_ACTIVE if self._armed else MAV.MAV_STATE_STANDBY
         self._conn.mav.heartbeat_send(
             MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, self._base_mode(), self._mode.custom_mode, status
         )
 
     def _send_position(self, now: float) -> None:
-        if self._silent or not self.config.local_position:
+        if not self.config.local_position:
             return
         self._conn.mav.local_position_ned_send(px4.time_boot_ms(self._boot, now), *self._position, *self._velocity)
+
+    def _landed_state(self) -> int:
+        """MAV_LANDED_STATE as PX4's EXTENDED_SYS_STATE stream reports it."""
+        if not self._armed or self._landed():
+            return MAV.MAV_LANDED_STATE_ON_GROUND
+        return MAV.MAV_LANDED_STATE_LANDING if self._mode == LAND else MAV.MAV_LANDED_STATE_IN_AIR
+
+    def _send_extended_sys_state(self, now: float) -> None:
+        self._conn.mav.extended_sys_state_send(MAV.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
+
+    def _send_home_position(self, now: float) -> None:
+        if not self.config.local_position:
+            return  # PX4 sends a home only once it is valid
+        latitude, longitude, altitude = _offset_lla(self.config.origin_lla, self._home)
+        self._conn.mav.home_position_send(
+            round(latitude * 1e7), round(longitude * 1e7), round(altitude * 1e3), *self._home,
+            (math.nan,) * 4, 0.0, 0.0, 0.0,
+        )
+
+    def _send_sys_status(self, now: float) -> None:
+        healthy = _SENSORS if self.config.local_position else _SENSORS & ~_POSITION_SENSORS
+        no_battery = (0xFFFF, -1, -1)  # voltage unknown, current and remaining unknown
+        self._conn.mav.sys_status_send(_SENSORS, _SENSORS, healthy, 0, *no_battery, 0, 0, 0, 0, 0, 0)
 
     def _ack(self, command: int, result: int, source: tuple[int, int]) -> None:
         self._commands.append((command, result))
@@ -561,6 +631,15 @@ class Px4Emulator:
         # Once at warning level per kind: a wrong stream repeats the same drop many times a second.
         log.log(logging.DEBUG if counter in self._warned else logging.WARNING, message)
         self._warned.add(counter)
+
+
+def _offset_lla(origin: tuple[float, float, float], ned: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Latitude, longitude (degrees) and altitude (m) of a local NED point, on a sphere, near ``origin``."""
+    latitude, longitude, altitude = origin
+    north, east, down = ned
+    dlat = math.degrees(north / EARTH_RADIUS_M)
+    dlon = math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(latitude))))
+    return latitude + dlat, longitude + dlon, altitude - down
 
 
 def _masked(values: tuple[float, float, float], mask: int, bits: tuple[int, int, int]) -> tuple[float, float, float]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 from pymavlink import mavutil
 
@@ -182,3 +184,104 @@ def test_emulator_config_is_validated():
         EmulatorConfig(start_ned_m=(0.0, 0.0))
     with pytest.raises(ValueError, match="speed_mps"):
         EmulatorConfig(speed_mps=0.0)
+
+
+def _collect(gcs, kinds: set[str], positions: int) -> tuple[dict[str, list], float]:
+    """Messages of ``kinds`` heard until ``positions`` LOCAL_POSITION_NED came, and the seconds their stamps span."""
+    heard: dict[str, list] = {kind: [] for kind in kinds}
+    stamps = []
+    while len(stamps) < positions:
+        msg = gcs.conn.recv_match(blocking=True, timeout=5.0)
+        assert msg is not None, "the vehicle fell silent"
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            stamps.append(msg.time_boot_ms)
+        elif msg.get_type() in heard:
+            heard[msg.get_type()].append(msg)
+    return heard, (stamps[-1] - stamps[0]) / 1000.0
+
+
+def test_streams_what_px4_sends_on_an_onboard_link_at_its_rates(vehicle, client):
+    # mavlink_main.cpp, streams_mode_onboard: LOCAL_POSITION_NED 30 Hz, EXTENDED_SYS_STATE 5 Hz, SYS_STATUS 5 Hz,
+    # HOME_POSITION 0.5 Hz; HEARTBEAT 1 Hz. Rates are counted against the vehicle's own position stamps.
+    _, port = vehicle(start_ned_m=(2.0, -3.0, 0.0))
+    gcs = client(port)
+    gcs.recv("HEARTBEAT")
+    kinds = {"EXTENDED_SYS_STATE", "SYS_STATUS", "HOME_POSITION", "HEARTBEAT"}
+    heard, span = _collect(gcs, kinds, positions=91)  # 3 s of positions at 30 Hz
+    assert 2.5 <= span <= 3.5, f"LOCAL_POSITION_NED is not at 30 Hz: 90 periods took {span:.2f} s"
+    for kind, hz in (("EXTENDED_SYS_STATE", 5.0), ("SYS_STATUS", 5.0), ("HEARTBEAT", 1.0)):
+        assert 0.6 * hz * span <= len(heard[kind]) <= 1.4 * hz * span + 1, (kind, len(heard[kind]), span)
+    assert 1 <= len(heard["HOME_POSITION"]) <= 3
+    state = heard["EXTENDED_SYS_STATE"][-1]
+    assert (state.vtol_state, state.landed_state) == (MAV.MAV_VTOL_STATE_UNDEFINED, MAV.MAV_LANDED_STATE_ON_GROUND)
+    home = heard["HOME_POSITION"][-1]
+    assert (home.x, home.y, home.z) == (2.0, -3.0, 0.0)
+    # The local origin is PX4 SITL's default home; 2 m north and 3 m west of it, on the same altitude.
+    assert home.latitude == round((47.397742 + math.degrees(2.0 / 6_371_000.0)) * 1e7)
+    assert home.longitude < round(8.545594e7) and home.altitude == 488_000
+    status = heard["SYS_STATUS"][-1]
+    sensors = status.onboard_control_sensors_present
+    assert sensors & MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO and sensors & MAV.MAV_SYS_STATUS_SENSOR_GPS
+    assert status.onboard_control_sensors_health == sensors == status.onboard_control_sensors_enabled
+    assert (status.voltage_battery, status.current_battery, status.battery_remaining) == (0xFFFF, -1, -1)
+
+
+def test_without_a_position_estimate_no_home_and_sys_status_says_so(vehicle, client):
+    _, port = vehicle(local_position=False, home_position_hz=20.0, sys_status_hz=20.0)
+    gcs = client(port)
+    status = gcs.recv("SYS_STATUS")
+    assert not status.onboard_control_sensors_health & MAV.MAV_SYS_STATUS_SENSOR_GPS
+    assert status.onboard_control_sensors_present & MAV.MAV_SYS_STATUS_SENSOR_GPS
+    with pytest.raises(pytest.fail.Exception):
+        gcs.recv("HOME_POSITION", timeout=0.5)  # 20 Hz would have sent ten
+
+
+def test_landed_state_and_home_follow_the_flight(vehicle, client):
+    emulator, port = vehicle(**FAST_EMULATOR, extended_sys_state_hz=50.0, home_position_hz=20.0)
+    gcs = client(port)
+    gcs.stream(0.4, hz=20, position=(5.0, 5.0, 0.0))
+    assert gcs.set_mode(OFFBOARD.main) == ACCEPTED
+    assert gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    goal = (5.0, 5.0, -4.0)
+    while not near(emulator.snapshot().position_ned_m, goal):
+        gcs.stream(0.1, hz=20, position=goal)
+    assert gcs.recv("EXTENDED_SYS_STATE").landed_state == MAV.MAV_LANDED_STATE_IN_AIR
+    assert gcs.command(MAV.MAV_CMD_NAV_LAND) == ACCEPTED
+    assert gcs.recv("EXTENDED_SYS_STATE", lambda m: m.landed_state != MAV.MAV_LANDED_STATE_IN_AIR).landed_state == (
+        MAV.MAV_LANDED_STATE_LANDING
+    )
+    gcs.recv("EXTENDED_SYS_STATE", lambda m: m.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND)
+    wait_for(lambda: not emulator.snapshot().armed, "the disarm after landing")
+    # Armed again where it landed: PX4 moves home there.
+    assert gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    home = gcs.recv("HOME_POSITION", lambda m: (m.x, m.y) != (0.0, 0.0))
+    assert near((home.x, home.y, home.z), (5.0, 5.0, 0.0)) and emulator.snapshot().home_ned_m == (5.0, 5.0, 0.0)
+
+
+def test_armed_on_the_ground_without_a_take_off_it_disarms_after_com_disarm_prflt(vehicle, client):
+    emulator, port = vehicle(disarm_preflight_s=0.3, heartbeat_hz=20.0)
+    gcs = client(port)
+    assert gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    gcs.recv("HEARTBEAT", lambda m: m.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+    gcs.recv("HEARTBEAT", lambda m: not m.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+    state = emulator.snapshot()
+    assert state.counters["auto_disarms"] == 1 and state.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND
+
+
+@pytest.mark.parametrize("flown", [False, True])
+def test_zero_turns_auto_disarm_off_as_in_px4(vehicle, client, flown):
+    # Commander::handleAutoDisarm only acts on COM_DISARM_LAND / COM_DISARM_PRFLT greater than 0.
+    emulator, port = vehicle(**{**FAST_EMULATOR, "disarm_land_s": 0.0}, disarm_preflight_s=0.0)
+    gcs = client(port)
+    if flown:
+        gcs.stream(0.3, hz=20)
+        assert gcs.set_mode(OFFBOARD.main) == ACCEPTED
+    assert gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    if flown:
+        while emulator.snapshot().position_ned_m[2] > -2.0:
+            gcs.stream(0.1, hz=20, position=(0.0, 0.0, -2.0))
+        assert gcs.command(MAV.MAV_CMD_NAV_LAND) == ACCEPTED
+        gcs.recv("EXTENDED_SYS_STATE", lambda m: m.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND)
+    gcs.stream(0.5, hz=1.0)  # listens for half a second: no disarm comes
+    state = emulator.snapshot()
+    assert state.armed and state.counters["auto_disarms"] == 0
