@@ -100,6 +100,8 @@ class Gateway:
         self._status = "starting"
         self._error: str | None = None
         self._autopilot: tuple[int, int] | None = None
+        self._other_autopilots: set[int] = set()
+        """System ids of the autopilots heard that are not this gateway's (a link shared by several vehicles)."""
         self._autopilot_kind = 0
         self._armed = False
         self._mode = ""
@@ -316,11 +318,22 @@ class Gateway:
 
     def _start_up(self) -> None:
         cfg = self.config
-        self._wait(
-            lambda: self._autopilot is not None,
-            cfg.connect_timeout_s,
-            f"no autopilot HEARTBEAT on {cfg.mavlink_url} within {cfg.connect_timeout_s:g} s",
-        )
+        try:
+            self._wait(
+                lambda: self._autopilot is not None,
+                cfg.connect_timeout_s,
+                f"no autopilot HEARTBEAT on {cfg.mavlink_url} within {cfg.connect_timeout_s:g} s",
+            )
+        except GatewayError as exc:
+            with self._lock:
+                others = sorted(self._other_autopilots)
+            if others and self._status not in FINAL_STATUSES:
+                raise GatewayError(
+                    f"no HEARTBEAT from autopilot system {cfg.autopilot_sysid} on {cfg.mavlink_url} within "
+                    f"{cfg.connect_timeout_s:g} s, only from system(s) {', '.join(map(str, others))}: give "
+                    "--target-sysid (PX4's MAV_SYS_ID; SITL instance i has i+1)"
+                ) from exc
+            raise
         with self._lock:
             autopilot, kind = self._autopilot, self._autopilot_kind
         if kind != MAV.MAV_AUTOPILOT_PX4:
@@ -499,15 +512,26 @@ class Gateway:
                 else:
                     # No estimate yet: a NaN home or target would make every setpoint invalid to PX4.
                     self._counters["positions_invalid"] += 1
-            elif getattr(msg, "target_system", 0) in (0, self.config.sysid):
-                # A MAVLink 2 ack names its requester: one meant for another component on the link is not ours.
+            elif self._ack_is_ours(msg):
                 self._acks.put((msg.command, msg.result))
             self._changed.notify_all()
 
+    def _ack_is_ours(self, msg: Any) -> bool:
+        """A MAVLink 2 ack names its requester (system and component): one meant for another gateway on the link
+        (a PX4 acks FAILED every command addressed to another system) is not ours. A MAVLink 1 ack names nobody."""
+        target = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+        if target == (0, 0):
+            return True
+        return target[0] in (0, self.config.sysid) and target[1] in (0, self.config.compid)
+
     def _is_autopilot(self, msg: Any, source: tuple[int, int], conn: Any) -> bool:
         cfg = self.config
-        wanted_system = cfg.autopilot_sysid in (0, source[0])
-        return conn.probably_vehicle_heartbeat(msg) and wanted_system and source[1] == cfg.autopilot_compid
+        if not conn.probably_vehicle_heartbeat(msg) or source[1] != cfg.autopilot_compid:
+            return False
+        if cfg.autopilot_sysid in (0, source[0]):
+            return True
+        self._other_autopilots.add(source[0])
+        return False
 
     def _stream_loop(self) -> None:
         cfg = self.config

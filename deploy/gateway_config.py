@@ -105,9 +105,13 @@ class GatewayConfig:
     sysid: int = 255
     """The gateway's own MAVLink system id; never the autopilot's."""
     compid: int = 191
-    """The gateway's own MAVLink component id (191 is MAV_COMP_ID_ONBOARD_COMPUTER)."""
-    autopilot_sysid: int = 0
-    """The autopilot's system id; 0 takes the first autopilot heard."""
+    """The gateway's own MAVLink component id (191 is MAV_COMP_ID_ONBOARD_COMPUTER). Gateways sharing one link need
+    ids of their own (e.g. 191, 192, 193): a PX4 answers a command meant for another system with a FAILED ack
+    addressed to the sender, which only the sender's ids tell apart."""
+    autopilot_sysid: int = 1
+    """The system id of the autopilot this gateway flies (``--target-sysid``; PX4 ``MAV_SYS_ID``, 1 by default,
+    i+1 for SITL instance i): on a link shared by several vehicles it commands and reads only this one; 0 takes
+    the first autopilot heard."""
     autopilot_compid: int = 1
     """The autopilot's component id (PX4's autopilot is 1)."""
     step_horizontal_m: float = 4.0

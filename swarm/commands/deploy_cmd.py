@@ -44,7 +44,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gateway.add_argument("--baud", type=int, help="serial baud rate, for a serial device (default 57600)")
     gateway.add_argument("--sysid", type=int, help="the gateway's own MAVLink system id (default 255)")
     gateway.add_argument("--compid", type=int, help="the gateway's own MAVLink component id (default 191)")
-    gateway.add_argument("--autopilot-sysid", type=int, help="the autopilot's system id (default 0: first heard)")
+    gateway.add_argument(
+        "--target-sysid", "--autopilot-sysid", dest="target_sysid", type=int,
+        help="system id of the autopilot to fly (PX4's MAV_SYS_ID; default 1; SITL instance i has i+1); on a link "
+        "shared by several vehicles the gateway commands and reads only this one (0: the first heard)",
+    )
     gateway.add_argument("--altitude", type=float, help="mission altitude above the start, metres (default 10)")
     gateway.add_argument("--action-timeout", type=float, help="seconds without an action before holding (default 2)")
     gateway.add_argument("--land-after", type=float, help="seconds without an action before landing (default 30)")
@@ -75,9 +79,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "px4-emulator",
         help="a MAVLink vehicle that behaves as PX4 does (offboard rules, modes, acks), for tests and demos",
         description=(
-            "Runs one emulated PX4 vehicle: heartbeats with PX4 custom modes, LOCAL_POSITION_NED at 50 Hz, a "
+            "Runs one emulated PX4 vehicle: heartbeats with PX4 custom modes, the streams of PX4's onboard link "
+            "(LOCAL_POSITION_NED 30 Hz, EXTENDED_SYS_STATE and SYS_STATUS 5 Hz, HOME_POSITION 0.5 Hz), a "
             "COMMAND_ACK for every command, OFFBOARD once a setpoint is newer than 1 s (COM_OF_LOSS_T), LOCAL_NED and "
-            "BODY_NED frames only, Hold after 1 s without setpoints, AUTO.LAND. Stops on SIGINT or SIGTERM."
+            "BODY_NED frames only, Hold after 1 s without setpoints, AUTO.LAND, auto-disarm after landing or when "
+            "armed without a take-off. Stops on SIGINT or SIGTERM."
         ),
     )
     emulator.add_argument("--mavlink", required=True, metavar="URL", help=URL_HELP)
@@ -93,6 +99,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="accept OFFBOARD only after S seconds of setpoints above 2 Hz (the strict rule of older PX4 docs; "
         "default 0: as PX4's commander does today, a setpoint newer than COM_OF_LOSS_T is enough)",
     )
+    emulator.add_argument("--disarm-land", type=float, metavar="S",
+                          help="seconds on the ground after a flight before it disarms (COM_DISARM_LAND, default 2; "
+                          "0: never)")
+    emulator.add_argument("--disarm-preflight", type=float, metavar="S",
+                          help="seconds armed on the ground without a take-off before it disarms (COM_DISARM_PRFLT, "
+                          "default 10; 0: never)")
     emulator.add_argument("--config", type=Path, help="TOML file of EmulatorConfig fields; flags override it")
     emulator.set_defaults(handler=_emulator)
 
@@ -108,7 +120,7 @@ def _gateway(args: argparse.Namespace) -> int:
         baud=args.baud,
         sysid=args.sysid,
         compid=args.compid,
-        autopilot_sysid=args.autopilot_sysid,
+        autopilot_sysid=args.target_sysid,
         mission_altitude_m=args.altitude,
         action_timeout_s=args.action_timeout,
         land_after_s=args.land_after,
@@ -191,6 +203,8 @@ def _emulator(args: argparse.Namespace) -> int:
         start_ned_m=tuple(args.start) if args.start else None,
         reject_commands=args.reject_commands,
         offboard_warmup_s=args.offboard_warmup,
+        disarm_land_s=args.disarm_land,
+        disarm_preflight_s=args.disarm_preflight,
     )
     config = EmulatorConfig.from_toml(args.config, **overrides) if args.config else EmulatorConfig(**overrides)
     _log_to_stderr()

@@ -30,6 +30,7 @@ FAST_EMULATOR = dict(
     climb_mps=20.0,
     land_mps=10.0,
     heartbeat_hz=20.0,
+    position_hz=50.0,  # a 40 m/s vehicle: positions 0.8 m apart at most
     offboard_warmup_s=0.3,
     offboard_loss_s=0.3,
     disarm_land_s=0.2,
