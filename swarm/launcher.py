@@ -86,6 +86,8 @@ class LaunchConfig:
     """HITL against one PX4 emulator per UAV instead of real autopilots."""
     mavlink: dict[int, str] = field(default_factory=dict)
     """HITL without emulation: each UAV's autopilot connection string (pymavlink URL or serial device)."""
+    target_sysid: dict[int, int] = field(default_factory=dict)
+    """HITL: each UAV's autopilot system id (PX4 ``MAV_SYS_ID``) where it is not 1 (SITL instance i has i+1)."""
     overwrite: bool = False
     """Use ``out`` even if it already holds files (a previous session's recording and pictures are replaced)."""
     latest: Path | None = None
@@ -120,8 +122,13 @@ class LaunchConfig:
                     f"--hitl without --emulate needs --mavlink uav_<i>=URL for every UAV 0..{self.agents - 1}, "
                     f"got {sorted(self.mavlink)}"
                 )
-        elif self.emulate or self.mavlink:
-            raise ValueError("--emulate and --mavlink belong to --hitl")
+            unknown = sorted(set(self.target_sysid) - set(range(self.agents)))
+            bad = [n for n in self.target_sysid.values() if not (isinstance(n, int) and 1 <= n <= 255)]
+            if unknown or bad:
+                raise ValueError(f"target_sysid={self.target_sysid!r}: UAVs 0..{self.agents - 1} and ids 1..255 "
+                                 "are allowed")
+        elif self.emulate or self.mavlink or self.target_sysid:
+            raise ValueError("--emulate, --mavlink and --target-sysid belong to --hitl")
 
 
 def _check_int(name: str, value: Any, low: int, high: int | None = None, *, optional: bool = False) -> None:
@@ -197,6 +204,8 @@ class Launcher:
         self.restarts = 0
         self.recorder_exit: int | None = None
         """The recorder's exit status if it exited before the end of the session."""
+        self.vehicles_at_end: dict[str, str] = {}
+        """HITL: each gateway's and emulator's last word on its vehicle ('landed'; 'stopped disarmed, ...')."""
         self._steps_limit: int | None = cfg.steps
         """World steps the session runs (train mode: the learner config's), for the progress bar's total."""
         self._stop = threading.Event()
@@ -266,8 +275,12 @@ class Launcher:
                 url = f"udpin:127.0.0.1:{port}"
             else:
                 url = self.cfg.mavlink[i]
+            sysid = self.cfg.target_sysid.get(i, 1)
+            if self.cfg.emulate:
+                children[-1].args += ["--sysid", str(sysid)]
             children.append(Child(f"gateway{i}", [
-                "gateway", "--uav", str(i), "--mavlink", url, "--scenario", str(self.cfg.scenario),
+                "gateway", "--uav", str(i), "--mavlink", url, "--target-sysid", str(sysid),
+                "--scenario", str(self.cfg.scenario),
                 "--return-step", f"{step_s:g}", "--land-timeout", f"{GATEWAY_LAND_TIMEOUT_S:g}",
                 "--run", self.cfg.run, "--connect", self.connect, "--creds-dir", str(self.creds),
             ], self.logs / f"gateway{i}.log"))
@@ -424,9 +437,14 @@ class Launcher:
             self._watch(lambda: self._start(self._world(steps), 60.0))
         finally:
             self._stop_all()
+        outcomes = [o for e in self.episodes for o in e.get("outcomes", {}).values()]
         return {
             "episodes": len(self.episodes),
             "successes": sum(1 for e in self.episodes if e.get("success")),
+            "flights": len(outcomes),
+            "arrivals": outcomes.count("arrived"),
+            "vehicles_at_end": dict(self.vehicles_at_end),
+            "not_landed": not_landed(self.vehicles_at_end),
             "status": self.status,
             "restarts": self.restarts,
             "wall_s": round(time.monotonic() - started, 1),
@@ -559,6 +577,8 @@ class Launcher:
             child = self.children.get(name)
             if child is not None:
                 child.stop()
+        for name in [*gateways, *emulators]:
+            self.vehicles_at_end[name] = _last_word(self.children[name], name)
 
 
     def _land_vehicles(self, gateways: list[str]) -> None:
@@ -583,6 +603,39 @@ class Launcher:
             if child.alive():
                 self.say(f"{child.name} still running after the landing time: stopping it")
             child.stop(timeout_s=3.0)
+
+
+def _last_word(child: Child, name: str, wait_s: float = 2.0) -> str:
+    """What a stopped gateway (``gateway I: landed``) or emulator (``px4-emulator S/C: stopped disarmed, ...``) said
+    last about its vehicle; 'unknown' if it said nothing."""
+    prefix = f"gateway {name[len('gateway'):]}: " if name.startswith("gateway") else "px4-emulator "
+    deadline = time.monotonic() + wait_s
+    while True:
+        said = [line for line in list(child.tail) if line.startswith(prefix) and (
+            name.startswith("gateway") or ": stopped " in line)]
+        if said:
+            return said[-1].split(": ", 1)[1]
+        if time.monotonic() > deadline or child.process is None:
+            return "unknown"
+        time.sleep(0.05)  # the log pump may still be reading the last lines
+
+
+def not_landed(vehicles_at_end: dict[str, str]) -> list[str]:
+    """The vehicles not known to be landed and disarmed at the end of a HITL session: a gateway whose last status
+    is not 'landed', an emulator stopped armed, or either saying nothing."""
+    return sorted(
+        name for name, word in vehicles_at_end.items()
+        if not (word == "landed" if name.startswith("gateway") else word.startswith("stopped disarmed"))
+    )
+
+
+def hitl_line(summary: dict[str, Any]) -> str:
+    """One line on a HITL session: the UAV flights that arrived and how the vehicles ended."""
+    flights, arrivals = summary.get("flights", 0), summary.get("arrivals", 0)
+    share = f" ({arrivals / flights:.2f})" if flights else ""
+    left = summary.get("not_landed") or []
+    ending = "every vehicle landed and disarmed" if not left else f"NOT landed and disarmed: {', '.join(left)}"
+    return f"HITL: {arrivals} of {flights} UAV flights arrived{share}; {ending}"
 
 
 def coverage_line(recording: dict[str, Any]) -> str:

@@ -216,7 +216,16 @@ def _emulator(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"swarm px4-emulator: error: cannot open {config.mavlink_url!r}: {exc}", file=sys.stderr)
         return 1
+    print(emulator_final_line(config.sysid, config.compid, vehicle.snapshot()), flush=True)
     return 0
+
+
+def emulator_final_line(sysid: int, compid: int, state: Any) -> str:
+    """The emulator's last line: whether it was left armed, and where (``swarm launch`` reads it)."""
+    armed = "ARMED" if state.armed else "disarmed"
+    north, east, down = state.position_ned_m
+    where = f"NED ({north:.1f}, {east:.1f}, {down:.1f})"
+    return f"px4-emulator {sysid}/{compid}: stopped {armed}, {state.mode_name} at {where}"
 
 
 def _given(**values: Any) -> dict[str, Any]:

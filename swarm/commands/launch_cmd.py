@@ -66,13 +66,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--emulate", action="store_true", help="HITL against a PX4 emulator per UAV")
     parser.add_argument("--mavlink", action="append", default=[], metavar="uav_I=URL",
                         help="HITL: UAV I's autopilot, e.g. uav_0=/dev/ttyACM0 or uav_0=udpin:0.0.0.0:14540")
+    parser.add_argument("--target-sysid", action="append", default=[], metavar="uav_I=N",
+                        help="HITL: system id (MAV_SYS_ID) of UAV I's autopilot, default 1; PX4 SITL instance i "
+                        "has i+1")
     parser.set_defaults(handler=_launch)
 
 
 def _launch(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from swarm.launcher import LaunchConfig, Launcher, coverage_line, new_run_folder
+    from swarm.launcher import LaunchConfig, Launcher, coverage_line, hitl_line, new_run_folder
     from swarm.processes import install_stop_handlers
 
     mavlink = {}
@@ -81,6 +84,12 @@ def _launch(args: argparse.Namespace) -> int:
         if not sep or not name.startswith("uav_") or not name[4:].isdecimal() or not url:
             raise ValueError(f"--mavlink {item!r} is not of the form uav_I=URL")
         mavlink[int(name[4:])] = url
+    target_sysid = {}
+    for item in args.target_sysid:
+        name, sep, value = item.partition("=")
+        if not sep or not name.startswith("uav_") or not name[4:].isdecimal() or not value.isdecimal():
+            raise ValueError(f"--target-sysid {item!r} is not of the form uav_I=N")
+        target_sysid[int(name[4:])] = int(value)
     rate = args.rate if args.rate is not None else (1.0 if args.hitl else None)
     if args.episodes is not None:
         episodes = args.episodes
@@ -130,6 +139,7 @@ def _launch(args: argparse.Namespace) -> int:
         hitl=args.hitl,
         emulate=args.emulate,
         mavlink=mavlink,
+        target_sysid=target_sysid,
         overwrite=args.overwrite,
         latest=latest,
     )
@@ -140,6 +150,8 @@ def _launch(args: argparse.Namespace) -> int:
         f"launch: {summary['episodes']} episodes, {summary['successes']} successes, "
         f"{summary['restarts']} agent restarts, {summary['wall_s']} s; logs in {cfg.out / 'logs'}"
     )
+    if cfg.hitl:
+        print(hitl_line(summary))
     if summary.get("recording") is not None:
         print(coverage_line(summary["recording"]))
     elif args.mode == "fly":

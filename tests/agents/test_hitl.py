@@ -6,10 +6,11 @@ import signal
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from swarm.fabric import codec
-from swarm.launcher import LaunchConfig, Launcher
+from swarm.launcher import LaunchConfig, Launcher, hitl_line, not_landed
 from training.checkpoint import save_learner
 from training.config import make_config
 from training.learner import Learner
@@ -65,6 +66,44 @@ def test_launch_hitl_emulated_flies_the_policy_through_px4_and_poses_the_world_f
     assert telemetry[-1]["counters"]["landings_commanded"] == 1
 
 
+S1_RATE_HZ = 8.0
+"""The world's rate for the s1 HITL check: 8 steps a second (each emulator covers a 4 m step in a tenth of a second,
+the launcher gives it 40 m/s), eight times real time's 1 Hz; it flew every UAV to the zone on two busy cores."""
+
+
+def test_hitl_s1_flies_three_whole_episodes_with_the_shipped_policies_and_lands_every_vehicle(tmp_path):
+    # swarm launch --scenario s1 --mode fly --hitl --emulate --episodes 3, at a faster world rate than 1 Hz.
+    recording = tmp_path / "s1.mcap"
+    launch = LaunchConfig(
+        scenario="s1", agents=3, mode="fly", run="hitls1", out=tmp_path / "run", hitl=True, emulate=True,
+        rate_hz=S1_RATE_HZ, episodes=3, record=recording, restart_agents=False,
+    )
+    launcher = Launcher(launch, say=lambda line: None, progress=False)
+    summary = launcher.run()
+    assert summary["episodes"] == 3 and summary["flights"] == 9, summary
+    assert summary["arrivals"] / summary["flights"] >= 0.9, summary
+    # No vehicle left armed: every gateway landed and saw the disarm, and every emulator stopped disarmed.
+    vehicles = summary["vehicles_at_end"]
+    assert sorted(vehicles) == ["gateway0", "gateway1", "gateway2", "px4-0", "px4-1", "px4-2"]
+    assert summary["not_landed"] == [], vehicles
+    assert all(vehicles[f"px4-{i}"].startswith("stopped disarmed") for i in range(3))
+    assert all(not child.alive() for child in launcher.children.values())
+    covered = summary["recording"]
+    assert covered["episodes_recorded"] == 3 and covered["finished"] and covered["dropped"] == 0, covered
+    # The geofence (the city) never held a UAV back on its way to the zone.
+    for i in range(3):
+        assert "outside the geofence" not in (launch.out / "logs" / f"gateway{i}.log").read_text()
+
+
+def test_not_landed_and_the_hitl_line_name_every_vehicle_not_known_to_be_down():
+    ends = {"gateway0": "landed", "gateway1": "stopped", "px4-0": "stopped disarmed, LAND at NED (0.0, 0.0, 0.0)",
+            "px4-1": "stopped ARMED, LOITER at NED (0.0, 4.0, -8.0)", "px4-2": "unknown"}
+    assert not_landed(ends) == ["gateway1", "px4-1", "px4-2"]
+    line = hitl_line({"flights": 9, "arrivals": 8, "not_landed": not_landed(ends)})
+    assert line == "HITL: 8 of 9 UAV flights arrived (0.89); NOT landed and disarmed: gateway1, px4-1, px4-2"
+    assert hitl_line({"flights": 3, "arrivals": 3, "not_landed": []}).endswith("every vehicle landed and disarmed")
+
+
 def launch_start() -> tuple[float, float, float]:
     from world import load_scenario
 
@@ -83,6 +122,18 @@ def test_launch_hitl_gives_each_gateway_its_scenario_and_the_world_step(tmp_path
         assert args[args.index("--return-step") + 1] == "0.5"
         emulator = vehicles[f"px4-{i}"]
         assert float(emulator[emulator.index("--speed") + 1]) >= 4.0 * 2.0  # a 4 m step within a 0.5 s tick
+
+
+def test_launch_hitl_gives_each_gateway_its_autopilot_system_id(tmp_path):
+    launch = LaunchConfig(scenario="s1", agents=3, mode="fly", out=tmp_path / "run", hitl=True, emulate=True,
+                          rate_hz=2.0, target_sysid={1: 2})
+    vehicles = {child.name: child.args for child in Launcher(launch, say=lambda line: None)._vehicles()}
+    for i, sysid in enumerate((1, 2, 1)):
+        gateway, emulator = vehicles[f"gateway{i}"], vehicles[f"px4-{i}"]
+        assert gateway[gateway.index("--target-sysid") + 1] == str(sysid)
+        assert emulator[emulator.index("--sysid") + 1] == str(sysid)
+    with pytest.raises(ValueError, match="target_sysid"):
+        LaunchConfig(scenario="s1", agents=3, mode="fly", hitl=True, emulate=True, rate_hz=2.0, target_sysid={3: 4})
 
 
 class FakeGateway:
