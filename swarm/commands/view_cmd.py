@@ -10,7 +10,7 @@ from swarm.fabric import DEFAULT_ENDPOINT
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from swarm.view.live import DEFAULT_LISTEN
+    from swarm.view import DEFAULT_LISTEN
 
     parser = subparsers.add_parser(
         "view",

@@ -21,11 +21,11 @@ from typing import Any
 
 from swarm.fabric import DEFAULT_ENDPOINT, keyspace
 from swarm.recording.schemas import camera_topic, parse_key
+from swarm.view import DEFAULT_LISTEN
 
 CAMERA_SUFFIX = camera_topic(0).removeprefix("/uav_0")
 """How every camera topic ends (/uav_<i>/camera)."""
 
-DEFAULT_LISTEN = "127.0.0.1:8765"
 
 
 def parse_listen(text: str) -> tuple[str, int]:

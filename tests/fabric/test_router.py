@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import queue
 import signal
+import subprocess
+import sys
 from contextlib import ExitStack
 
 import numpy as np
@@ -329,3 +331,13 @@ def test_router_reports_a_busy_port(start_router, tmp_path):
     port = int(router.endpoint.rsplit(":", 1)[1])
     with pytest.raises(RuntimeError, match="cannot start the router"):
         launch_router("t1", tmp_path / "other", 1, port=port)
+
+
+def test_the_command_line_starts_no_thread_before_a_command_runs():
+    # The router masks SIGINT/SIGTERM before Zenoh starts its threads; a thread started earlier (numpy's,
+    # foxglove-sdk's, by an import while the parser is built) would take the signal instead, and the router
+    # would exit 130 rather than 0.
+    code = ("import os; from swarm.cli import build_parser; build_parser(); "
+            "print(len(os.listdir('/proc/self/task')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "1"
