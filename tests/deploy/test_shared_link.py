@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from deploy.gateway import Gateway, GatewayConfig
+from deploy.px4 import LAND, MAV, OFFBOARD
 from deploy.px4_emulator import EmulatorConfig, Px4Emulator
 from tests.deploy.conftest import FAST_EMULATOR, FAST_GATEWAY, WAIT_S, wait_for
 
@@ -144,3 +145,82 @@ def test_three_gateways_fly_three_px4s_on_one_shared_link_in_mavlink_2(hub, tmp_
             if process.poll() is None:
                 process.kill()
             process.wait()
+
+
+class Mavlink2Autopilot:
+    """A PX4-like peer on a raw UDP socket in MAVLink 2 (pymavlink's v2 dialect used directly, so this process's
+    pymavlink stays as it is): it answers every command first with a FAILED ack addressed to another gateway's
+    component, as a PX4 on a shared link does to a command meant for another system, then with its own ack."""
+
+    def __init__(self, other_compid: int) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as v2
+
+        self.v2, self.other_compid = v2, other_compid
+        self.mav = v2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.parser = v2.MAVLink(None)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.02)
+        self.port = self.sock.getsockname()[1]
+        self.peer: tuple[str, int] | None = None
+        self.position, self.armed, self.mode = [0.0, 0.0, 0.0], False, 0
+        self.acks_sent: list[tuple[int, int, int, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _send(self, msg) -> None:
+        if self.peer is not None:
+            self.sock.sendto(msg.pack(self.mav), self.peer)
+
+    def _run(self) -> None:
+        v2 = self.v2
+        while not self._stop.is_set():
+            try:
+                data, self.peer = self.sock.recvfrom(65535)
+                messages = self.parser.parse_buffer(data) or []
+            except (TimeoutError, v2.MAVError):
+                messages = []
+            for msg in messages:
+                if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and self.mode == OFFBOARD.custom_mode:
+                    self.position = [msg.x, msg.y, msg.z]
+                elif msg.get_type() == "COMMAND_LONG":
+                    source = (msg.get_srcSystem(), msg.get_srcComponent())
+                    for target in ((source[0], self.other_compid), source):
+                        result = v2.MAV_RESULT_FAILED if target != source else v2.MAV_RESULT_ACCEPTED
+                        self._send(self.mav.command_ack_encode(msg.command, result, 0, 0, *target))
+                        self.acks_sent.append((msg.command, result, *target))
+                    if msg.command == v2.MAV_CMD_DO_SET_MODE:
+                        self.mode = OFFBOARD.custom_mode
+                    elif msg.command == v2.MAV_CMD_COMPONENT_ARM_DISARM:
+                        self.armed = bool(msg.param1)
+                    elif msg.command == v2.MAV_CMD_NAV_LAND:
+                        self.position[2], self.armed, self.mode = 0.0, False, LAND.custom_mode
+            base = v2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (v2.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+            self._send(self.mav.heartbeat_encode(v2.MAV_TYPE_QUADROTOR, v2.MAV_AUTOPILOT_PX4, base, self.mode, 3))
+            self._send(self.mav.local_position_ned_encode(0, *self.position, 0.0, 0.0, 0.0))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.sock.close()
+
+
+def test_a_mavlink_2_ack_addressed_to_another_component_is_not_the_gateways(tmp_path):
+    autopilot = Mavlink2Autopilot(other_compid=192)
+    gateway_toml = tmp_path / "gateway.toml"
+    gateway_toml.write_text("".join(f"{k} = {v!r}\n" for k, v in FAST_GATEWAY.items()))
+    env = {**os.environ, "MAVLINK20": "1"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    command = [sys.executable, "-m", "swarm.cli", "gateway", "--uav", "0", "--mavlink",
+               f"udpout:127.0.0.1:{autopilot.port}", "--compid", "191", "--config", str(gateway_toml),
+               "--action-timeout", "0.2", "--land-after", "0.5"]
+    try:
+        gateway = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=6 * WAIT_S)
+    finally:
+        autopilot.stop()
+    assert gateway.returncode == 0, gateway.stderr[-3000:]
+    assert gateway.stdout.splitlines()[-1] == "gateway 0: landed"
+    # Every command (set mode, arm, land) first drew a FAILED ack meant for component 192: the gateway ignored them.
+    failed_for_other = [ack for ack in autopilot.acks_sent if ack[1] == MAV.MAV_RESULT_FAILED]
+    assert len(failed_for_other) >= 3 and all(ack[2:] == (255, 192) for ack in failed_for_other)
