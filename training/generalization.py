@@ -19,7 +19,7 @@ from world.pools import HELD_OUT_CITY_SEEDS
 
 CURVE_FILE = "generalization.csv"
 COLUMNS = ("step", "condition", "city_seeds", "episodes", "successes", "success_rate", "ci_low", "ci_high",
-           "max_steps", "seed")
+           "arrival_rate", "max_steps", "seed")
 CONDITIONS = ("training cities", "held-out cities")
 
 
@@ -38,7 +38,7 @@ def read_curve(run_dir: Path) -> list[dict[str, Any]]:
     for row in rows:
         for key in ("step", "episodes", "successes", "max_steps", "seed"):
             row[key] = int(row[key])
-        for key in ("success_rate", "ci_low", "ci_high"):
+        for key in ("success_rate", "ci_low", "ci_high", "arrival_rate"):
             row[key] = float(row[key])
     return rows
 
@@ -81,9 +81,11 @@ def evaluate_run(
                               overrides={"max_steps": max_steps})
             for (name, pool), part in zip(todo, result["conditions"], strict=True):
                 low, high = part["success_ci95"]
+                flights = sum(part["outcomes"].values())
                 row = {"step": step, "condition": name, "city_seeds": pool, "episodes": part["episodes"],
                        "successes": round(part["success_rate"] * part["episodes"]),
                        "success_rate": part["success_rate"], "ci_low": low, "ci_high": high,
+                       "arrival_rate": part["outcomes"].get("arrived", 0) / flights if flights else 0.0,
                        "max_steps": max_steps, "seed": seed}
                 writer.writerow(row)
                 handle.flush()
@@ -102,7 +104,7 @@ def plot_curves(run_dirs: list[Path], out: Path, labels: list[str] | None = None
 
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"{len(labels)} labels for {len(run_dirs)} runs: give one --label per run")
-    figure, axis = plt.subplots(figsize=(8, 5), constrained_layout=True)
+    figure, (axis, arrivals) = plt.subplots(1, 2, figsize=(13, 5), constrained_layout=True)
     drawn = 0
     for k, run_dir in enumerate(map(Path, run_dirs)):
         rows = read_curve(run_dir)
@@ -116,13 +118,17 @@ def plot_curves(run_dirs: list[Path], out: Path, labels: list[str] | None = None
             steps, rates, lows, highs = zip(*points, strict=True)
             axis.plot(steps, rates, style, marker="o", color=colour, label=f"{label}: {condition}")
             axis.fill_between(steps, lows, highs, color=colour, alpha=0.08)
+            flown = sorted((r["step"], r["arrival_rate"]) for r in rows if r["condition"] == condition)
+            arrivals.plot(*zip(*flown, strict=True), style, marker="o", color=colour, label=f"{label}: {condition}")
             drawn += 1
     if not drawn:
         raise ValueError("no run has a generalization.csv yet: run `swarm generalization RUN` first")
     axis.set(xlabel="environment steps", ylabel="mission success (all UAVs arrive), greedy", ylim=(-0.02, 1.02))
-    axis.grid(alpha=0.3)
+    arrivals.set(xlabel="environment steps", ylabel="UAV flights that arrive, greedy", ylim=(-0.02, 1.02))
+    for panel in (axis, arrivals):
+        panel.grid(alpha=0.3)
     axis.legend(fontsize="small")
-    axis.set_title(title or "Generalization: training cities (solid) and held-out cities (dashed)")
+    figure.suptitle(title or "Generalization: training cities (solid) and held-out cities (dashed)")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=120)

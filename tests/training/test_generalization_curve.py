@@ -22,6 +22,7 @@ def test_snapshots_are_evaluated_once_and_drawn(tmp_path, capsys):
         (30, "held-out cities"), (30, "training cities"), (60, "held-out cities"), (60, "training cities")]
     assert {r["city_seeds"] for r in rows} == {"1000-1007", "0-999"}
     assert all(r["episodes"] == 3 and 0.0 <= r["ci_low"] <= r["success_rate"] <= r["ci_high"] <= 1.0 for r in rows)
+    assert all(r["arrival_rate"] == r["success_rate"] for r in rows)  # one UAV: a success is its arrival
     picture = cv2.imread(str(out))
     assert picture is not None and picture.std() > 5
     capsys.readouterr()
