@@ -340,6 +340,13 @@ class Sequenced(Protocol):
 M = TypeVar("M", bound=Sequenced)
 
 
+OVERSIZE = "oversize"
+"""The malformed count of messages longer than an intake takes."""
+MESSAGE_SLACK_BYTES = 1024
+"""Room for a message's envelope, header and run name: an action is at most this long, an observation this
+plus its frame (21,168 bytes at 84x84x3)."""
+
+
 @dataclass
 class IntakeCounts:
     """What a receiver did with the messages it was given."""
@@ -370,15 +377,23 @@ class Intake(Generic[M]):
     agent answering a step its previous process already answered, is acted on once.
     """
 
-    def __init__(self, decode: Callable[[Buffer], M], *, once_per_step: bool = False) -> None:
+    def __init__(
+        self, decode: Callable[[Buffer], M], *, once_per_step: bool = False, max_bytes: int | None = None
+    ) -> None:
         self._decode = decode
         self._once = once_per_step
+        self.max_bytes = max_bytes
+        """Longest message taken; a longer one is dropped unread (counted as malformed ``oversize``)."""
         self._lock = threading.Lock()
         self._last: M | None = None
         self._counts = IntakeCounts()
 
     def accept(self, data: Buffer) -> M | None:
         """The decoded message, or None when it was dropped (and counted)."""
+        if self.max_bytes is not None and len(data) > self.max_bytes:
+            with self._lock:
+                self._counts.malformed[OVERSIZE] += 1
+            return None
         try:
             msg = self._decode(data)
         except DecodeError as exc:
@@ -404,6 +419,11 @@ class Intake(Generic[M]):
         """A Zenoh subscriber callback that passes each accepted sample's message to ``deliver``."""
 
         def on_sample(sample: Any) -> None:
+            size = len(sample.payload) if hasattr(sample.payload, "__len__") else None
+            if self.max_bytes is not None and size is not None and size > self.max_bytes:
+                with self._lock:  # dropped before its bytes are copied out of Zenoh
+                    self._counts.malformed[OVERSIZE] += 1
+                return
             msg = self.accept(sample.payload.to_bytes())
             if msg is not None:
                 deliver(msg)
@@ -426,12 +446,16 @@ class Intake(Generic[M]):
 def observation_intake(
     run: str, frame_shape: tuple[int, int, int] | None = OBSERVATION_SHAPE, *, once_per_step: bool = False
 ) -> Intake[Observation]:
-    """An Intake for observations of ``run`` whose frames have ``frame_shape``."""
+    """An Intake for observations of ``run`` whose frames have ``frame_shape`` (and no longer than one can be)."""
     validate_run_name(run)
-    return Intake(lambda data: decode_observation(data, run=run, frame_shape=frame_shape), once_per_step=once_per_step)
+    shape = frame_shape or (1024, 1024, 3)
+    cap = MESSAGE_SLACK_BYTES + shape[0] * shape[1] * shape[2]
+    return Intake(lambda data: decode_observation(data, run=run, frame_shape=frame_shape), once_per_step=once_per_step,
+                  max_bytes=cap)
 
 
 def action_intake(run: str, action_count: int = N_ACTIONS, *, once_per_step: bool = False) -> Intake[Action]:
-    """An Intake for actions of ``run`` in [0, action_count)."""
+    """An Intake for actions of ``run`` in [0, action_count), each at most ``MESSAGE_SLACK_BYTES`` long."""
     validate_run_name(run)
-    return Intake(lambda data: decode_action(data, run=run, action_count=action_count), once_per_step=once_per_step)
+    return Intake(lambda data: decode_action(data, run=run, action_count=action_count), once_per_step=once_per_step,
+                  max_bytes=MESSAGE_SLACK_BYTES)

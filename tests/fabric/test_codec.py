@@ -295,3 +295,39 @@ def test_intake_callback_never_raises_into_the_subscriber():
 def test_new_stream_ids_fit_the_field():
     ids = {codec.new_stream_id() for _ in range(100)}
     assert len(ids) > 90 and all(0 <= i < 2**32 for i in ids)
+
+
+def test_intakes_drop_messages_longer_than_one_can_be_before_decoding():
+    run = "r1"
+    frame = np.zeros((84, 84, 3), dtype=np.uint8)
+    good = codec.encode_observation(codec.Observation(run, 1, 0, 0, 1, 0.0, False, False, frame))
+    intake = codec.observation_intake(run)
+    assert intake.max_bytes is not None and len(good) <= intake.max_bytes < 2 * len(good)
+    assert intake.accept(good) is not None
+    assert intake.accept(good + bytes(50_000_000)) is None  # a 50 MB message is not decoded
+    assert intake.counts.malformed[codec.OVERSIZE] == 1
+    actions = codec.action_intake(run)
+    action = codec.encode_action(codec.Action(run, 1, 0, 0, 1, 2))
+    assert actions.accept(action) is not None
+    assert actions.accept(bytes(actions.max_bytes + 1)) is None
+    assert actions.counts.malformed[codec.OVERSIZE] == 1
+
+
+def test_the_callback_checks_the_size_before_copying_the_payload():
+    class Payload:
+        def __init__(self, size):
+            self.size = size
+
+        def __len__(self):
+            return self.size
+
+        def to_bytes(self):
+            raise AssertionError("an oversize payload was copied")
+
+    class Sample:
+        payload = Payload(10_000_000)
+
+    delivered = []
+    intake = codec.action_intake("r1")
+    intake.callback(delivered.append)(Sample())
+    assert delivered == [] and intake.counts.malformed[codec.OVERSIZE] == 1
