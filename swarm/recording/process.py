@@ -99,59 +99,10 @@ class Recorder:
         return report
 
     def _record(self, session: Any, recorder: SessionRecorder) -> None:
-        import zenoh
-
         cfg = self.cfg
         inbox = self._inbox
-        if cfg.scenario is not None:
-            from world import load_scenario
-
-            recorder.use_world_config(load_scenario(cfg.scenario).to_dict(), time.time_ns(), source="scenario")
-        if cfg.agents is not None:
-            recorder.uavs.update(range(cfg.agents))
-
-        def intake(source: str, sample: Any) -> None:
-            # Clipped here, in Zenoh's thread: a flood of large messages queues no more than each key's cap.
-            key = str(sample.key_expr)
-            data, size = recorder.clip(key, sample.payload.to_bytes())
-            inbox.put((source, key, (data, size), time.time_ns()))
-
-        def on_run_sample(sample: Any) -> None:
-            intake("run", sample)
-
-        def on_exact_sample(sample: Any) -> None:
-            intake("exact", sample)
-
-        def on_token(sample: Any) -> None:
-            inbox.put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
-
-        subscribers = [session.declare_subscriber(keyspace.run_keyexpr(cfg.run), on_run_sample)]
-        subscribers.append(
-            session.liveliness().declare_subscriber(keyspace.presence_keyexpr(cfg.run), on_token, history=True)
-        )
-        exact: set[int] = set()
-
-        def subscribe_new_uavs() -> None:
-            for uav in sorted(recorder.uavs - exact):
-                for key in (keyspace.action_key(cfg.run, uav), keyspace.telemetry_key(cfg.run, uav)):
-                    subscribers.append(session.declare_subscriber(key, on_exact_sample))
-                exact.add(uav)
-
-        def handle(item: tuple[str, str, Any, int]) -> None:
-            source, key, payload, t = item
-            if source == "token":
-                uav = keyspace.parse_presence_key(key, cfg.run)
-                if uav is not None:
-                    recorder.on_presence(uav, payload, t)
-                return
-            parsed = parse_key(key, cfg.run)
-            # Actions and telemetry come through their exact subscriptions; the wildcard's copy is a duplicate.
-            if source == "run" and parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry"):
-                return
-            data, size = payload
-            recorder.on_sample(key, data, t, size=size)
-
-        subscribe_new_uavs()
+        prime(recorder, cfg.scenario, cfg.agents)
+        tap = RunTap(session, cfg.run, recorder, inbox.put, lambda sample: time.time_ns())
         self.announce(f"ready: recorder run={cfg.run} out={cfg.out} image={cfg.image_format}")
         try:
             while not self._stop.is_set():
@@ -160,15 +111,92 @@ class Recorder:
                 except queue.Empty:
                     recorder.writer.tick()
                     continue
-                handle(item)
-                if recorder.uavs - exact:
-                    subscribe_new_uavs()
+                tap.handle(item)
         finally:
-            for subscriber in subscribers:
-                subscriber.undeclare()
+            tap.close()
             # No callback runs after the undeclarations: what is queued is all there is.
             while True:
                 try:
-                    handle(inbox.get_nowait())
+                    tap.handle(inbox.get_nowait())
                 except queue.Empty:
                     break
+
+
+def prime(recorder: SessionRecorder, scenario: str | None, agents: int | None) -> None:
+    """What a recorder can know before the world says: the scenario's config (city, UAVs), the UAV count."""
+    if scenario is not None:
+        from world import load_scenario
+
+        recorder.use_world_config(load_scenario(scenario).to_dict(), time.time_ns(), source="scenario")
+    if agents is not None:
+        recorder.uavs.update(range(agents))
+
+
+class RunTap:
+    """A run's traffic as the read-only ``recorder`` role receives it, queued by Zenoh's threads, handed to a
+    ``SessionRecorder`` by one thread (``handle``), for the recorder process and the live viewer alike.
+
+    The run's wildcard subscription brings the world's keys; the actions and telemetry of each UAV the recorder
+    knows of are subscribed to by their exact keys, because the access control shows a restricted publisher only
+    exact subscriptions (and it sends nothing when it sees none). Their copies on the wildcard are dropped.
+    Samples are clipped in Zenoh's thread (``SessionRecorder.clip``), so a flood of large messages queues no more
+    than each key's cap. Queued items are ``(source, key, payload, time_ns)``; ``clock(sample)`` gives the time.
+    """
+
+    def __init__(self, session: Any, run: str, recorder: SessionRecorder, put: Callable[[Any], None],
+                 clock: Callable[[Any], int]) -> None:
+        import zenoh
+
+        self.session, self.run, self.recorder = session, run, recorder
+        self._put, self._clock = put, clock
+
+        def on_token(sample: Any) -> None:
+            put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
+
+        self.subscribers = [session.declare_subscriber(keyspace.run_keyexpr(run), self._intake("run"))]
+        self.subscribers.append(
+            session.liveliness().declare_subscriber(keyspace.presence_keyexpr(run), on_token, history=True)
+        )
+        self.exact: set[int] = set()
+        self.closed = False
+        self.follow_new_uavs()
+
+    def _intake(self, source: str) -> Callable[[Any], None]:
+        def on_sample(sample: Any) -> None:
+            key = str(sample.key_expr)
+            data, size = self.recorder.clip(key, sample.payload.to_bytes())
+            self._put((source, key, (data, size), self._clock(sample)))
+
+        return on_sample
+
+    def follow_new_uavs(self) -> None:
+        """Subscribe to the exact keys of every UAV the recorder learnt of since (none once closed)."""
+        if self.closed:
+            return
+        for uav in sorted(self.recorder.uavs - self.exact):
+            for key in (keyspace.action_key(self.run, uav), keyspace.telemetry_key(self.run, uav)):
+                self.subscribers.append(self.session.declare_subscriber(key, self._intake("exact")))
+            self.exact.add(uav)
+
+    def handle(self, item: tuple[str, str, Any, int]) -> None:
+        """Hand one queued item to the recorder (then subscribe to any UAV it brought)."""
+        source, key, payload, t = item
+        if source == "token":
+            uav = keyspace.parse_presence_key(key, self.run)
+            if uav is not None:
+                self.recorder.on_presence(uav, payload, t)
+        else:
+            parsed = parse_key(key, self.run)
+            exact_copy = parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry")
+            if source == "run" and exact_copy:
+                return  # the exact subscription's copy is the one used
+            data, size = payload
+            self.recorder.on_sample(key, data, t, size=size)
+        if self.recorder.uavs - self.exact:
+            self.follow_new_uavs()
+
+    def close(self) -> None:
+        """Undeclare every subscription: no callback runs after it returns."""
+        self.closed = True
+        for subscriber in self.subscribers:
+            subscriber.undeclare()

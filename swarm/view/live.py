@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm.fabric import DEFAULT_ENDPOINT, keyspace
-from swarm.recording.schemas import camera_topic, parse_key
+from swarm.recording.schemas import camera_topic
 from swarm.view import DEFAULT_LISTEN
 
 CAMERA_SUFFIX = camera_topic(0).removeprefix("/uav_0")
@@ -201,61 +201,19 @@ class Viewer:
         return ViewerReport(self.inbox.received, self.inbox.dropped, dict(channels.counts), quantiles)
 
     def _serve(self, session: Any, recorder: Any, channels: Any, server: Any) -> None:
-        import zenoh
+        from swarm.recording.process import RunTap, prime
 
         cfg = self.cfg
         inbox = self.inbox
-        if cfg.scenario is not None:
-            from world import load_scenario
-
-            recorder.use_world_config(load_scenario(cfg.scenario).to_dict(), time.time_ns(), source="scenario")
-        if cfg.agents is not None:
-            recorder.uavs.update(range(cfg.agents))
-
-        def intake(source: str, sample: Any) -> None:
-            key = str(sample.key_expr)
-            data, size = recorder.clip(key, sample.payload.to_bytes())
-            inbox.put((source, key, (data, size), sample_time_ns(sample)))
-
-        def on_token(sample: Any) -> None:
-            inbox.put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
-
-        subscribers = [session.declare_subscriber(keyspace.run_keyexpr(cfg.run), lambda s: intake("run", s))]
-        subscribers.append(
-            session.liveliness().declare_subscriber(keyspace.presence_keyexpr(cfg.run), on_token, history=True)
-        )
-        exact: set[int] = set()
-
-        def subscribe_new_uavs() -> None:
-            # The access control shows a UAV's publications only to exact subscriptions (see swarm.fabric.acl).
-            for uav in sorted(recorder.uavs - exact):
-                for key in (keyspace.action_key(cfg.run, uav), keyspace.telemetry_key(cfg.run, uav)):
-                    subscribers.append(session.declare_subscriber(key, lambda s: intake("exact", s)))
-                exact.add(uav)
-
-        subscribe_new_uavs()
+        prime(recorder, cfg.scenario, cfg.agents)
+        tap = RunTap(session, cfg.run, recorder, inbox.put, sample_time_ns)
         self.announce(f"ready: viewer run={cfg.run} ws://{parse_listen(cfg.listen)[0]}:{server.port}")
         try:
             while not self._stop.is_set():
                 item = inbox.get(0.1)
                 channels.tick()
-                if item is None:
-                    continue
-                source, key, payload, t = item
-                if source == "token":
-                    uav = keyspace.parse_presence_key(key, cfg.run)
-                    if uav is not None:
-                        recorder.on_presence(uav, payload, t)
-                    continue
-                parsed = parse_key(key, cfg.run)
-                exact_copy = parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry")
-                if source == "run" and exact_copy:
-                    continue  # actions and telemetry: the exact subscription's copy is the one used
-                data, size = payload
-                recorder.on_sample(key, data, t, size=size)
-                if recorder.uavs - exact:
-                    subscribe_new_uavs()
+                if item is not None:
+                    tap.handle(item)
         finally:
-            for subscriber in subscribers:
-                subscriber.undeclare()
+            tap.close()
 
