@@ -78,13 +78,18 @@ def _policy_folder_actors(folder: Path) -> tuple[list[Callable[..., int]], str, 
 
 
 def _scripted_action(policy: Any, frame: np.ndarray, values: list | None = None) -> int:
+    """As ``greedy_action``, for an exported policy (its Q-values only: no C51 mass is recorded)."""
     with torch.no_grad():
-        frames = torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0)
-        q = policy.q_values(frames)
-        action = int(q.argmax(1).item())
-        if values is not None:
-            ranked = torch.sort(q[0], descending=True).values
-            values.append((float(ranked[0]), float(ranked[0] - ranked[1]), float("nan")))
+        q = policy.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        return _chosen(q, values)
+
+
+def _chosen(q: torch.Tensor, values: list | None, top: Callable[[int], float] = lambda action: float("nan")) -> int:
+    """The action of highest Q in ``q`` (1, actions); with ``values``, appends (its Q, its lead, ``top(action)``)."""
+    action = int(q.argmax(1).item())
+    if values is not None:
+        ranked = torch.sort(q[0], descending=True).values
+        values.append((float(ranked[0]), float(ranked[0] - ranked[1]), top(action)))
     return action
 
 
@@ -100,13 +105,9 @@ def greedy_action(network: QNetwork, frame: np.ndarray, values: list | None = No
     probability its C51 distribution puts on the top atom of the support, NaN for the other heads)."""
     with torch.no_grad():
         out = network(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
-        q = network.expected_q(out) if network.distributional else out
-        action = int(q.argmax(1).item())
-        if values is not None:
-            ranked = torch.sort(q[0], descending=True).values
-            top = float(out[0, action, -1].exp()) if network.distributional else float("nan")
-            values.append((float(ranked[0]), float(ranked[0] - ranked[1]), top))
-    return action
+        if not network.distributional:
+            return _chosen(out, values)
+        return _chosen(network.expected_q(out), values, lambda action: float(out[0, action, -1].exp()))
 
 
 def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
