@@ -37,7 +37,7 @@ from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
 from training.teacher import RouteTeacher
-from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, SNAPSHOT_DIR
+from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot
 from world import episode_seed, load_scenario
 from world.env import UavCityEnv
 
@@ -136,7 +136,7 @@ class Distiller:
                        "seconds": time.perf_counter() - start}
                 with open(self.run_dir / LOG_FILE, "a", newline="") as handle:
                     csv.writer(handle).writerow([_cell(row[c]) for c in LOG_COLUMNS])
-                self._save(snapshot=True)
+                self._save()
                 self.announce(f"iteration {iteration}: {self.env_steps} steps, beta {beta:.3f}, success while "
                               f"collecting {flown['success_rate']:.2f}, agreement with the teacher "
                               f"{flown['teacher_agreement']:.2f}, loss {loss:.3f}")
@@ -209,7 +209,8 @@ class Distiller:
 
     # --- run folder ------------------------------------------------------------------------------------
 
-    def _save(self, *, snapshot: bool) -> None:
+    def _save(self) -> None:
+        """Write the run folder's config, learner checkpoints and record, and keep a snapshot of this step."""
         config = self.train_config.replace(steps=max(self.env_steps, 1))
         config.write_toml(self.run_dir / CONFIG_FILE)
         files = []
@@ -218,10 +219,7 @@ class Distiller:
             path = self.run_dir / "checkpoints" / f"learner_{i}-{self.env_steps:010d}.pt"
             save_learner(learner, path, run_dir=self.run_dir, frames_dir=Path("replay") / f"learner_{i}", segments=[])
             files.append(path.relative_to(self.run_dir).as_posix())
-            if snapshot:
-                folder = self.run_dir / SNAPSHOT_DIR / f"{self.env_steps:010d}"
-                folder.mkdir(parents=True, exist_ok=True)
-                (folder / f"learner_{i}.pt").write_bytes(path.read_bytes())
+        keep_snapshot(self.run_dir, self.env_steps, files)
         record = {"format": RUN_FORMAT, "version": RUN_VERSION, "step": self.env_steps, "algo": config.algo,
                   "policy": config.policy, "learners": files, "episode": self.episodes, "episode_actions": [],
                   "feed_crc": {}, "window": Window().to_dict(), "recent": [],

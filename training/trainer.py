@@ -239,20 +239,8 @@ class Trainer:
         atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
         self._checkpointed_step = self.step
         if self.snapshot_every and self.step and self.step % self.snapshot_every == 0:
-            self._snapshot(files)
+            keep_snapshot(self.run_dir, self.step, files)
         self._remove_stale(files)
-
-    def _snapshot(self, files: list[str]) -> None:
-        """Keep this checkpoint's learner files under snapshots/<step>/ (hard links: no copy of the bytes)."""
-        folder = self.run_dir / SNAPSHOT_DIR / f"{self.step:010d}"
-        folder.mkdir(parents=True, exist_ok=True)
-        for i, name in enumerate(files):
-            target = folder / f"learner_{i}.pt"
-            if not target.exists():
-                try:
-                    os.link(self.run_dir / name, target)
-                except OSError:
-                    shutil.copyfile(self.run_dir / name, target)
 
     def _remove_stale(self, files: list[str]) -> None:
         keep = {self.run_dir / f for f in files}
@@ -293,6 +281,20 @@ class Trainer:
                 f"{self.run_dir}: the world did not come back to the checkpointed state "
                 "(its frames differ after replaying the episode); it cannot be resumed exactly"
             )
+
+
+def keep_snapshot(run_dir: Path, step: int, files: list[str]) -> None:
+    """Keep a checkpoint's learner files (relative to ``run_dir``) under snapshots/<step>/learner_<i>.pt, as hard
+    links (no copy of the bytes) where the file system allows."""
+    folder = Path(run_dir) / SNAPSHOT_DIR / f"{step:010d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(files):
+        target = folder / f"learner_{i}.pt"
+        if not target.exists():
+            try:
+                os.link(Path(run_dir) / name, target)
+            except OSError:
+                shutil.copyfile(Path(run_dir) / name, target)
 
 
 def _crc(frame: np.ndarray) -> int:
