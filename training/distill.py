@@ -8,9 +8,11 @@ and the target, and never sees another UAV; it is only the label: what the polic
 Iteration k flies ``episodes_per_iteration`` episodes of the scenario (each drawing its city and starts
 from its seed): at every step each UAV takes the teacher's move with probability ``beta ** k`` and its own
 policy's otherwise, and the teacher's move is stored as the label of the frame the UAV saw (DAgger: the
-policy is taught in the states it reaches itself, not only along the teacher's routes). Then each UAV's
-network takes ``updates_per_iteration`` steps of cross-entropy between its Q-values (as logits) and the
-labels, on batches drawn from everything its UAV has seen, each frame randomly shifted (DrQ). The run
+policy is taught in the states it reaches itself, not only along the teacher's routes). A label is the set
+of every move that starts a shortest route (lattice routes tie often, and which tied move a planner takes
+cannot be seen in a frame). Then each UAV's network takes ``updates_per_iteration`` steps on batches drawn
+from everything its UAV has seen, each frame randomly shifted (DrQ), minimising the negative log of the
+probability its Q-values (as logits) give to the label's set; its greedy move is then one of the set. The run
 folder is a training run folder (``config.toml``, ``checkpoint.json``, learner checkpoints) with a snapshot
 after each iteration and ``distill.csv``.
 """
@@ -28,8 +30,8 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from swarm.fabric.actions import N_ACTIONS
 from training.checkpoint import atomic_write, save_learner
 from training.config import make_config
 from training.learner import Learner, random_shift
@@ -111,7 +113,8 @@ class Distiller:
         self.optimizers = [torch.optim.Adam(ln.online.parameters(), lr=config.learning_rate) for ln in self.learners]
         self.frames = [np.empty((0, PACKED_FRAME_BYTES), dtype=np.uint8) for _ in self.agents]
         """Each UAV's stored frames (packed), a ring of ``max_frames`` grown as needed."""
-        self.labels = [np.empty(0, dtype=np.int64) for _ in self.agents]
+        self.labels = [np.empty(0, dtype=np.uint8) for _ in self.agents]
+        """Each UAV's labels: bit ``m`` set where move ``m`` starts a shortest route."""
         self.count = [0] * len(self.agents)
         self.next = [0] * len(self.agents)
         self.rng = np.random.default_rng([config.seed, 7])
@@ -158,12 +161,12 @@ class Distiller:
                 actions = {}
                 for agent in self.env.agents:
                     i = self.agents.index(agent)
-                    label = teachers[agent].action(self.env.positions[i], self.env.target_xy)
+                    moves = teachers[agent].actions(self.env.positions[i], self.env.target_xy)
                     own = self.learners[i].greedy_action(observations[agent])
-                    self._store(i, observations[agent], label)
-                    agree += own == label
+                    self._store(i, observations[agent], sum(1 << m for m in moves))
+                    agree += own in moves
                     decisions += 1
-                    actions[agent] = label if self.rng.random() < beta else own
+                    actions[agent] = moves[0] if self.rng.random() < beta else own
                 observations, rewards, terms, truncs, infos = self.env.step(actions)
                 step += 1
                 self.env_steps += 1
@@ -173,12 +176,13 @@ class Distiller:
                 "teacher_agreement": agree / max(decisions, 1)}
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
+        """Keep a frame with its label (a bit mask of the teacher's moves)."""
         slot = self.next[uav]
         if slot >= len(self.frames[uav]):  # grow by doubling up to max_frames
             size = min(self.config.max_frames, max(1024, 2 * len(self.frames[uav])))
             grown = np.empty((size, PACKED_FRAME_BYTES), dtype=np.uint8)
             grown[: len(self.frames[uav])] = self.frames[uav]
-            labels = np.empty(size, dtype=np.int64)
+            labels = np.empty(size, dtype=np.uint8)
             labels[: len(self.labels[uav])] = self.labels[uav]
             self.frames[uav], self.labels[uav] = grown, labels
         self.frames[uav][slot] = pack_frames(frame)
@@ -198,8 +202,8 @@ class Distiller:
             for _ in range(self.config.updates_per_iteration):
                 rows = self.rng.integers(n, size=min(self.config.batch_size, n))
                 batch = random_shift(self.frames[i][rows], self.config.augment_pad, learner.augment_rng)
-                target = torch.from_numpy(self.labels[i][rows])
-                loss = F.cross_entropy(net.q_values(torch.from_numpy(batch)), target)
+                allowed = torch.from_numpy((self.labels[i][rows, None] >> MOVE_BITS) & 1).bool()
+                loss = set_cross_entropy(net.q_values(torch.from_numpy(batch)), allowed)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -229,6 +233,15 @@ class Distiller:
         for path in (self.run_dir / "checkpoints").glob("learner_*.pt"):
             if path.relative_to(self.run_dir).as_posix() not in keep:
                 path.unlink()
+
+
+MOVE_BITS = np.arange(N_ACTIONS, dtype=np.uint8)
+
+
+def set_cross_entropy(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Mean of ``-log P(allowed set)`` under ``softmax(logits)``: a one-move set is the usual cross-entropy."""
+    inside = torch.logsumexp(logits.masked_fill(~allowed, float("-inf")), dim=1)
+    return (torch.logsumexp(logits, dim=1) - inside).mean()
 
 
 def _cell(value: Any) -> Any:

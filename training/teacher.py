@@ -44,6 +44,8 @@ class RouteTeacher:
         self.xs = self.xs[(self.xs > radius) & (self.xs < sx - radius)]
         self.ys = self.ys[(self.ys > radius) & (self.ys < sy - radius)]
         self.step = step
+        self._distances: dict[bytes, np.ndarray] = {}
+        """Distance fields already computed, by goal cells (the target crosses a cell every few steps)."""
         tall = city.box_max[:, 2] + radius > self.altitude - 0.8  # what is in the way at the band's bottom
         lo = city.box_min[tall, :2] - radius
         hi = city.box_max[tall, :2] + radius
@@ -80,6 +82,10 @@ class RouteTeacher:
         gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
         away = np.where(self.free, np.hypot(gx - target_xy[0], gy - target_xy[1]), np.inf)
         goal = away <= max(reach, float(away.min()) + 1e-9)
+        key = np.packbits(goal).tobytes()
+        cached = self._distances.get(key)
+        if cached is not None:
+            return cached
         dist = np.full(self.free.shape, np.inf)
         queue = deque(zip(*np.nonzero(goal), strict=True))
         for i, j in queue:
@@ -93,27 +99,41 @@ class RouteTeacher:
                 if 0 <= pi < nx and 0 <= pj < ny and dist[pi, pj] == np.inf and self.edges[k][pi, pj]:
                     dist[pi, pj] = dist[i, j] + 1.0
                     queue.append((pi, pj))
+        if len(self._distances) >= 256:
+            self._distances.clear()
+        self._distances[key] = dist
         return dist
 
     def action(self, position: np.ndarray, target_xy: np.ndarray) -> int:
         """The teacher's move for a UAV at ``position`` with the target at ``target_xy``."""
+        return self.actions(position, target_xy)[0]
+
+    def actions(self, position: np.ndarray, target_xy: np.ndarray) -> tuple[int, ...]:
+        """Every move that starts a shortest route, in order of preference (``action`` is the first).
+
+        Routes on the lattice tie often (east then north, or north then east); a pixel policy cannot tell
+        which of the tied moves a planner would break the tie with, and need not: any of them is right.
+        """
         position = np.asarray(position, dtype=np.float64)
         if position[2] < self.altitude - 0.8:
-            return UP
+            return (UP,)
         here = self.cell(position)
         if here is None:
-            return _towards(position, target_xy)
+            return (_towards(position, target_xy),)
         dist = self.distances(np.asarray(target_xy, dtype=np.float64))
         i, j = here
         if dist[i, j] == 0.0:
-            return _towards(position, target_xy)
-        best, best_action = dist[i, j], HOVER
+            return (_towards(position, target_xy),)
         nx, ny = dist.shape
+        options = []
         for k, (action, di, dj) in enumerate(MOVES):
             ni, nj = i + di, j + dj
-            if 0 <= ni < nx and 0 <= nj < ny and self.edges[k][i, j] and dist[ni, nj] < best:
-                best, best_action = dist[ni, nj], action
-        return best_action if best < np.inf else FRONT
+            if 0 <= ni < nx and 0 <= nj < ny and self.edges[k][i, j] and dist[ni, nj] < dist[i, j]:
+                options.append((dist[ni, nj], action))
+        if not options:
+            return (FRONT,) if dist[i, j] == np.inf else (HOVER,)
+        best = min(d for d, _ in options)
+        return tuple(a for d, a in options if d == best)
 
 
 def _towards(position: np.ndarray, target_xy: np.ndarray) -> int:

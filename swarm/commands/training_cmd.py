@@ -96,6 +96,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     teach.add_argument("--beta", type=float, default=0.5, help="teacher mixing: beta**k at iteration k (default 0.5)")
     teach.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     teach.add_argument("--max-steps", type=int, default=300, help="time limit of a collection episode (default 300)")
+    teach.add_argument("--max-frames", type=int, default=60_000,
+                       help="frames kept per UAV, the oldest dropped first; 21 KB each (default 60000)")
     teach.set_defaults(handler=_distill)
 
     curve = subparsers.add_parser(
@@ -218,7 +220,8 @@ def _distill(args: argparse.Namespace) -> int:
 
     config = DistillConfig(scenario=args.scenario, city_seeds=args.city_seeds, seed=args.seed,
                            iterations=args.iterations, episodes_per_iteration=args.episodes,
-                           updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps)
+                           updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
+                           max_frames=args.max_frames)
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

@@ -7,9 +7,11 @@ import json
 
 import numpy as np
 import pytest
+import torch
+import torch.nn.functional as F
 
 from swarm.cli import main
-from training.distill import DistillConfig
+from training.distill import DistillConfig, set_cross_entropy
 from training.evaluate import greedy_action, load_policies, run_episodes
 from training.metrics import EpisodeTally
 from training.teacher import RouteTeacher
@@ -55,6 +57,40 @@ def test_the_teacher_never_plans_a_move_into_a_building():
         contact = first_static_contact(position, np.array(deltas[action]), city, env.config.uav_radius_m)
         assert contact is None or contact.what != "building", (position, action)
     env.close()
+
+
+def test_every_move_the_teacher_offers_starts_a_shortest_route():
+    env = make_env("s1-wide", city_seeds="0-999", max_steps=60)
+    try:
+        env.reset(seed=episode_seed(5, 0))
+        teacher = RouteTeacher(env.config, env.city, env.positions[0])
+        dist = teacher.distances(env.target_xy)
+        step = {2: (1, 0), 3: (-1, 0), 4: (0, 1), 5: (0, -1)}
+        ties = 0
+        for i in range(0, dist.shape[0], 3):
+            for j in range(0, dist.shape[1], 3):
+                if not teacher.free[i, j] or not 0 < dist[i, j] < np.inf:
+                    continue
+                position = np.array([teacher.xs[i], teacher.ys[j], teacher.altitude])
+                moves = teacher.actions(position, env.target_xy)
+                assert moves[0] == teacher.action(position, env.target_xy)
+                for move in moves:
+                    di, dj = step[move]
+                    assert dist[i + di, j + dj] == dist[i, j] - 1, (i, j, move)
+                ties += len(moves) > 1
+        assert ties > 10  # open ground leaves several shortest first moves
+    finally:
+        env.close()
+
+
+def test_the_set_loss_is_cross_entropy_for_one_move_and_rewards_any_move_of_the_set():
+    logits = torch.tensor([[2.0, 0.5, -1.0, 0.0, 0.3, 0.1, -0.2]])
+    one = torch.zeros(1, 7, dtype=torch.bool)
+    one[0, 2] = True
+    assert torch.isclose(set_cross_entropy(logits, one), F.cross_entropy(logits, torch.tensor([2])))
+    both = one.clone()
+    both[0, 0] = True  # the set holds the network's favourite: the loss falls
+    assert set_cross_entropy(logits, both) < 0.5 * set_cross_entropy(logits, one)
 
 
 def test_distilled_policies_learn_to_pass_the_walls_they_were_taught_on(tmp_path, capsys):
