@@ -11,6 +11,11 @@ learner stores that one. The frame re-sent to an agent that rejoined is flagged 
 keeps at most the current and the next step's action per UAV: any other (a flood of future steps) is
 dropped and counted (``future_actions_dropped``).
 
+Where the world meets the agents: with ``listen`` the world's own session is the run's Zenoh router (the
+same authentication and access control as `swarm router`), so a frame goes from the world's process to its
+agent's in one hop; without, the world is one more client of a separate router (two hops, for a router on
+another host).
+
 The episodes are those of `UavCityEnv` with ``reset(seed=seed)`` first and ``reset()`` after, the
 same sequence as the in-process trainer, so the same seeds give the same run.
 """
@@ -56,7 +61,18 @@ class ServerConfig:
     status_every_s: float = 0.5
     """Period of the status message on swarm/<run>/world/status."""
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
-    """Router endpoints."""
+    """Endpoints of the separate router the world joins as a client; unused when ``listen`` is set."""
+    listen: tuple[str, ...] = ()
+    """If set, the world runs the run's router itself in its own session, listening there: its frames reach
+    each agent in one hop, and every other role connects to it as an authenticated client under the same
+    access control as `swarm router`'s. Empty: the world is a client of the router at ``connect``."""
+    gateways: bool = False
+    """With ``listen``: the router admits a gateway<i> role per UAV (hardware in the loop)."""
+    central: bool = False
+    """With ``listen``: the router admits the central role of the shared-policy baseline."""
+    linger_s: float = 2.0
+    """With ``listen``: how long the router keeps serving once the run is over, so that its clients get the last
+    messages (the final status); stopping the world then ends it at once."""
     creds_dir: Path = Path("runs/default/creds")
     """Folder of the run's credentials (the world role's file)."""
     world_overrides: dict[str, Any] = field(default_factory=dict)
@@ -68,6 +84,8 @@ class ServerConfig:
     says its autopilot flew it (hardware in the loop; needs rate_hz), and cameras render there."""
 
     def __post_init__(self) -> None:
+        if not self.linger_s >= 0:
+            raise ValueError(f"linger_s={self.linger_s!r} is out of range: >= 0 is allowed")
         if self.lockstep_timeout_s <= 0:
             raise ValueError(f"lockstep_timeout_s={self.lockstep_timeout_s!r} is out of range: > 0 is allowed")
         if self.rate_hz is not None and not 0 < self.rate_hz <= 1000:
@@ -219,6 +237,9 @@ class WorldServer:
         self.stats = ServerStats()
         self.box = ActionBox()
         self._stop = threading.Event()
+        self._over = threading.Event()
+        """The run is over (its final status is out); with its own router the world may still be serving."""
+        self._close = threading.Event()
         self._present: set[int] = set()
         self._present_lock = threading.Lock()
         self._last_obs: dict[int, Any] = {}
@@ -231,6 +252,9 @@ class WorldServer:
         self._telemetry_lock = threading.Lock()
 
     def stop(self) -> None:
+        """End the run; once it is over (a router world serving its clients a while longer), end that too."""
+        if self._stop.is_set() or self._over.is_set():
+            self._close.set()
         self._stop.set()
         self.box.wake()
 
@@ -258,15 +282,37 @@ class WorldServer:
 
     # --- the run -------------------------------------------------------------------------------------
 
-    def run(self) -> ServerStats:
+    def _open(self, n: int):
+        """The world's session: the run's router itself (``listen``), or a client of a separate one."""
+        from swarm.fabric import open_session
+        from swarm.fabric.router import RouterConfig, open_router, ready_line
+
+        cfg = self.config
+        if not cfg.listen:
+            return open_session("world", cfg.run, list(cfg.connect), cfg.creds_dir)
+        router = RouterConfig(run=cfg.run, agents=n, creds_dir=cfg.creds_dir, listen=tuple(cfg.listen),
+                              gateways=cfg.gateways, central=cfg.central)
+        session, roles = open_router(router)
+        self.announce(ready_line("world", router, roles))
+        return session
+
+    def _linger(self) -> None:
+        """A router world serves its clients up to ``linger_s`` more, or until stopped again."""
+        deadline = time.monotonic() + self.config.linger_s
+        # Short waits: a stop signal's Python handler runs only when this thread runs again.
+        while not self._close.is_set() and time.monotonic() < deadline:
+            self._close.wait(min(0.1, max(0.0, deadline - time.monotonic())))
+
+    def run(self, finished: Callable[[ServerStats], None] | None = None) -> ServerStats:
+        """Serve the run until it ends or `stop()`; ``finished`` gets the stats once the final status is out."""
         import zenoh
 
-        from swarm.fabric import codec, keyspace, open_session
+        from swarm.fabric import codec, keyspace
 
         cfg = self.config
         n = self.env.config.n_uavs
         stream = codec.new_stream_id()
-        with open_session("world", cfg.run, list(cfg.connect), cfg.creds_dir) as session:
+        with self._open(n) as session:
             reliable = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
             obs_pubs = [session.declare_publisher(keyspace.obs_key(cfg.run, i), **reliable) for i in range(n)]
             self._obs_pubs = obs_pubs
@@ -322,6 +368,11 @@ class WorldServer:
                 liveliness.undeclare()
                 for sub in subscribers:
                     sub.undeclare()
+            self._over.set()
+            if finished is not None:
+                finished(self.stats)
+            if cfg.listen:
+                self._linger()
         self.env.close()
         return self.stats
 

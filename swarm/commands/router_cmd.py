@@ -18,7 +18,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Runs a Zenoh router for one run. Each role (world, uav<i>, recorder, gateway<i>, central) "
             "authenticates with its own user and password, generated into --creds-dir if missing, and "
             "may only use its own keys. Prints a line starting with 'ready:' once it accepts "
-            "connections; stops on SIGINT or SIGTERM."
+            "connections; stops on SIGINT or SIGTERM. On one host the world server runs this same router "
+            "itself (swarm world serve --listen, the default of swarm launch), so that frames and actions "
+            "cross one hop; a separate router is for a world that must be a client, e.g. on another host "
+            "than the one the agents reach (swarm world serve --connect)."
         ),
     )
     parser.add_argument("--run", help="run name (required unless --print-acl)")
@@ -45,8 +48,6 @@ def _handle(args: argparse.Namespace) -> int:
     # Blocked before Zenoh starts its threads, which inherit the mask: the signal then waits for sigwait
     # here, whereas a Python handler may never run if a Zenoh thread takes the signal while this one sleeps.
     signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
-    import zenoh
-
     from swarm.fabric.router import RouterConfig, serve
 
     cfg = RouterConfig(
@@ -59,8 +60,8 @@ def _handle(args: argparse.Namespace) -> int:
     )
     try:
         serve(cfg, announce=lambda line: print(line, flush=True), until=lambda: signal.sigwait(stop_signals))
-    except zenoh.ZError as exc:
-        print(f"swarm router: error: cannot start the router: {exc}", file=sys.stderr)
+    except OSError as exc:
+        print(f"swarm router: error: {exc}", file=sys.stderr)
         return 1
     return 0
 

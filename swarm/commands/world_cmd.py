@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -35,9 +36,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "serve",
         help="run the world server: publish each UAV's camera on its own key, step on the agents' actions",
         description=(
-            "Run the world server on a Zenoh router as role 'world'. Lockstep (default): publish step t to "
-            "every live UAV, wait for each present agent's action for step t (up to --lockstep-timeout-s; a "
-            "UAV without one hovers). Real time: --rate HZ steps at a fixed rate with the latest actions."
+            "Run the world server as role 'world'. Lockstep (default): publish step t to every live UAV, each "
+            "frame as soon as its camera is rendered, and wait for each present agent's action for step t (up "
+            "to --lockstep-timeout-s; a UAV without one hovers). Real time: --rate HZ steps at a fixed rate "
+            "with the latest actions. "
+            "Where it meets the agents: with --listen ENDPOINT the world runs the run's Zenoh router itself "
+            "(one hop: each frame goes straight from this process to its agent's), with the same per-role "
+            "user/password authentication and access control as `swarm router`: it writes the missing "
+            "credentials of every role into --creds-dir, prints 'ready: world router ...' once it accepts "
+            "connections, and the agents, recorder, viewer and gateways connect to ENDPOINT as clients; when "
+            "the run is over it keeps serving them --linger-s more (or until stopped again). With --connect "
+            "ENDPOINT (the default, tcp/127.0.0.1:7447) it is a client of a separate `swarm router` (two "
+            "hops), e.g. when the router must run on another host."
         ),
     )
     serve.add_argument("--run", default="default", help="run name (second chunk of every key)")
@@ -49,12 +59,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--rate", type=float, default=None, metavar="HZ", help="real time at HZ instead of lockstep")
     serve.add_argument("--wait-agents-s", type=float, default=30.0, help="longest wait at start for the agents")
     serve.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="be the run's router, listening there (repeatable; tcp/0.0.0.0:7447 for other hosts): one hop",
+    )
+    serve.add_argument(
         "--connect",
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help="router endpoint (repeatable), default tcp/127.0.0.1:7447",
+        help="join a separate swarm router there instead (repeatable), default tcp/127.0.0.1:7447: two hops",
     )
+    serve.add_argument("--gateways", action="store_true",
+                       help="with --listen: admit a gateway<i> role for every UAV (hardware in the loop)")
+    serve.add_argument("--central", action="store_true",
+                       help="with --listen: admit the central role (shared-policy baseline)")
+    serve.add_argument("--linger-s", type=float, default=2.0,
+                       help="with --listen: seconds the router keeps serving after the run (default 2)")
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
     serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
     serve.add_argument("--pose-source", choices=("world", "telemetry"), default="world",
@@ -91,6 +114,11 @@ def _serve(args: argparse.Namespace) -> int:
     from swarm.processes import install_stop_handlers
     from world.server import ServerConfig, WorldServer
 
+    if args.listen and args.connect:
+        raise ValueError("--listen and --connect exclude each other: the world is the router, or a client of one")
+    if (args.gateways or args.central) and not args.listen:
+        raise ValueError("--gateways and --central are roles of the world's own router: they need --listen")
+
     cfg = ServerConfig(
         run=args.run,
         scenario=args.scenario,
@@ -101,16 +129,26 @@ def _serve(args: argparse.Namespace) -> int:
         rate_hz=args.rate,
         wait_agents_s=args.wait_agents_s,
         connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+        listen=tuple(args.listen or ()),
+        gateways=args.gateways,
+        central=args.central,
+        linger_s=args.linger_s,
         creds_dir=args.creds_dir,
         trace=args.trace,
         pose_source=args.pose_source,
     )
     server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(server.stop)
-    stats = server.run()
-    print(
-        f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
-        f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, {stats.elapsed_s:.3f} s",
-        flush=True,
-    )
+    # Printed as soon as the run is over: a router world may serve its clients a while longer.
+    try:
+        server.run(finished=lambda stats: print(
+            f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
+            f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, {stats.elapsed_s:.3f} s",
+            flush=True,
+        ))
+    except FileNotFoundError:
+        raise
+    except OSError as exc:  # e.g. its router's endpoint is taken
+        print(f"swarm world serve: error: {exc}", file=sys.stderr)
+        return 1
     return 0

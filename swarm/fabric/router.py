@@ -1,16 +1,25 @@
-"""The run's Zenoh router: authenticates each role by user/password and enforces the access control."""
+"""The run's Zenoh router: authenticates each role by user/password and enforces the access control.
+
+Two processes can run it. `swarm router` runs it alone (every frame then crosses it between the world
+and an agent: two hops), for deployments whose world is a client on another host. The world server runs
+it in its own session (`open_router`): the world's publications leave its process straight for the
+agents, one hop, and every other role still connects to a router that authenticates it and applies its
+grant. Both build the same settings here, from the same grants, credentials and access control.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import zenoh
+from typing import TYPE_CHECKING, Any
 
 from swarm.fabric.acl import access_control, run_grants
 from swarm.fabric.credentials import dictionary_file, ensure_credentials
 from swarm.fabric.session import DEFAULT_ENDPOINT, router_config, zenoh_config
+
+if TYPE_CHECKING:
+    import zenoh
 
 READY_PREFIX = "ready:"
 """Start of the line the router prints once it accepts connections."""
@@ -32,14 +41,41 @@ class RouterConfig:
     """Create the central role of the shared-policy baseline, which sees every UAV."""
 
 
-def serve(cfg: RouterConfig, announce: Callable[[str], None], until: Callable[[], object]) -> None:
-    """Run the router until ``until()`` returns; ``announce`` gets the ready line once it is listening."""
+def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """The router's Zenoh settings and the roles it admits; creates the credentials that are missing."""
     grants = run_grants(cfg.run, cfg.agents, gateways=cfg.gateways, central=cfg.central)
-    roles = [grant.role for grant in grants]
+    roles = tuple(grant.role for grant in grants)
     ensure_credentials(cfg.creds_dir, cfg.run, roles)
     settings = router_config(
         listen=cfg.listen, dictionary_file=dictionary_file(cfg.creds_dir), access_control=access_control(grants)
     )
-    with zenoh.open(zenoh_config(settings)):
-        announce(f"{READY_PREFIX} swarm router run={cfg.run} listen={','.join(cfg.listen)} roles={','.join(roles)}")
+    return settings, roles
+
+
+def ready_line(who: str, cfg: RouterConfig, roles: tuple[str, ...]) -> str:
+    """``ready: <who> router run=... listen=... roles=...``: printed once the router accepts connections."""
+    return f"{READY_PREFIX} {who} router run={cfg.run} listen={','.join(cfg.listen)} roles={','.join(roles)}"
+
+
+def open_router(cfg: RouterConfig) -> tuple[zenoh.Session, tuple[str, ...]]:
+    """Open a session in router mode with the run's access control, and the roles it admits.
+
+    The session's own publications and subscriptions are local to the router (no authentication, no
+    hop); every other session reaches it as an authenticated client. Raises OSError when Zenoh cannot
+    start it (an endpoint in use, an address not of this host).
+    """
+    import zenoh
+
+    settings, roles = router_settings(cfg)
+    try:
+        return zenoh.open(zenoh_config(settings)), roles
+    except zenoh.ZError as exc:
+        raise OSError(f"cannot start the router on {', '.join(cfg.listen)}: {exc}") from None
+
+
+def serve(cfg: RouterConfig, announce: Callable[[str], None], until: Callable[[], object]) -> None:
+    """Run the router until ``until()`` returns; ``announce`` gets the ready line once it is listening."""
+    session, roles = open_router(cfg)
+    with session:
+        announce(ready_line("swarm", cfg, roles))
         until()

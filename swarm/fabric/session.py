@@ -1,7 +1,8 @@
 """Zenoh configurations of the router and of its clients, and opening a session as a role.
 
-Every process other than the router is a Zenoh client of one router: it never listens and never
-meets another process directly, so all its traffic passes the router's access control.
+The router is either the world server's own session (one hop: the world's samples go straight to each
+client) or a separate `swarm router`. Every other process is a Zenoh client of that one router: it never
+listens and never meets another process directly, so all its traffic passes the router's access control.
 """
 
 from __future__ import annotations

@@ -1,4 +1,9 @@
-"""Start a real `swarm router` subprocess on a free loopback port; open sessions as its roles; listen and wait."""
+"""Start the run's router on a free loopback port; open sessions as its roles; listen and wait.
+
+Two routers, built from the same settings: a real `swarm router` subprocess (`launch_router`), or the
+world's own router session (`open_world_router`), opened here exactly as the world server opens it with
+``--listen``. With the latter, the "world" role is that router session itself, as in a one-hop run: its
+publications and subscriptions are local to the router, and every other role is a client of it."""
 
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ from pathlib import Path
 import zenoh
 
 from swarm.fabric import open_session
-from swarm.fabric.router import READY_PREFIX
+from swarm.fabric.router import READY_PREFIX, RouterConfig, open_router, ready_line
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 10.0
@@ -82,6 +87,57 @@ def launch_router(run: str, creds_dir: Path, agents: int = 2, *extra: str, port:
         raise RuntimeError(f"router did not get ready (first line {line!r}): {process.stderr.read()}")
     router.ready_line = line
     return router
+
+
+class _Lent:
+    """The world-router's own session lent to a test: leaving a ``with`` block does not close it."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session = session
+
+    def __getattr__(self, name: str):
+        return getattr(self._session, name)
+
+    def __enter__(self) -> _Lent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+@dataclass
+class WorldRouter:
+    """The router run by the world's own session (one hop); ``session("world")`` is that session."""
+
+    run: str
+    endpoint: str
+    creds_dir: Path
+    router: zenoh.Session = field(repr=False)
+    ready_line: str
+
+    def session(self, role: str) -> zenoh.Session:
+        if role == "world":
+            return _Lent(self.router)
+        return open_session(role, self.run, [self.endpoint], self.creds_dir)
+
+    def stop(self, signum: int = signal.SIGTERM) -> int:
+        """Close the router session (``signum`` is for the same call as `Router.stop`); 0 once closed."""
+        if not self.router.is_closed():
+            self.router.close()
+        return 0
+
+
+def open_world_router(run: str, creds_dir: Path, agents: int = 2, *extra: str, port: int | None = None) -> WorldRouter:
+    """Open the world's router session in this process, as `swarm world serve --listen` does (flags as for
+    `swarm router`: --gateways, --central)."""
+    unknown = set(extra) - {"--gateways", "--central"}
+    if unknown:
+        raise ValueError(f"unknown router flags {sorted(unknown)}")
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    cfg = RouterConfig(run=run, agents=agents, creds_dir=creds_dir, listen=(endpoint,),
+                       gateways="--gateways" in extra, central="--central" in extra)
+    session, roles = open_router(cfg)
+    return WorldRouter(run, endpoint, creds_dir, session, ready_line("world", cfg, roles))
 
 
 class Listener:

@@ -1,4 +1,7 @@
-"""The real `swarm router` between real client sessions: what each role receives and what is denied.
+"""The real router between real client sessions: what each role receives and what is denied.
+
+Each test runs twice (see conftest.py): against a `swarm router` subprocess, whose "world" is one more
+client, and against the world's own router session (one hop), whose "world" is the router itself.
 
 How "receives nothing" is proven: a denied subscriber (a Probe) shares its session (one TCP link, one
 FIFO per priority) with an allowed listener. After the forbidden samples, the same publisher sends two
@@ -39,6 +42,7 @@ from swarm.fabric.keyspace import (
 from tests.fabric.router_harness import (
     OUTBOUND,
     WAIT_S,
+    WorldRouter,
     flush,
     launch_router,
     outbound_publisher,
@@ -60,7 +64,7 @@ def test_world_and_agent_exchange_observations_and_actions(start_router):
     router = start_router(2)
     run = router.run
     assert router.ready_line.split()[1:] == [
-        "swarm",
+        "world" if isinstance(router, WorldRouter) else "swarm",
         "router",
         f"run={run}",
         f"listen={router.endpoint}",
@@ -321,13 +325,13 @@ def test_central_sees_every_uav_only_when_enabled(start_router):
         pass
 
 
-def test_router_exits_0_on_sigint(start_router):
-    router = start_router(1)
+def test_router_exits_0_on_sigint(start_router_process):
+    router = start_router_process(1)
     assert router.stop(signal.SIGINT) == 0
 
 
-def test_router_reports_a_busy_port(start_router, tmp_path):
-    router = start_router(1)
+def test_router_reports_a_busy_port(start_router_process, tmp_path):
+    router = start_router_process(1)
     port = int(router.endpoint.rsplit(":", 1)[1])
     with pytest.raises(RuntimeError, match="cannot start the router"):
         launch_router("t1", tmp_path / "other", 1, port=port)
