@@ -220,10 +220,12 @@ class Policy:
             self._writer.flush()
 
     def close(self) -> None:
-        """Write the final checkpoint and stop the writer thread."""
+        """Write the final checkpoint and stop the writer thread (and a pipelined learner's update thread)."""
         self.save(wait=True)
         if self._writer is not None:
             self._writer.close()
+        if self.learner is not None:
+            self.learner.close()
 
 
 def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:

@@ -110,6 +110,12 @@ class TrainConfig:
     drawn apart for a frame and its successor). Acting always sees the frame as it is."""
     augment_pad: int = 4
     """Largest shift, in pixels, of ``augment = "shift"``."""
+    update_lag: int = 0
+    """Pipelined learning when >= 1: each learner's gradient updates run on its own thread while the world
+    steps and the other UAVs act, and the weights an update leaves take effect ``update_lag`` steps later
+    than they would inline (the update due after the action of step t acts from step t + 1 + update_lag on).
+    The lag counts world steps, not time, so a run stays deterministic whatever the timing. 0: every update
+    runs inline before the next action (the paper's schedule)."""
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
@@ -198,6 +204,7 @@ _INT_RANGES = (
     ("num_atoms", 2, 1001),
     ("torch_threads", 1, 256),
     ("augment_pad", 0, 16),
+    ("update_lag", 0, 1000),
 )
 
 # (field, low, high, low bound excluded)

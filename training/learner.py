@@ -10,6 +10,13 @@ updates and target copies those steps were due, in order, so every learner updat
 ``train_every`` environment steps whether its UAV flies or not. A shared learner (SP) counts each
 environment step once, however many UAVs it acts for.
 
+Pipelining (``update_lag`` >= 1): the updates due after an action are sampled from the replay at once, on
+the caller's thread and with the learner's generator (so every draw happens in the same order as inline),
+and computed on the learner's ``UpdateWorker`` thread, in order, while the world steps. Acting uses a copy
+of the online network published after each update: the action of world step s uses the copy left by the
+last update of tick s - update_lag or earlier, and waits for that update if it is still running. Which
+weights act at which step is thus fixed by the steps, not by the timing.
+
 Losses:
 
 - ``dqn`` and ``duel``: Huber loss between Q(s, a) and R + gamma^k max_a' Q_target(s', a').
@@ -20,7 +27,10 @@ Losses:
 
 from __future__ import annotations
 
+import copy
 import json
+import threading
+from collections import deque
 
 import numpy as np
 import torch
@@ -71,6 +81,8 @@ class Learner:
         self.last_loss = float("nan")
         self._replay_ready = False
         self.streams = [UavStream(self, index) for index in range(num_streams)]
+        self.worker = UpdateWorker(self) if config.update_lag else None
+        """Runs the updates of a pipelined learner (``update_lag`` >= 1); None: updates run inline."""
 
     def _network(self) -> QNetwork:
         c = self.config
@@ -84,27 +96,47 @@ class Learner:
         c = self.config
         return linear_epsilon(env_step, c.epsilon_start, c.epsilon_final, c.epsilon_decay_steps)
 
-    def greedy_action(self, frame: np.ndarray) -> int:
-        """argmax_a Q(frame, a) of the online network."""
+    def greedy_action(self, frame: np.ndarray, network: QNetwork | None = None) -> int:
+        """argmax_a Q(frame, a) of ``network`` (default: the online network)."""
         with torch.no_grad():
-            q = self.online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+            q = (network or self.online).q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
         return int(q.argmax(dim=1).item())
+
+    def acting_network(self, env_step: int) -> QNetwork:
+        """The network that acts at world step ``env_step``: the online one, or a pipelined learner's copy."""
+        if self.worker is None:
+            return self.online
+        network, loss = self.worker.acting(env_step - self.config.update_lag)
+        if loss is not None:
+            self.last_loss = loss
+        return network
 
     def explore_or_exploit(self, frame: np.ndarray, env_step: int) -> int:
         """An epsilon-greedy action at ``env_step``; one uniform draw always, a second only when exploring."""
         if self.rng.random() < self.epsilon_at(max(env_step, self.clock)):
             return int(self.rng.integers(N_ACTIONS))
-        return self.greedy_action(frame)
+        return self.greedy_action(frame, self.acting_network(env_step))
 
     def advance_clock(self, env_steps_done: int) -> None:
-        """Run the updates and target copies due up to ``env_steps_done`` environment steps, in order."""
+        """Run (or, pipelined, start) the updates and target copies due up to ``env_steps_done`` steps, in order."""
         c = self.config
         for tick in range(self.clock + 1, env_steps_done + 1):
+            batch = None
             if tick >= c.learning_starts and tick % c.train_every == 0 and self._replay_can_sample():
-                self.last_loss = self.update(self.replay.sample(c.batch_size, self.rng))
-            if tick % c.target_update_every == 0:
-                self.target.load_state_dict(self.online.state_dict())
+                batch = self.replay.sample(c.batch_size, self.rng)
+            copy_target = tick % c.target_update_every == 0
+            if self.worker is not None:
+                if batch is not None or copy_target:
+                    self.worker.submit(tick, batch, copy_target)
+                    self.updates += batch is not None
+            else:
+                if batch is not None:
+                    self.last_loss = self.update(batch)
+                if copy_target:
+                    self.target.load_state_dict(self.online.state_dict())
         self.clock = max(self.clock, env_steps_done)
+        if self.worker is not None:  # this step's actions are out (a shared learner's other UAVs act at clock - 1)
+            self.worker.advance_floor(self.clock - 1 - c.update_lag)
 
     def _replay_can_sample(self) -> bool:
         # A full scan, but only until the replay first holds a complete transition: it always will after.
@@ -112,7 +144,13 @@ class Learner:
         return self._replay_ready
 
     def update(self, batch: Batch) -> float:
-        """One gradient step on ``batch``; returns the loss."""
+        """One gradient step on ``batch``, counted; returns the loss."""
+        loss = self.gradient_step(batch)
+        self.updates += 1
+        return loss
+
+    def gradient_step(self, batch: Batch) -> float:
+        """One gradient step of the online network on ``batch`` (random shifts drawn here); returns the loss."""
         if self.config.augment == "shift":
             frames = torch.from_numpy(random_shift(batch.frames, self.config.augment_pad, self.augment_rng))
             next_frames = torch.from_numpy(random_shift(batch.next_frames, self.config.augment_pad, self.augment_rng))
@@ -137,13 +175,20 @@ class Learner:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-        self.updates += 1
         return float(loss.item())
 
     def state_dict(self) -> dict:
-        """Everything needed to continue exactly, except the replay's frames (see training.checkpoint)."""
+        """Everything needed to continue exactly, except the replay's frames (see training.checkpoint).
+
+        A pipelined learner first finishes the updates it has started, and adds the acting copies that later
+        steps will still act with.
+        """
+        extra = {}
+        if self.worker is not None:
+            self.worker.drain()
+            extra["acting"] = self.worker.acting_state(self.clock - self.config.update_lag)
         replay = self.replay.state_dict()
-        return {
+        return extra | {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
             "algo": self.config.algo,
@@ -164,6 +209,8 @@ class Learner:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        if self.worker is not None:
+            self.worker.drain()
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -179,6 +226,157 @@ class Learner:
         replay = json.loads(state["replay_scalars"])
         replay.update({k: v.numpy() for k, v in state["replay_arrays"].items()})
         self.replay.load_state_dict(replay)
+        if self.worker is not None:
+            self.worker.restore(state.get("acting"), self.clock)
+
+    def close(self) -> None:
+        """Finish the updates started and stop the update thread (a pipelined learner); idempotent."""
+        if self.worker is not None:
+            self.worker.close()
+
+
+class UpdateWorker:
+    """The update thread of a pipelined learner, and the acting copies of the online network it publishes.
+
+    Jobs (an update's batch and whether the target network is copied after it) run one at a time in the order
+    submitted, so the online network, the target network, the optimiser and the augmentation generator go
+    through exactly the states they would inline. After each update the online weights are copied into a
+    spare acting network, published with the update's tick; ``acting(tick)`` returns the copy of the last
+    update at ``tick`` or before, waiting for it if needed. A copy is reused only once a later one acts, so
+    the thread never writes a network that may be acting.
+    """
+
+    def __init__(self, learner: Learner) -> None:
+        self.learner = learner
+        self._lock = threading.Condition()
+        self._jobs: deque[tuple[int, Batch | None, bool]] = deque()
+        self._busy = False
+        self._running_tick = -1
+        self._floor = -1
+        """No step will act with an update older than this tick: older copies but the last can be reused."""
+        self._closed = False
+        self._error: BaseException | None = None
+        self._spare: list[QNetwork] = []
+        self._published: deque[tuple[int, QNetwork, float | None]] = deque([(-1, self._copy_of_online(), None)])
+        """(tick, acting copy, loss) of each update since the one acting now, oldest first."""
+        self._thread = threading.Thread(target=self._run, name=f"learner-{learner.seed}-updates", daemon=True)
+        self._thread.start()
+
+    def submit(self, tick: int, batch: Batch | None, copy_target: bool) -> None:
+        with self._lock:
+            self._raise()
+            if self._closed:
+                raise RuntimeError("the learner's update thread is closed")
+            self._jobs.append((tick, batch, copy_target))
+            self._lock.notify_all()
+
+    def acting(self, tick: int) -> tuple[QNetwork, float | None]:
+        """The acting copy left by the last update at ``tick`` or before, and that update's loss (None: none)."""
+        with self._lock:
+            while self._pending_through(tick):
+                self._raise()
+                self._lock.wait()
+            self._raise()
+            self._floor = max(self._floor, tick)
+            self._prune()
+            _, network, loss = self._published[0]
+            return network, loss
+
+    def advance_floor(self, tick: int) -> None:
+        """No later step acts with an update older than ``tick``; call only once no acting copy is in use."""
+        with self._lock:
+            self._floor = max(self._floor, tick)
+            self._prune()
+
+    def _prune(self) -> None:
+        while len(self._published) > 1 and self._published[1][0] <= self._floor:
+            self._spare.append(self._published.popleft()[1])
+
+    def drain(self) -> None:
+        """Wait until every submitted job has run."""
+        with self._lock:
+            while self._jobs or self._busy:
+                self._raise()
+                self._lock.wait()
+            self._raise()
+
+    def acting_state(self, tick: int) -> list[dict]:
+        """The acting copies steps from ``tick`` on will use (call after ``drain``), for a checkpoint."""
+        with self._lock:
+            keep = [entry for entry in self._published if entry[0] > tick]
+            older = [entry for entry in self._published if entry[0] <= tick]
+            if older:
+                keep.insert(0, older[-1])
+            return [{"tick": t, "loss": loss, "online": net.state_dict()} for t, net, loss in keep]
+
+    def restore(self, saved: list[dict] | None, clock: int) -> None:
+        """Acting copies from a checkpoint; without any (an inline learner's), the online network acts from now."""
+        with self._lock:
+            self._spare.extend(net for _, net, _ in self._published)
+            self._published.clear()
+            if not saved:
+                self._published.append((-1, self._copy_of_online(), None))
+                return
+            for entry in saved:
+                network = self._spare.pop() if self._spare else copy.deepcopy(self.learner.online)
+                network.load_state_dict(entry["online"])
+                loss = entry["loss"]
+                self._published.append((int(entry["tick"]), network, None if loss is None else float(loss)))
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._lock.notify_all()
+        self._thread.join()
+
+    def _pending_through(self, tick: int) -> bool:
+        return bool(self._jobs and self._jobs[0][0] <= tick) or (self._busy and self._running_tick <= tick)
+
+    def _copy_of_online(self) -> QNetwork:
+        network = copy.deepcopy(self.learner.online)
+        network.requires_grad_(False)
+        return network
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise RuntimeError(f"the learner's update thread failed: {self._error!r}") from self._error
+
+    def _run(self) -> None:
+        learner = self.learner
+        while True:
+            with self._lock:
+                while not self._jobs and not self._closed:
+                    self._lock.wait()
+                if not self._jobs:
+                    return
+                tick, batch, copy_target = self._jobs.popleft()
+                self._busy, self._running_tick = True, tick
+                network = self._spare.pop() if self._spare else None
+            try:
+                loss = None
+                if batch is not None:
+                    loss = learner.gradient_step(batch)
+                    if network is None:
+                        network = self._copy_of_online()
+                    else:
+                        with torch.no_grad():
+                            for mine, theirs in zip(network.parameters(), learner.online.parameters(), strict=True):
+                                mine.copy_(theirs)
+                if copy_target:
+                    learner.target.load_state_dict(learner.online.state_dict())
+            except BaseException as exc:  # handed to the thread that waits next
+                with self._lock:
+                    self._error, self._busy = exc, False
+                    self._lock.notify_all()
+                return
+            with self._lock:
+                if batch is not None:
+                    self._published.append((tick, network, loss))
+                    self._prune()
+                elif network is not None:
+                    self._spare.append(network)
+                self._busy = False
+                self._lock.notify_all()
 
 
 def random_shift(packed: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:

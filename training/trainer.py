@@ -13,6 +13,9 @@ Run folder::
     snapshots/<step>/   learner_<i>.pt kept every ``snapshot_every`` steps (for curves over a run), if asked
     replay/learner_<i>/ compressed replay frame segments (training.checkpoint)
 
+Pipelined learners (``update_lag`` >= 1) update on their own threads while the world steps, which it then
+does in a child process (``world.remote``); the run is as deterministic as an inline one.
+
 Resuming: a checkpoint may fall inside an episode. The world is not saved; episode k always starts from
 ``reset(seed=episode_seed(run seed, k))`` and the checkpoint keeps the actions taken since, so a resumed run
 resets with that seed and replays those actions, which brings the world back to the same state (the
@@ -101,7 +104,8 @@ class Trainer:
         """Steps between kept copies of the learners (``snapshots/<step>/learner_<i>.pt``); 0: none."""
         self.config = config
         self.run_dir = Path(run_dir)
-        self.env = env if env is not None else make_env(config.scenario)
+        self.env = env if env is not None else _world(config)
+        self._owns_env = env is None
         self.agents = list(self.env.possible_agents)
         self.learners = build_learners(config, len(self.agents))
         self.streams = dict(zip(self.agents, uav_streams(self.learners), strict=True))
@@ -179,6 +183,13 @@ class Trainer:
         if count and not self.env.agents:
             self.window.add(self.tally)
             self.recent.append((self.tally.success, sum(self.tally.rewards.values())))
+
+    def close(self) -> None:
+        """Stop the learners' update threads and close the world this trainer made (not one it was given)."""
+        for learner in self.learners:
+            learner.close()
+        if self._owns_env:
+            self.env.close()
 
     # --- figures -------------------------------------------------------------------------------------
 
@@ -305,4 +316,18 @@ def train(
     config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: bool = True, snapshot_every: int = 0
 ) -> dict:
     """Train a new run into ``run_dir`` (or continue the one there with ``resume``); returns a summary."""
-    return Trainer(config, run_dir, resume=resume, snapshot_every=snapshot_every).run(progress=progress)
+    trainer = Trainer(config, run_dir, resume=resume, snapshot_every=snapshot_every)
+    try:
+        return trainer.run(progress=progress)
+    finally:
+        trainer.close()
+
+
+def _world(config: TrainConfig) -> Any:
+    """The scenario's world: in this process, or, for pipelined learners, in a child process (``world.remote``),
+    so that its rendering does not hold the interpreter lock that the update threads need."""
+    if config.update_lag:
+        from world.remote import RemoteEnv
+
+        return RemoteEnv(config.scenario)
+    return make_env(config.scenario)

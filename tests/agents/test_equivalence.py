@@ -50,19 +50,23 @@ def normalise(record: dict) -> dict:
     return json.loads(json.dumps(record, sort_keys=True))
 
 
-@pytest.mark.parametrize(("policy", "steps"), [("ip", STEPS), ("sp", STEPS // 2)])
-def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps):
-    """IP: three agent processes, one learner each. SP: one central agent process acting for all three."""
+@pytest.mark.parametrize(("policy", "steps", "lag"), [("ip", STEPS, 0), ("sp", STEPS // 2, 0), ("ip", STEPS, 2)])
+def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps, lag):
+    """IP: three agent processes, one learner each. SP: one central agent process acting for all three.
+    With ``lag``, the learners are pipelined (their updates on threads, acting ``lag`` steps later) in both."""
+    learner = LEARNER | ({"update_lag": lag} if lag else {})
     env = RecordingEnv(make_env("s1"))
-    config = make_config("c51-duel", "cpu", scenario="s1", seed=3, steps=steps, policy=policy, **LEARNER)
-    Trainer(config, tmp_path / "in_process", env=env).run(progress=False)
+    config = make_config("c51-duel", "cpu", scenario="s1", seed=3, steps=steps, policy=policy, **learner)
+    trainer = Trainer(config, tmp_path / "in_process", env=env)
+    trainer.run(progress=False)
+    trainer.close()
     env.close()
     assert len(env.trace) == steps
 
     trace = tmp_path / "trace.jsonl"
     launch = LaunchConfig(
         scenario="s1", agents=3, mode="train", steps=steps, seed=3, run="equiv", out=tmp_path / "zenoh", policy=policy,
-        train_overrides=LEARNER, trace=trace, lockstep_timeout_s=60.0, restart_agents=False,
+        train_overrides=learner, trace=trace, lockstep_timeout_s=60.0, restart_agents=False,
     )
     summary = Launcher(launch, say=lambda line: None, progress=False).run()
     over_zenoh = [json.loads(line) for line in trace.read_text().splitlines()]
