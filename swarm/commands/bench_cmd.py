@@ -14,6 +14,7 @@ BENCHES = {
     "record": "bench.record",
     "chaos": "bench.chaos",
     "view": "bench.view",
+    "train": "bench.train",
 }
 
 

@@ -1,4 +1,5 @@
-"""`swarm launch`: the router, the world and N agents as separate processes, supervised and stopped cleanly."""
+"""`swarm launch`: the world (the run's router), N agents and the others as separate processes, supervised and
+stopped cleanly."""
 
 from __future__ import annotations
 
@@ -14,10 +15,15 @@ RUNS = Path("runs")
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "launch",
-        help="start the router, the world and N agents as separate processes; supervise; stop them at the end",
+        help="start the world (the run's router), N agents and the others as processes; supervise; stop them",
         description=(
-            "Start a Zenoh router with per-role access control, the world server, and one agent process per UAV "
-            "(or one central agent with --policy sp), each as its own OS process. Shows one progress line fed by "
+            "Start the world server, which runs the run's Zenoh router itself (per-role user/password "
+            "authentication and access control, as `swarm router`), and one agent process per UAV (or one central "
+            "agent with --policy sp), each as its own OS process; the agents, the recorder, the viewer and the "
+            "gateways connect to the world as clients with their own credentials, so every frame and action "
+            "crosses one hop and each role still reaches only its own keys. With --router a separate `swarm "
+            "router` process runs instead and the world is one more client of it (two hops, as when the router "
+            "must live on another host). Shows one progress line fed by "
             "the world's status, restarts an agent that dies from its last checkpoint, and stops every process "
             "it started at the end of the run or on Ctrl-C. Each launch writes to a new folder, "
             "runs/RUN-YYYYmmdd-HHMMSS (UTC), with runs/latest pointing at it, unless --out names one; an --out "
@@ -41,6 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="learner preset")
     parser.add_argument("--steps", type=int, default=None, help="world steps (train default: the preset's)")
     parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes")
+    parser.add_argument("--update-lag", type=int, default=None, metavar="K",
+                        help="train mode: pipelined learners, each updating on its own thread while the world "
+                        "steps, an update's weights acting K steps later (deterministic); default 0: inline")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run", default="swarm", help="run name: key prefix")
     parser.add_argument("--out", type=Path, default=None,
@@ -51,6 +60,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="fly mode: folder with uav<i>.pt (default: the policies shipped for the scenario)")
     parser.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--listen", default=None, help="router endpoint for other hosts, e.g. tcp/0.0.0.0:7447")
+    parser.add_argument("--router", action="store_true",
+                        help="run a separate swarm router process that the world joins as a client (two hops); "
+                        "default: the world process is the router (one hop), with the same access control")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
@@ -131,6 +143,7 @@ def _launch(args: argparse.Namespace) -> int:
         policy_dir=args.policy_dir,
         port=args.port,
         listen=args.listen,
+        router=args.router,
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=rate,
         checkpoint_every=args.checkpoint_every,
@@ -142,6 +155,7 @@ def _launch(args: argparse.Namespace) -> int:
         target_sysid=target_sysid,
         overwrite=args.overwrite,
         latest=latest,
+        train_overrides={} if args.update_lag is None else {"update_lag": args.update_lag},
     )
     launcher = Launcher(cfg, say=tqdm.write)
     install_stop_handlers(launcher.stop)

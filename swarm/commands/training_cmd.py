@@ -29,6 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--seed", type=int, help="run seed; learner i uses seed + i (default 0)")
     train.add_argument("--log-every", type=int, help="steps between metrics rows and checkpoints (default 5000)")
     train.add_argument("--config", type=Path, help="TOML file of config fields, applied over the preset")
+    train.add_argument("--update-lag", type=int, metavar="K",
+                       help="pipelined learners: each updates on its own thread while the world steps in a child "
+                       "process, an update's weights acting K steps later than inline (deterministic); "
+                       "default 0: updates inline, the paper's schedule")
     train.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in this folder")
     train.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                        help="keep the learners every N steps under RUN/snapshots/<step>/ (a multiple of "
@@ -130,6 +134,7 @@ def _train(args: argparse.Namespace) -> int:
         "preset": args.preset,
         "seed": args.seed,
         "log_every": args.log_every,
+        "update_lag": args.update_lag,
     }
     given = {key: value for key, value in chosen.items() if value is not None}
     if args.resume is not None:
