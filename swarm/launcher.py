@@ -1,6 +1,9 @@
-"""`swarm launch`: the router, the world and N agents as separate OS processes, supervised.
+"""`swarm launch`: the world, its router and N agents as separate OS processes, supervised.
 
-The launcher shows one progress line fed by the world's status (it listens as the read-only recorder
+By default the world process is the run's Zenoh router (one hop: each frame goes from the world straight
+to its agent; every other process connects to the world as an authenticated client under the run's access
+control); with ``router=True`` a separate `swarm router` process sits between them all (two hops). The
+launcher shows one progress line fed by the world's status (it listens as the read-only recorder
 role), restarts an agent that dies (it resumes from its own checkpoint and rejoins), and stops every
 process it started, by PID, at the end of the run or on Ctrl-C.
 """
@@ -24,6 +27,10 @@ from swarm.processes import Child
 POLICIES = ("ip", "sp")
 GATEWAY_LAND_TIMEOUT_S = 60.0
 """Longest a HITL gateway waits for its vehicle to land and disarm when the session ends."""
+WORLD_ROUTER_WAIT_S = 900.0
+"""One hop: the world starts first and waits this long at most for the processes started after it."""
+WORLD_ROUTER_LINGER_S = 600.0
+"""One hop: the world's router serves this long at most after the run; the launcher stops it sooner, last."""
 MODES = ("train", "fly")
 
 
@@ -57,9 +64,12 @@ class LaunchConfig:
     """Fly mode: folder with uav<i>.pt (exported policies or learner checkpoints) for each UAV, or central.pt
     with --policy sp; None: the policies shipped for the scenario (agents/policies)."""
     port: int | None = None
-    """Router port on 127.0.0.1; None picks a free one."""
+    """Router port on 127.0.0.1 (the world's, or the separate router's); None picks a free one."""
     listen: str | None = None
     """Router listen endpoint (e.g. tcp/0.0.0.0:7447 for other hosts); overrides port."""
+    router: bool = False
+    """Run a separate `swarm router` process that the world joins as a client (two hops); False: the world
+    process is the router (one hop), with the same credentials and access control."""
     lockstep_timeout_s: float = 5.0
     """Longest wait of the world for one agent's action."""
     rate_hz: float | None = None
@@ -350,13 +360,21 @@ class Launcher:
             cfg.scenario,
             "--seed",
             str(cfg.seed),
-            "--connect",
-            self.connect,
             "--creds-dir",
             str(self.creds),
             "--lockstep-timeout-s",
             str(cfg.lockstep_timeout_s),
         ]
+        if cfg.router:
+            args += ["--connect", self.connect]
+        else:
+            # The router of the run: started first, it waits for the others, and serves them until stopped last.
+            args += ["--listen", self.endpoint, "--wait-agents-s", f"{WORLD_ROUTER_WAIT_S:g}",
+                     "--linger-s", f"{WORLD_ROUTER_LINGER_S:g}"]
+            if cfg.policy == "sp":
+                args.append("--central")
+            if cfg.hitl:
+                args.append("--gateways")
         if steps is not None:
             args += ["--steps", str(steps)]
         if cfg.episodes is not None:
@@ -410,31 +428,17 @@ class Launcher:
         train_toml, steps = self._train_config()
         started = time.monotonic()
         try:
-            router = self._start(self._router(), 30.0)
-            self.say(f"router (pid {router.pid}): {router.ready_line}")
+            # The run's router first: a separate one, or the world itself (which then waits for the others).
+            hub = self._start(self._router(), 30.0) if self.cfg.router else self._start(self._world(steps), 60.0)
+            self.say(f"{hub.name} (pid {hub.pid}): {hub.ready_line}")
             if self.cfg.record is not None:
                 recorder = self._start(self._recorder(), 60.0)
                 self.say(f"recorder (pid {recorder.pid}): {recorder.ready_line}")
             if self.cfg.view is not None:
                 viewer = self._start(self._viewer(), 60.0)
                 self.say(f"viewer (pid {viewer.pid}): {viewer.ready_line}")
-            for uav in uavs:
-                agent = self._start(self._agent(uav, train_toml), 60.0)
-                self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
-            if self.cfg.hitl:
-                # Last before the world, and all at once: a gateway in the air without actions lands after its
-                # land_after_s, so the vehicles take off only once everything but the world is up.
-                vehicles = self._vehicles()
-                for group in ([c for c in vehicles if c.name.startswith("px4-")],
-                              [c for c in vehicles if c.name.startswith("gateway")]):
-                    for child in group:
-                        self.children[child.name] = child
-                        child.start()
-                    for child in group:
-                        child.wait_ready(90.0)
-                        self.say(f"{child.name} (pid {child.pid}): {child.ready_line}")
             self._steps_limit = steps
-            self._watch(lambda: self._start(self._world(steps), 60.0))
+            self._watch(lambda: self._start_agents_and_world(uavs, train_toml, steps))
         finally:
             self._stop_all()
         outcomes = [o for e in self.episodes for o in e.get("outcomes", {}).values()]
@@ -478,6 +482,29 @@ class Launcher:
             "undrawn": inspection.undrawn,
         }
 
+    def _start_agents_and_world(self, uavs: list[int | None], train_toml: Path | None, steps: int | None) -> Child:
+        """The agents, the HITL vehicles, then the world (already started when it is the router); the world."""
+        for uav in uavs:
+            agent = self._start(self._agent(uav, train_toml), 60.0)
+            self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
+        if self.cfg.hitl:
+            # Last before the world steps, and all at once: a gateway in the air without actions lands after its
+            # land_after_s, so the vehicles take off only once everything but the world is up.
+            vehicles = self._vehicles()
+            for group in ([c for c in vehicles if c.name.startswith("px4-")],
+                          [c for c in vehicles if c.name.startswith("gateway")]):
+                for child in group:
+                    self.children[child.name] = child
+                    child.start()
+                for child in group:
+                    child.wait_ready(90.0)
+                    self.say(f"{child.name} (pid {child.pid}): {child.ready_line}")
+        if not self.cfg.router:
+            return self.children["world"]
+        world = self._start(self._world(steps), 60.0)
+        self.say(f"world (pid {world.pid}): {world.ready_line}")
+        return world
+
     def _start(self, child: Child, ready_s: float) -> Child:
         self.children[child.name] = child
         child.start()
@@ -485,7 +512,8 @@ class Launcher:
         return child
 
     def _watch(self, start_world: Callable[[], Child]) -> None:
-        """Listen to the world's status and events (as the read-only recorder role), then start it and supervise.
+        """Listen to the world's status and events (as the read-only recorder role), then start the agents and the
+        world (which steps once they are all there) and supervise.
 
         The subscriptions come first, so that not even the first episode's end is missed.
         """
@@ -497,9 +525,7 @@ class Launcher:
                 session.declare_subscriber(keyspace.world_key(self.cfg.run, "events"), self._on_json(codec)),
             ]
             try:
-                world = start_world()
-                self.say(f"world (pid {world.pid}): {world.ready_line}")
-                self._supervise(world)
+                self._supervise(start_world())
             finally:
                 for sub in subs:
                     sub.undeclare()
@@ -526,7 +552,7 @@ class Launcher:
         bar = tqdm(total=total, unit=unit, dynamic_ncols=True, leave=True, disable=not self.progress, mininterval=0.5)
         try:
             while not self._stop.wait(0.2):
-                if not world.alive():
+                if not world.alive() or run_over(world):
                     break
                 recorder = self.children.get("recorder")
                 if recorder is not None and self.recorder_exit is None and not recorder.alive():
@@ -567,19 +593,36 @@ class Launcher:
         last = ("world", "recorder", "viewer", "router")
         gateways = [n for n in self.children if n.startswith("gateway")]
         emulators = [n for n in self.children if n.startswith("px4-")]
-        first = ["world"] + [n for n in self.children if n not in (*last, *gateways, *emulators)]
+        first = [n for n in self.children if n not in (*last, *gateways, *emulators)]
+        hub = "router" if self.cfg.router else "world"
+        if self.cfg.router:
+            first.insert(0, "world")
+        elif "world" in self.children:
+            self._end_run(self.children["world"])  # it stops stepping, and routes on for the others' last words
         for name in first:
             child = self.children.get(name)
             if child is not None:
                 child.stop()
         self._land_vehicles(gateways)
-        for name in [*emulators, "recorder", "viewer", "router"]:
+        for name in [*emulators, "recorder", "viewer", hub]:
             child = self.children.get(name)
             if child is not None:
                 child.stop()
         for name in [*gateways, *emulators]:
             self.vehicles_at_end[name] = _last_word(self.children[name], name)
 
+
+    def _end_run(self, world: Child) -> None:
+        """One hop: end the world's run (one SIGINT) but keep its router up; a world that does not end it in time is
+        stopped altogether."""
+        if not world.alive() or run_over(world):
+            return
+        world.signal(signal.SIGINT)
+        deadline = time.monotonic() + self.cfg.lockstep_timeout_s + 15.0
+        while world.alive() and not run_over(world) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if world.alive() and not run_over(world):
+            world.stop()
 
     def _land_vehicles(self, gateways: list[str]) -> None:
         """One SIGINT to every gateway at once (each lands its vehicle and waits for the disarm), then wait for them
@@ -603,6 +646,11 @@ class Launcher:
             if child.alive():
                 self.say(f"{child.name} still running after the landing time: stopping it")
             child.stop(timeout_s=3.0)
+
+
+def run_over(world: Child) -> bool:
+    """Whether the world printed its summary (``world: N steps, ...``): its run is over, its router may serve on."""
+    return any(line.startswith("world: ") and " steps, " in line for line in list(world.tail))
 
 
 def _last_word(child: Child, name: str, wait_s: float = 2.0) -> str:

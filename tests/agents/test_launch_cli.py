@@ -9,6 +9,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 
 def pids_in(text: str) -> list[int]:
     return [int(p) for p in re.findall(r"\(pid (\d+)\)", text)]
@@ -30,32 +32,46 @@ def launch(tmp_path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def test_launch_trains_to_the_end_and_stops_everything(tmp_path):
-    process = launch(tmp_path, "--steps", "150")
+# One hop (default): the world is the router; --router: a separate router process the world joins.
+HOPS = pytest.mark.parametrize(
+    ("flags", "processes"),
+    [((), ["world", "uav0"]), (("--router",), ["router", "uav0", "world"])],
+    ids=["one-hop", "separate-router"],
+)
+
+
+def names_in(text: str) -> list[str]:
+    return re.findall(r"^(\w+) \(pid \d+\)", text, flags=re.MULTILINE)
+
+
+@HOPS
+def test_launch_trains_to_the_end_and_stops_everything(tmp_path, flags, processes):
+    process = launch(tmp_path, "--steps", "150", *flags)
     out, _ = process.communicate(timeout=180)
     assert process.returncode == 0, out
     pids = pids_in(out)
-    assert len(pids) == 3  # router, world, one agent
+    assert names_in(out) == processes  # in the order they started
     assert all(gone(pid) for pid in pids)
     assert re.search(r"launch: \d+ episodes", out)
     assert (tmp_path / "run" / "agents" / "uav0" / "learner.pt").exists()  # the agent checkpointed on its way out
 
 
-def test_ctrl_c_stops_every_process_and_exits_0(tmp_path):
-    process = launch(tmp_path, "--steps", "1000000")
+@HOPS
+def test_ctrl_c_stops_every_process_and_exits_0(tmp_path, flags, processes):
+    process = launch(tmp_path, "--steps", "1000000", *flags)
     lines = []
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         line = process.stdout.readline()
         lines.append(line)
-        if line.startswith("world (pid"):
+        if line.startswith(f"{processes[-1]} (pid"):
             break
     process.send_signal(signal.SIGINT)
     out, _ = process.communicate(timeout=60)
     text = "".join(lines) + out
     assert process.returncode == 0, text
     pids = pids_in(text)
-    assert len(pids) == 3 and all(gone(pid) for pid in pids)
+    assert len(pids) == len(processes) and all(gone(pid) for pid in pids)
 
 
 def test_agent_count_must_match_the_scenario(tmp_path):
