@@ -1,21 +1,34 @@
-"""Foxglove's well-known message types in their JSON encoding: schemas and builders for what the recorder writes.
+"""Foxglove's well-known message types: schemas and builders for what the recorder writes.
 
-Foxglove recognises a channel by its schema name (``foxglove.RawImage`` ...) with ``jsonschema`` schemas and
-``json`` messages; binary fields are base64 strings. Only the types the recorder uses are here: RawImage,
-CompressedImage, FrameTransform and SceneUpdate (cubes, spheres and cylinders). Times are ``{sec, nsec}``.
+Foxglove recognises a channel by its schema name (``foxglove.RawImage`` ...). Camera frames are written in the
+``protobuf`` encoding (the schemas are foxglove-sdk's FileDescriptorSets), so a frame's pixels go into the message
+as they are, with a few bytes of header; in the ``json`` encoding (``jsonschema`` schemas) a frame's pixels are a
+base64 string, a third longer and slower to build, which the live view still serves. The other types are JSON.
+Only the types the recorder uses are here: RawImage, CompressedImage, FrameTransform and SceneUpdate (cubes,
+spheres and cylinders). JSON times are ``{sec, nsec}``.
+
+Image formats (``IMAGE_FORMATS``), all lossless:
+
+    raw       foxglove.RawImage rgb8          protobuf   the recorder's default
+    png       foxglove.CompressedImage png    protobuf
+    raw-json  foxglove.RawImage rgb8          json       the live view's (a client without protobuf support reads it)
 """
 
 from __future__ import annotations
 
 import base64
 import json
+import struct
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-IMAGE_FORMATS = ("raw", "png")
-"""Camera channel types: 'raw' is foxglove.RawImage rgb8, 'png' is foxglove.CompressedImage png (both lossless)."""
+IMAGE_FORMATS = ("raw", "png", "raw-json")
+"""Camera channel types (see the module's table)."""
+IMAGE_ENCODINGS = {"raw": "protobuf", "png": "protobuf", "raw-json": "json"}
+"""The message encoding of each image format's channel."""
 
 WORLD_FRAME = "world"
 TARGET_FRAME = "target"
@@ -214,11 +227,16 @@ def encode(message: dict[str, Any]) -> bytes:
     return json.dumps(message, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
-def raw_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
-    """A foxglove.RawImage of an RGB uint8 H x W x 3 frame."""
-    height, width, channels = frame.shape
-    if channels != 3 or frame.dtype != np.uint8:
+def _rgb8(frame: np.ndarray) -> tuple[int, int]:
+    """(height, width) of an RGB uint8 H x W x 3 frame; ValueError for any other array."""
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
         raise ValueError(f"expected an RGB uint8 frame, got {frame.dtype} {frame.shape}")
+    return frame.shape[0], frame.shape[1]
+
+
+def raw_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
+    """A foxglove.RawImage of an RGB uint8 H x W x 3 frame, as a JSON object."""
+    height, width = _rgb8(frame)
     return {
         "timestamp": stamp(time_ns),
         "frame_id": frame_id,
@@ -230,38 +248,217 @@ def raw_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
     }
 
 
-def png_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
-    """A foxglove.CompressedImage (lossless png) of an RGB uint8 H x W x 3 frame."""
+def raw_image_json(frame: np.ndarray, frame_id: str, time_ns: int) -> bytes:
+    """``encode(raw_image(...))``, byte for byte, without building the object: the base64 pixels are joined as they
+    are, since they need no JSON escaping."""
+    height, width = _rgb8(frame)
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    head = json.dumps(frame_id)  # the only field that could need escaping
+    return b"".join(
+        (
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{head},"width":{width},"height":{height},'
+            f'"encoding":"rgb8","step":{width * 3},"data":"'.encode(),
+            base64.b64encode(np.ascontiguousarray(frame).data),
+            b'"}',
+        )
+    )
+
+
+def png_bytes(frame: np.ndarray) -> bytes:
+    """A lossless png of an RGB uint8 H x W x 3 frame."""
     import cv2
 
+    _rgb8(frame)
     ok, png = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"opencv could not encode a {frame.shape} frame as png")
+    return png.tobytes()
+
+
+def png_image(frame: np.ndarray, frame_id: str, time_ns: int) -> dict[str, Any]:
+    """A foxglove.CompressedImage (lossless png) of an RGB uint8 H x W x 3 frame, as a JSON object."""
     return {
         "timestamp": stamp(time_ns),
         "frame_id": frame_id,
-        "data": base64.b64encode(png.tobytes()).decode("ascii"),
+        "data": base64.b64encode(png_bytes(frame)).decode("ascii"),
         "format": "png",
     }
 
 
-def decode_image(schema_name: str, data: bytes) -> np.ndarray:
-    """The RGB uint8 frame of a RawImage (rgb8) or CompressedImage message."""
-    message = json.loads(data)
-    pixels = base64.b64decode(message["data"])
-    if schema_name == "foxglove.RawImage":
-        if message["encoding"] != "rgb8":
-            raise ValueError(f"unsupported RawImage encoding {message['encoding']!r}")
-        rows = np.frombuffer(pixels, dtype=np.uint8).reshape(message["height"], message["step"])
-        return rows[:, : message["width"] * 3].reshape(message["height"], message["width"], 3)
-    if schema_name == "foxglove.CompressedImage":
-        import cv2
+# --- protobuf ------------------------------------------------------------------------------------------
+# The wire format of protobuf (proto3), for the two image messages: fields in number order, a field at its
+# default value (0, empty) left out, as protobuf encoders (foxglove-sdk's among them) write them.
 
-        bgr = cv2.imdecode(np.frombuffer(pixels, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"opencv could not decode a {message.get('format')!r} image")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+_VARINT, _FIXED64, _LENGTH, _FIXED32 = 0, 1, 2, 5
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+def _tag(number: int, wire: int) -> bytes:
+    return _varint(number << 3 | wire)
+
+
+def _pb_bytes(number: int, value: bytes | memoryview) -> list[bytes | memoryview]:
+    return [_tag(number, _LENGTH) + _varint(len(value)), value] if len(value) else []
+
+
+def _pb_fixed32(number: int, value: int) -> bytes:
+    return _tag(number, _FIXED32) + struct.pack("<I", value) if value else b""
+
+
+def _pb_timestamp(time_ns: int) -> bytes:
+    """Field 1, a google.protobuf.Timestamp {seconds = 1, nanos = 2}."""
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    body = (_tag(1, _VARINT) + _varint(sec) if sec else b"") + (_tag(2, _VARINT) + _varint(nsec) if nsec else b"")
+    return _tag(1, _LENGTH) + _varint(len(body)) + body
+
+
+def raw_image_protobuf(frame: np.ndarray, frame_id: str, time_ns: int) -> bytes:
+    """A foxglove.RawImage (rgb8) in protobuf: timestamp 1, width 2, height 3, encoding 4, step 5, data 6,
+    frame_id 7. The pixels are copied once, into the message."""
+    height, width = _rgb8(frame)
+    pixels = np.ascontiguousarray(frame).data.cast("B")
+    head = b"".join(
+        (
+            _pb_timestamp(time_ns),
+            _pb_fixed32(2, width),
+            _pb_fixed32(3, height),
+            *_pb_bytes(4, b"rgb8"),
+            _pb_fixed32(5, width * 3),
+        )
+    )
+    return b"".join((head, *_pb_bytes(6, pixels), *_pb_bytes(7, frame_id.encode("utf-8"))))
+
+
+def png_image_protobuf(frame: np.ndarray, frame_id: str, time_ns: int) -> bytes:
+    """A foxglove.CompressedImage (png) in protobuf: timestamp 1, data 2, format 3, frame_id 4."""
+    return b"".join(
+        (
+            _pb_timestamp(time_ns),
+            *_pb_bytes(2, png_bytes(frame)),
+            *_pb_bytes(3, b"png"),
+            *_pb_bytes(4, frame_id.encode("utf-8")),
+        )
+    )
+
+
+def _read_varint(data: memoryview, offset: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if offset >= len(data) or shift > 63:
+            raise ValueError("protobuf message cut short in a varint")
+        byte = data[offset]
+        offset += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, offset
+
+
+def protobuf_fields(data: bytes | memoryview) -> dict[int, int | memoryview]:
+    """The fields of a protobuf message by number (the last of a repeated number): an int for a varint or a fixed
+    field, a view of the bytes for a length-delimited one; ValueError for a message cut short or damaged."""
+    view = memoryview(data).cast("B")
+    fields: dict[int, int | memoryview] = {}
+    offset = 0
+    while offset < len(view):
+        key, offset = _read_varint(view, offset)
+        number, wire = key >> 3, key & 7
+        if wire == _VARINT:
+            fields[number], offset = _read_varint(view, offset)
+        elif wire in (_FIXED32, _FIXED64):
+            size = 4 if wire == _FIXED32 else 8
+            if offset + size > len(view):
+                raise ValueError("protobuf message cut short in a fixed field")
+            fields[number] = int.from_bytes(view[offset : offset + size], "little")
+            offset += size
+        elif wire == _LENGTH:
+            size, offset = _read_varint(view, offset)
+            if offset + size > len(view):
+                raise ValueError("protobuf message cut short in a length-delimited field")
+            fields[number] = view[offset : offset + size]
+            offset += size
+        else:
+            raise ValueError(f"protobuf wire type {wire} is not one an image message uses")
+    return fields
+
+
+# --- reading images back -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Image:
+    """A recorded camera message, decoded: its frame id, its time and its RGB uint8 H x W x 3 pixels."""
+
+    frame_id: str
+    time_ns: int
+    frame: np.ndarray
+
+
+def _rgb8_rows(pixels: bytes | memoryview, encoding: str, width: int, height: int, step: int) -> np.ndarray:
+    if encoding != "rgb8":
+        raise ValueError(f"unsupported RawImage encoding {encoding!r}")
+    if step < width * 3 or len(pixels) != step * height:
+        raise ValueError(f"RawImage of {len(pixels)} bytes is not {height} rows of {step} bytes")
+    rows = np.frombuffer(pixels, dtype=np.uint8).reshape(height, step)
+    return rows[:, : width * 3].reshape(height, width, 3)
+
+
+def _png_pixels(pixels: bytes | memoryview, image_format: str) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(pixels, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"opencv could not decode a {image_format!r} image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_image(schema_name: str, message_encoding: str, data: bytes) -> Image:
+    """A RawImage (rgb8) or CompressedImage message of either encoding (protobuf or json), decoded; ValueError
+    for another schema or encoding, or a message that does not hold an image."""
+    if message_encoding == "protobuf":
+        fields = protobuf_fields(data)
+        stamp_fields = protobuf_fields(fields.get(1, b""))
+        time_ns = int(stamp_fields.get(1, 0)) * 1_000_000_000 + int(stamp_fields.get(2, 0))
+
+        def text(number: int) -> str:
+            return bytes(fields.get(number, b"")).decode("utf-8")
+
+        if schema_name == "foxglove.RawImage":
+            frame = _rgb8_rows(fields.get(6, b""), text(4), int(fields.get(2, 0)), int(fields.get(3, 0)),
+                               int(fields.get(5, 0)))
+            return Image(text(7), time_ns, frame)
+        if schema_name == "foxglove.CompressedImage":
+            return Image(text(4), time_ns, _png_pixels(fields.get(2, b""), text(3)))
+    elif message_encoding == "json":
+        message = json.loads(data)
+        stamp_json = message["timestamp"]
+        time_ns = int(stamp_json["sec"]) * 1_000_000_000 + int(stamp_json["nsec"])
+        pixels = base64.b64decode(message["data"])
+        if schema_name == "foxglove.RawImage":
+            frame = _rgb8_rows(pixels, message["encoding"], message["width"], message["height"], message["step"])
+            return Image(message["frame_id"], time_ns, frame)
+        if schema_name == "foxglove.CompressedImage":
+            return Image(message["frame_id"], time_ns, _png_pixels(pixels, message.get("format", "")))
+    else:
+        raise ValueError(f"{message_encoding!r} is not an image message encoding (protobuf or json)")
     raise ValueError(f"{schema_name!r} is not an image schema")
+
+
+def decode_image(schema_name: str, data: bytes, message_encoding: str = "json") -> np.ndarray:
+    """The RGB uint8 frame of a RawImage (rgb8) or CompressedImage message (see ``read_image``)."""
+    return read_image(schema_name, message_encoding, data).frame
+
+
+IMAGE_BUILDERS = {"raw": raw_image_protobuf, "png": png_image_protobuf, "raw-json": raw_image_json}
+"""The bytes of one camera message of each image format, from (frame, frame id, time in ns)."""
 
 
 def frame_transform(child: str, translation: Sequence[float], time_ns: int) -> dict[str, Any]:

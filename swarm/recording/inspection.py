@@ -15,7 +15,7 @@ from typing import Any
 from swarm.fabric import codec
 from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_header, read_messages
 from swarm.recording.recorder import SequenceTracker
-from swarm.recording.schemas import CODEC_ENCODING, FORMAT_VERSION, MALFORMED_TOPIC, RECORDING_FORMAT, parse_key
+from swarm.recording.schemas import CODEC_ENCODING, MALFORMED_TOPIC, READ_VERSIONS, RECORDING_FORMAT, parse_key
 
 
 def require_recording(path: Path) -> dict[str, str]:
@@ -28,10 +28,10 @@ def require_recording(path: Path) -> dict[str, str]:
             f"{path} is an MCAP file but not a swarm recording (written by {writer!r}, "
             "without the recorder's 'swarm' metadata)"
         )
-    if meta.get("format_version") != str(FORMAT_VERSION):
+    if meta.get("format_version") not in {str(version) for version in READ_VERSIONS}:
         raise ValueError(
             f"{path} is a swarm recording of format version {meta.get('format_version')!r}; "
-            f"this software reads version {FORMAT_VERSION}"
+            f"this software reads versions {', '.join(map(str, READ_VERSIONS))}"
         )
     return meta
 

@@ -5,7 +5,6 @@ file through a ``SessionRecorder`` (see ``swarm.recording.recorder`` for the cha
 from __future__ import annotations
 
 import dataclasses
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -18,6 +17,11 @@ from swarm.recording import foxglove
 from swarm.recording.mcap_io import DEFAULT_CHUNK_INTERVAL_S, DEFAULT_CHUNK_SIZE, McapFileWriter
 from swarm.recording.recorder import RecordingReport, SessionRecorder
 from swarm.recording.schemas import LIBRARY, parse_key
+
+INTAKE_CAPACITY = 4096
+"""Samples each subscription's channel holds for the recorder's thread (some seconds of a run's traffic)."""
+POLL_S = 0.005
+"""How often the recorder's thread takes what the channels hold."""
 
 
 @dataclass(frozen=True)
@@ -33,7 +37,8 @@ class RecorderConfig:
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     """Router endpoints."""
     image_format: str = "raw"
-    """Camera channels: 'raw' (foxglove.RawImage rgb8) or 'png' (foxglove.CompressedImage); both lossless."""
+    """Camera channels: 'raw' (foxglove.RawImage rgb8), 'png' (foxglove.CompressedImage), both in protobuf, or
+    'raw-json' (RawImage in JSON); all lossless."""
     scenario: str | None = None
     """Scenario name or TOML path: the city and UAV count known before the world's world_start event."""
     agents: int | None = None
@@ -64,17 +69,16 @@ class RecorderConfig:
 class Recorder:
     """Subscribes to a whole run and writes it to one MCAP file until ``stop()``; ``run()`` returns the report.
 
-    Zenoh callbacks only queue (key, bytes, receive time); one thread writes, so a slow disk never
-    blocks the router's delivery. The run's wildcard subscription gets the world's keys; the actions
-    and telemetry of each UAV are subscribed to by their exact keys, because the access control shows a
-    restricted publisher only exact subscriptions, and it sends nothing when it sees none.
+    Zenoh queues each subscription's samples in a FIFO channel of ``INTAKE_CAPACITY``; one thread takes what they
+    hold every ``POLL_S`` and writes it (see ``RunTap``), so a slow disk holds up at most the recorder's own link,
+    and the recorder never loses a sample. A message's log time is the router's timestamp of it (its arrival
+    there), or when the recorder took it where it has none.
     """
 
     def __init__(self, cfg: RecorderConfig, announce: Callable[[str], None] = print) -> None:
         self.cfg = cfg
         self.announce = announce
         self._stop = threading.Event()
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
 
     def stop(self) -> None:
         self._stop.set()
@@ -100,26 +104,18 @@ class Recorder:
 
     def _record(self, session: Any, recorder: SessionRecorder) -> None:
         cfg = self.cfg
-        inbox = self._inbox
         prime(recorder, cfg.scenario, cfg.agents)
-        tap = RunTap(session, cfg.run, recorder, inbox.put, lambda sample: time.time_ns())
+        tap = RunTap(session, cfg.run, recorder, None, arrival_ns, capacity=INTAKE_CAPACITY)
         self.announce(f"ready: recorder run={cfg.run} out={cfg.out} image={cfg.image_format}")
         try:
             while not self._stop.is_set():
-                try:
-                    item = inbox.get(timeout=0.1)
-                except queue.Empty:
-                    recorder.writer.tick()
-                    continue
-                tap.handle(item)
+                # A batch per wake-up: what came in during the last POLL_S, not one wake-up per message.
+                tap.drain()
+                recorder.writer.tick()
+                self._stop.wait(POLL_S)
         finally:
             tap.close()
-            # No callback runs after the undeclarations: what is queued is all there is.
-            while True:
-                try:
-                    tap.handle(inbox.get_nowait())
-                except queue.Empty:
-                    break
+            tap.drain()  # what the channels held when the subscriptions were undeclared
 
 
 def prime(recorder: SessionRecorder, scenario: str | None, agents: int | None) -> None:
@@ -132,40 +128,79 @@ def prime(recorder: SessionRecorder, scenario: str | None, agents: int | None) -
         recorder.uavs.update(range(agents))
 
 
+def arrival_ns(sample: Any) -> int:
+    """When the router stamped ``sample`` (its arrival there), else now: a sample's time that does not depend on
+    when a polling reader takes it."""
+    stamp = sample.timestamp
+    if stamp is None:
+        return time.time_ns()
+    return stamp.get_time_as_ntp64().as_nanos()
+
+
 class RunTap:
-    """A run's traffic as the read-only ``recorder`` role receives it, queued by Zenoh's threads, handed to a
-    ``SessionRecorder`` by one thread (``handle``), for the recorder process and the live viewer alike.
+    """A run's traffic as the read-only ``recorder`` role receives it, handed to a ``SessionRecorder`` by one
+    thread, for the recorder process and the live viewer alike.
 
     The run's wildcard subscription brings the world's keys; the actions and telemetry of each UAV the recorder
     knows of are subscribed to by their exact keys, because the access control shows a restricted publisher only
     exact subscriptions (and it sends nothing when it sees none). Their copies on the wildcard are dropped.
-    Samples are clipped in Zenoh's thread (``SessionRecorder.clip``), so a flood of large messages queues no more
-    than each key's cap. Queued items are ``(source, key, payload, time_ns)``; ``clock(sample)`` gives the time.
+
+    Two ways in:
+
+    - ``put`` (the live viewer): Zenoh's callback threads queue ``(source, key, payload, time_ns)`` items with
+      ``put`` and the reading thread hands each to ``handle``. Samples are clipped in the callback
+      (``SessionRecorder.clip``), so a flood of large messages queues no more than each key's cap.
+    - ``capacity`` (the recorder): each subscription has a Zenoh FIFO channel of ``capacity`` samples and the
+      reading thread takes what they hold with ``drain``, a batch at a time. No Python runs in Zenoh's threads
+      and no thread is woken per message; a reader that falls ``capacity`` samples behind holds up its own
+      link (Zenoh waits), it never loses a sample.
+
+    ``clock(sample)`` gives a sample's time.
     """
 
-    def __init__(self, session: Any, run: str, recorder: SessionRecorder, put: Callable[[Any], None],
-                 clock: Callable[[Any], int]) -> None:
+    def __init__(self, session: Any, run: str, recorder: SessionRecorder, put: Callable[[Any], None] | None,
+                 clock: Callable[[Any], int], *, capacity: int | None = None) -> None:
         import zenoh
 
+        if (put is None) == (capacity is None):
+            raise ValueError("give a RunTap either put (callbacks) or capacity (channels drained by drain())")
+        if capacity is not None and (isinstance(capacity, bool) or capacity < 1):
+            raise ValueError(f"capacity={capacity!r} is out of range: an integer >= 1 is allowed")
         self.session, self.run, self.recorder = session, run, recorder
-        self._put, self._clock = put, clock
-
-        def on_token(sample: Any) -> None:
-            put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
-
-        self.subscribers = [session.declare_subscriber(keyspace.run_keyexpr(run), self._intake("run"))]
+        self._put, self._clock, self._capacity = put, clock, capacity
+        self._pulled: list[tuple[str, Any]] = []
+        """(source, Zenoh handler) of each subscription, in channel mode."""
+        self._put_kind = zenoh.SampleKind.PUT
+        self.subscribers = [session.declare_subscriber(keyspace.run_keyexpr(run), self._handler("run"))]
         self.subscribers.append(
-            session.liveliness().declare_subscriber(keyspace.presence_keyexpr(run), on_token, history=True)
+            session.liveliness().declare_subscriber(
+                keyspace.presence_keyexpr(run), self._handler("token"), history=True
+            )
         )
+        if capacity is not None:
+            self._pulled = [("run", self.subscribers[0].handler), ("token", self.subscribers[1].handler)]
         self.exact: set[int] = set()
         self.closed = False
         self.follow_new_uavs()
 
-    def _intake(self, source: str) -> Callable[[Any], None]:
+    def _handler(self, source: str) -> Any:
+        """A FIFO channel in channel mode, else the callback that queues the source's samples with ``put``."""
+        import zenoh
+
+        if self._capacity is not None:
+            return zenoh.handlers.FifoChannel(self._capacity)
+        put, clock = self._put, self._clock
+        if source == "token":
+
+            def on_token(sample: Any) -> None:
+                put(("token", str(sample.key_expr), sample.kind == self._put_kind, time.time_ns()))
+
+            return on_token
+
         def on_sample(sample: Any) -> None:
             key = str(sample.key_expr)
             data, size = self.recorder.clip(key, sample.payload.to_bytes())
-            self._put((source, key, (data, size), self._clock(sample)))
+            put((source, key, (data, size), clock(sample)))
 
         return on_sample
 
@@ -175,28 +210,63 @@ class RunTap:
             return
         for uav in sorted(self.recorder.uavs - self.exact):
             for key in (keyspace.action_key(self.run, uav), keyspace.telemetry_key(self.run, uav)):
-                self.subscribers.append(self.session.declare_subscriber(key, self._intake("exact")))
+                subscriber = self.session.declare_subscriber(key, self._handler("exact"))
+                self.subscribers.append(subscriber)
+                if self._capacity is not None:
+                    self._pulled.append(("exact", subscriber.handler))
             self.exact.add(uav)
 
+    def drain(self) -> int:
+        """Hand every sample the channels hold to the recorder (channel mode); the number handed. After ``close``
+        it takes what was left in them."""
+        import zenoh
+
+        taken = 0
+        for source, handler in list(self._pulled):
+            while True:
+                try:
+                    sample = handler.try_recv()
+                except zenoh.ZError:
+                    break  # closed (undeclared) and empty
+                if sample is None:
+                    break
+                taken += 1
+                key = str(sample.key_expr)
+                if source == "token":
+                    self._token(key, sample.kind == self._put_kind, time.time_ns())
+                else:
+                    data, size = self.recorder.clip(key, sample.payload.to_bytes())
+                    self._sample(source, key, data, size, self._clock(sample))
+        return taken
+
     def handle(self, item: tuple[str, str, Any, int]) -> None:
-        """Hand one queued item to the recorder (then subscribe to any UAV it brought)."""
+        """Hand one queued item to the recorder (callback mode)."""
         source, key, payload, t = item
         if source == "token":
-            uav = keyspace.parse_presence_key(key, self.run)
-            if uav is not None:
-                self.recorder.on_presence(uav, payload, t)
+            self._token(key, payload, t)
         else:
-            parsed = parse_key(key, self.run)
-            exact_copy = parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry")
-            if source == "run" and exact_copy:
-                return  # the exact subscription's copy is the one used
             data, size = payload
-            self.recorder.on_sample(key, data, t, size=size)
+            self._sample(source, key, data, size, t)
+
+    def _token(self, key: str, present: bool, t: int) -> None:
+        uav = keyspace.parse_presence_key(key, self.run)
+        if uav is not None:
+            self.recorder.on_presence(uav, present, t)
+        if self.recorder.uavs - self.exact:
+            self.follow_new_uavs()
+
+    def _sample(self, source: str, key: str, data: bytes, size: int, t: int) -> None:
+        if source == "run":
+            parsed = parse_key(key, self.run)
+            if parsed is not None and parsed[0] == "uav" and parsed[2] in ("action", "telemetry"):
+                return  # the exact subscription's copy is the one used
+        self.recorder.on_sample(key, data, t, size=size)
         if self.recorder.uavs - self.exact:
             self.follow_new_uavs()
 
     def close(self) -> None:
-        """Undeclare every subscription: no callback runs after it returns."""
+        """Undeclare every subscription: no callback runs after it returns, and a channel holds only what was
+        received before (``drain`` takes it)."""
         self.closed = True
         for subscriber in self.subscribers:
             subscriber.undeclare()

@@ -6,7 +6,8 @@ Channels (topic, schema, message encoding); ``<key>`` is the Zenoh key the messa
     <key> of uav/<i>/action     swarm.Action            swarm-codec  the codec bytes as received (lossless)
     <key> of uav/<i>/telemetry  swarm.Telemetry         json         the gateway's JSON message as received
     <key> of world/<topic>      swarm.World<Topic>      json         the world's JSON message as received
-    /uav_<i>/camera             foxglove.RawImage (rgb8) or foxglove.CompressedImage (png)   json, frame uav_<i>
+    /uav_<i>/camera             foxglove.RawImage (rgb8) or   protobuf     frame uav_<i>; the image format 'raw-json'
+                                foxglove.CompressedImage (png)             writes RawImage in json (the live view's)
     /uav_<i>/reward             swarm.Reward            json         episode, step, seq, reward, flags
     /uav_<i>/action             swarm.ActionChoice      json         episode, step, seq, action and its name
     /uav_<i>/presence           swarm.Presence          json         the agent's liveliness token came or went
@@ -179,8 +180,15 @@ class SessionRecorder:
     """Turns one run's samples into MCAP channels. No Zenoh here: the Recorder (or a test) feeds it."""
 
     def __init__(
-        self, writer: McapFileWriter, run: str, *, image_format: str = "raw", config: Mapping[str, Any] | None = None
+        self,
+        writer: McapFileWriter,
+        run: str,
+        *,
+        image_format: str = "raw-json",
+        config: Mapping[str, Any] | None = None,
     ) -> None:
+        """``image_format``: one of ``foxglove.IMAGE_FORMATS``; by default 'raw-json', what the live view serves (the
+        recorder process passes its own, protobuf 'raw' unless told otherwise)."""
         if image_format not in foxglove.IMAGE_FORMATS:
             raise ValueError(
                 f"image_format={image_format!r} is unknown: one of {', '.join(foxglove.IMAGE_FORMATS)} is allowed"
@@ -188,7 +196,9 @@ class SessionRecorder:
         self.writer = writer
         self.run = keyspace.validate_run_name(run)
         self.image_format = image_format
-        self._image = foxglove.raw_image if image_format == "raw" else foxglove.png_image
+        self._image = foxglove.IMAGE_BUILDERS[image_format]
+        self._image_schema = IMAGE_SCHEMAS[image_format]
+        self._image_encoding = foxglove.IMAGE_ENCODINGS[image_format]
         self.sequences = SequenceTracker()
         self.malformed: dict[str, int] = {}
         self.undrawn: dict[str, int] = {}
@@ -206,6 +216,7 @@ class SessionRecorder:
         from swarm.fabric.actions import ACTION_NAMES
 
         self._action_names = ACTION_NAMES
+        self._uav_handlers = {"obs": self._on_observation, "action": self._on_action, "telemetry": self._on_telemetry}
         writer.metadata(
             "swarm",
             {
@@ -264,9 +275,7 @@ class SessionRecorder:
         area, uav, name = parsed
         if area == "uav":
             self.uavs.add(uav)
-            handler = {"obs": self._on_observation, "action": self._on_action, "telemetry": self._on_telemetry}.get(
-                name
-            )
+            handler = self._uav_handlers.get(name)
             if handler is None:
                 self._malformed(key, "key", f"unknown UAV channel {name!r}", payload, log_time_ns)
             else:
@@ -346,9 +355,7 @@ class SessionRecorder:
             self.undrawn[key] = self.undrawn.get(key, 0) + 1
             self._note(key, f"frame not drawn: {exc}", t)
             return
-        self._write(
-            camera_topic(uav), IMAGE_SCHEMAS[self.image_format], "json", t, foxglove.encode(image), msg.seq
-        )
+        self._write(camera_topic(uav), self._image_schema, self._image_encoding, t, image, msg.seq)
 
     def _on_action(self, key: str, uav: int, payload: bytes, t: int) -> None:
         try:

@@ -6,7 +6,10 @@ The recorder writes these channels, inspection and playback read them back by th
 
 from __future__ import annotations
 
+import functools
 from typing import Any
+
+import foxglove.messages as foxglove_sdk
 
 from swarm import __version__
 from swarm.fabric import codec, keyspace
@@ -15,7 +18,10 @@ from swarm.recording.mcap_io import SchemaSpec
 
 RECORDING_FORMAT = "uav-swarm-recording"
 """Value of ``format`` in the file's ``swarm`` metadata: how inspect and replay know a recording of theirs."""
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Version of the layout written. 2: camera channels in protobuf (a channel's message encoding says which)."""
+READ_VERSIONS = (1, 2)
+"""Versions this software reads: version 1 wrote its camera channels in JSON, which the readers still decode."""
 LIBRARY = f"swarm-recorder/{__version__}"
 CODEC_ENCODING = "swarm-codec"
 """Message encoding of the lossless channels: the bytes of `swarm.codec` (described by the schema data)."""
@@ -44,8 +50,11 @@ def pose_topic(uav: int) -> str:
     return f"/tf/uav_{uav}"
 
 
+@functools.lru_cache(maxsize=4096)
 def parse_key(key: str, run: str) -> tuple[str, int | None, str] | None:
-    """``('uav', i, channel)`` or ``('world', None, topic)`` for a key of ``run``; None for any other key."""
+    """``('uav', i, channel)`` or ``('world', None, topic)`` for a key of ``run``; None for any other key.
+
+    Remembered for the last keys asked about: a run has a few keys, each parsed for every message on it."""
     prefix = f"{keyspace.run_prefix(run)}/"
     if not key.startswith(prefix):
         return None
@@ -88,12 +97,20 @@ _COUNTERS = {"seq": _INT, "stream": _INT}
 
 OBSERVATION_SCHEMA = SchemaSpec("swarm.Observation", CODEC_ENCODING, (codec.__doc__ or "").encode("utf-8"))
 ACTION_SCHEMA = SchemaSpec("swarm.Action", CODEC_ENCODING, (codec.__doc__ or "").encode("utf-8"))
+
+
+def _protobuf(message: type) -> SchemaSpec:
+    """The schema of a foxglove-sdk message type in protobuf: its name and its FileDescriptorSet."""
+    schema = message.get_schema()
+    return SchemaSpec(schema.name, schema.encoding, bytes(schema.data))
+
+
 IMAGE_SCHEMAS = {
-    "raw": SchemaSpec("foxglove.RawImage", "jsonschema", foxglove.schema_bytes(foxglove.RAW_IMAGE_SCHEMA)),
-    "png": SchemaSpec(
-        "foxglove.CompressedImage", "jsonschema", foxglove.schema_bytes(foxglove.COMPRESSED_IMAGE_SCHEMA)
-    ),
+    "raw": _protobuf(foxglove_sdk.RawImage),
+    "png": _protobuf(foxglove_sdk.CompressedImage),
+    "raw-json": SchemaSpec("foxglove.RawImage", "jsonschema", foxglove.schema_bytes(foxglove.RAW_IMAGE_SCHEMA)),
 }
+"""Schema of the camera channels of each image format (``foxglove.IMAGE_FORMATS``)."""
 TRANSFORM_SCHEMA = SchemaSpec(
     "foxglove.FrameTransform", "jsonschema", foxglove.schema_bytes(foxglove.FRAME_TRANSFORM_SCHEMA)
 )

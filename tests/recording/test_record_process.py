@@ -6,12 +6,10 @@ from __future__ import annotations
 import json
 import signal
 
-import numpy as np
-
 from swarm import __version__
 from swarm.cli import main
 from swarm.fabric import codec, keyspace
-from swarm.recording.foxglove import decode_image
+from swarm.recording.foxglove import read_image
 from swarm.recording.inspection import inspect_recording
 from swarm.recording.mcap_io import read_metadata
 from swarm.recording.schemas import camera_topic, reward_topic
@@ -67,9 +65,12 @@ def test_lockstep_session_is_recorded_completely_and_exactly(start_router, tmp_p
         observations = [codec.decode_observation(p) for p in traffic.sent[keyspace.obs_key(run, uav)]]
         images = topics[camera_topic(uav)]
         assert len(images) == len(observations) == STEPS + 1
+        # The recorder's default: foxglove.RawImage in protobuf, the pixels exactly as the world sent them.
+        assert {(m.schema_name, m.message_encoding) for m in images} == {("foxglove.RawImage", "protobuf")}
         for obs, image in zip(observations, images, strict=True):
-            assert np.array_equal(decode_image(image.schema_name, image.data), obs.frame)
-            assert np.array_equal(obs.frame, frame_for(obs.episode, obs.step, uav))
+            decoded = read_image(image.schema_name, image.message_encoding, image.data)
+            assert decoded.frame.tobytes() == obs.frame.tobytes() == frame_for(obs.episode, obs.step, uav).tobytes()
+            assert (decoded.frame_id, decoded.time_ns) == (f"uav_{uav}", image.log_time_ns)
         rewards = [json.loads(m.data)["reward"] for m in topics[reward_topic(uav)]]
         assert rewards == [obs.reward for obs in observations]
     metadata = read_metadata(out)

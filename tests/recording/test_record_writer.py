@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from swarm.fabric import codec, keyspace
-from swarm.recording.foxglove import decode_image
+from swarm.recording.foxglove import decode_image, read_image
 from swarm.recording.inspection import inspect_recording
 from swarm.recording.mcap_io import McapFileWriter, SchemaSpec
 from swarm.recording.recorder import SessionRecorder
@@ -60,17 +60,25 @@ def test_an_open_chunk_reaches_the_disk_after_the_chunk_interval(tmp_path):
     recorder.finish()
 
 
-@pytest.mark.parametrize("image_format", ["raw", "png"])
-def test_camera_channels_are_lossless_foxglove_images(tmp_path, image_format):
+@pytest.mark.parametrize(
+    ("image_format", "schema", "encoding"),
+    [
+        ("raw", "foxglove.RawImage", "protobuf"),
+        ("png", "foxglove.CompressedImage", "protobuf"),
+        ("raw-json", "foxglove.RawImage", "json"),
+    ],
+)
+def test_camera_channels_are_lossless_foxglove_images(tmp_path, image_format, schema, encoding):
     path = tmp_path / f"{image_format}.mcap"
     record(path, synthetic_episodes(RUN, 2, steps=3), image_format=image_format).finish()
     topics = by_topic(recorded(path)[0])
     images = topics[camera_topic(1)]
-    expected = "foxglove.RawImage" if image_format == "raw" else "foxglove.CompressedImage"
-    assert {m.schema_name for m in images} == {expected}
+    assert {(m.schema_name, m.message_encoding) for m in images} == {(schema, encoding)}
     for image, raw in zip(images, topics[keyspace.obs_key(RUN, 1)], strict=True):
-        assert np.array_equal(decode_image(image.schema_name, image.data), codec.decode_observation(raw.data).frame)
-        assert json.loads(image.data)["frame_id"] == "uav_1"
+        decoded = read_image(image.schema_name, image.message_encoding, image.data)
+        assert decoded.frame.tobytes() == codec.decode_observation(raw.data).frame.tobytes()
+        assert (decoded.frame_id, decoded.time_ns) == ("uav_1", image.log_time_ns)
+        assert np.array_equal(decode_image(image.schema_name, image.data, image.message_encoding), decoded.frame)
 
 
 def test_city_poses_and_target_for_the_3d_panel(tmp_path):
