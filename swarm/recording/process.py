@@ -5,6 +5,7 @@ file through a ``SessionRecorder`` (see ``swarm.recording.recorder`` for the cha
 from __future__ import annotations
 
 import dataclasses
+import gc
 import threading
 import time
 from collections.abc import Callable
@@ -20,8 +21,9 @@ from swarm.recording.schemas import LIBRARY, parse_key
 
 INTAKE_CAPACITY = 4096
 """Samples each subscription's channel holds for the recorder's thread (some seconds of a run's traffic)."""
-POLL_S = 0.005
-"""How often the recorder's thread takes what the channels hold."""
+POLL_S = 0.02
+"""How often the recorder's thread takes what the channels hold: a wake-up costs tens of microseconds of CPU,
+about what recording a step costs, so the recorder wakes 50 times a second, not once per message."""
 
 
 @dataclass(frozen=True)
@@ -106,13 +108,15 @@ class Recorder:
         cfg = self.cfg
         prime(recorder, cfg.scenario, cfg.agents)
         tap = RunTap(session, cfg.run, recorder, None, arrival_ns, capacity=INTAKE_CAPACITY)
+        # What start-up made (modules, the city) lives as long as the process: the garbage collector skips it.
+        gc.freeze()
         self.announce(f"ready: recorder run={cfg.run} out={cfg.out} image={cfg.image_format}")
         try:
             while not self._stop.is_set():
                 # A batch per wake-up: what came in during the last POLL_S, not one wake-up per message.
                 tap.drain()
                 recorder.writer.tick()
-                self._stop.wait(POLL_S)
+                time.sleep(POLL_S)
         finally:
             tap.close()
             tap.drain()  # what the channels held when the subscriptions were undeclared
