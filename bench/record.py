@@ -4,10 +4,12 @@ Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twi
 recorder on the run, started as `swarm launch --record` starts it: its own `swarm record` process, ready
 before the world steps. steps/s is the world's stepping rate, from the first to the last of its status
 messages that report steps, so start-up and shut-down are left out. Reported: the median ``record_ratio``
-over repeats (goal >= 0.9), the median steps/s of each kind, ``bytes_per_step`` of the recordings,
+over repeats (goal >= 0.95), the median steps/s of each kind, ``bytes_per_step`` of the recordings,
 ``recorder_cpu_ms_per_step`` (the recorder process's CPU time per world step while the world stepped: a cost
-figure that a busy machine does not blur as it blurs rates) and ``dropped`` (sequence numbers the recorder
-never saw, worst repeat; goal 0). The policies are untrained
+figure that a busy machine does not blur as it blurs rates), on Linux split by thread into
+``recorder_python_cpu_ms_per_step`` (the thread that records) and ``recorder_zenoh_cpu_ms_per_step`` (Zenoh's
+own threads, which receive), and ``dropped`` (sequence numbers the recorder never saw, worst repeat; goal 0).
+The policies are untrained
 learner checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy
 learnt.
 """
@@ -43,10 +45,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         work = Path(args.out or scratch)
         policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
         plain, recorded, ratios, sizes, dropped, cpu = [], [], [], [], [], []
+        by_thread: dict[str, list[float]] = {}
         for repeat in range(args.repeats):
-            rate_plain, _, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
+            rate_plain, _, _, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
             path = work / f"record-{repeat}" / "session.mcap"
-            rate_record, steps, cpu_per_step = _session(args, agents, policies, work / f"record-{repeat}", path)
+            rate_record, steps, cpu_per_step, threads = _session(
+                args, agents, policies, work / f"record-{repeat}", path
+            )
             found = _inspect(path)
             plain.append(rate_plain)
             recorded.append(rate_record)
@@ -54,6 +59,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             sizes.append(path.stat().st_size / max(steps, 1))
             dropped.append(found["dropped"])
             cpu.append(cpu_per_step * 1000.0)
+            for kind, seconds in threads.items():
+                by_thread.setdefault(kind, []).append(seconds * 1000.0)
             print(
                 f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_record:.1f} recorded, "
                 f"{sizes[-1]:.0f} bytes/step, recorder {cpu[-1]:.2f} CPU ms/step, dropped {dropped[-1]}",
@@ -65,6 +72,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "steps_per_s_recorded": round(statistics.median(recorded), 2),
         "bytes_per_step": round(statistics.median(sizes)),
         "recorder_cpu_ms_per_step": round(statistics.median(cpu), 3),
+        **{f"recorder_{kind}_cpu_ms_per_step": round(statistics.median(v), 3) for kind, v in sorted(by_thread.items())},
         "dropped": max(dropped),
         "scenario": args.scenario,
         "agents": agents,
@@ -97,8 +105,9 @@ def _untrained_policies(folder: Path, scenario: str, seed: int) -> Path:
 
 def _session(
     args: argparse.Namespace, agents: int, policies: Path, out: Path, record: Path | None
-) -> tuple[float, int, float]:
-    """One fly-mode session: the world's steps/s, its steps, and the recorder's CPU seconds per step (0 without)."""
+) -> tuple[float, int, float, dict[str, float]]:
+    """One fly-mode session: the world's steps/s, its steps, the recorder's CPU seconds per step (0 without) and
+    the same by kind of thread (``_thread_cpu_s``; empty where threads cannot be told apart)."""
     from swarm.launcher import LaunchConfig, Launcher
     from swarm.processes import Child
 
@@ -123,6 +132,8 @@ def _session(
     samples: list[tuple[float, int]] = []
     # The recorder's CPU seconds at the first status that reports steps, and once the world has stopped.
     cpu_first = cpu_last = 0.0
+    threads_first: dict[str, float] = {}
+    threads_last: dict[str, float] = {}
     try:
         while thread.is_alive():
             if record is not None and not recorder and "recorder" in launcher.children:
@@ -132,15 +143,15 @@ def _session(
             if steps and (not samples or samples[-1][1] != steps):
                 samples.append((time.monotonic(), steps))
                 if recorder and len(samples) == 1:
-                    cpu_first = _cpu_s(recorder[0])
+                    cpu_first, threads_first = _cpu_s(recorder[0]), _thread_cpu_s(recorder[0])
             if recorder and status.get("state") == "stopped" and recorder[0].alive():
                 # The world's last message is in: stop the recorder before the launcher stops the router.
-                cpu_last = _cpu_s(recorder[0])
+                cpu_last, threads_last = _cpu_s(recorder[0]), _thread_cpu_s(recorder[0])
                 recorder[0].stop()
             thread.join(0.02)
     finally:
         if recorder and recorder[0].alive() and not cpu_last:
-            cpu_last = _cpu_s(recorder[0])
+            cpu_last, threads_last = _cpu_s(recorder[0]), _thread_cpu_s(recorder[0])
     if not result:
         raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
     if record is not None and not recorder:
@@ -148,7 +159,8 @@ def _session(
     if len(samples) < 2:
         raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
     (t0, s0), (t1, s1) = samples[0], samples[-1]
-    return (s1 - s0) / (t1 - t0), s1, (cpu_last - cpu_first) / (s1 - s0)
+    threads = {kind: (threads_last[kind] - threads_first.get(kind, 0.0)) / (s1 - s0) for kind in threads_last}
+    return (s1 - s0) / (t1 - t0), s1, (cpu_last - cpu_first) / (s1 - s0), threads
 
 
 def _cpu_s(child: Any) -> float:
@@ -156,6 +168,26 @@ def _cpu_s(child: Any) -> float:
 
     times = psutil.Process(child.pid).cpu_times()
     return times.user + times.system
+
+
+def _thread_cpu_s(child: Any) -> dict[str, float]:
+    """CPU seconds of the process's threads by kind: 'python' (threads Python started, named after the program)
+    and 'zenoh' (the threads of Zenoh's runtime, named by it). Empty where thread names cannot be read."""
+    import psutil
+
+    out: dict[str, float] = {}
+    try:
+        threads = psutil.Process(child.pid).threads()
+    except (psutil.Error, AttributeError):
+        return out
+    for thread in threads:
+        try:
+            name = Path(f"/proc/{child.pid}/task/{thread.id}/comm").read_text().strip()
+        except OSError:
+            return {}
+        kind = "python" if name.startswith("python") else "zenoh"
+        out[kind] = out.get(kind, 0.0) + thread.user_time + thread.system_time
+    return out
 
 
 def _inspect(path: Path) -> dict[str, Any]:

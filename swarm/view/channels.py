@@ -2,8 +2,10 @@
 
 ``LiveChannels`` has the writer side of ``McapFileWriter`` that the recorder uses (``channel``, ``write``,
 ``metadata``, ``tick``, ``finish``), so the live view's messages are built by the recorder's code: the cameras
-(foxglove.RawImage), the transforms, the city (foxglove.SceneUpdate), rewards, actions and presence, in the same
-JSON encoding and with the same schemas as in a recording. Served topics differ from the file's in three ways:
+(foxglove.RawImage), the transforms, the city (foxglove.SceneUpdate), rewards, actions and presence, with the same
+schemas as in a recording. All are JSON: the live view's cameras are the recorder's 'raw-json' image format, where
+a recording's are protobuf (``swarm replay --view`` serves those as recorded). Served topics differ from the file's
+in three ways:
 
     swarm/<run>/uav/<i>/obs, .../action     not served (codec bytes that Foxglove cannot decode; /uav_<i>/camera
                                             and /uav_<i>/action carry them)

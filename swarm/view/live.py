@@ -190,7 +190,7 @@ class Viewer:
             )
             self.port = server.port
             try:
-                recorder = SessionRecorder(channels, cfg.run, config=cfg.to_dict())
+                recorder = SessionRecorder(channels, cfg.run, image_format="raw-json", config=cfg.to_dict())
                 self._serve(session, recorder, channels, server)
             finally:
                 server.stop()
