@@ -221,27 +221,35 @@ class RunTap:
             self.exact.add(uav)
 
     def drain(self) -> int:
-        """Hand every sample the channels hold to the recorder (channel mode); the number handed. After ``close``
-        it takes what was left in them."""
+        """Hand what the channels hold (channel mode) to the recorder, up to ``capacity`` samples of each, in the
+        order of their times (the channels' batches interleaved); the number handed. After ``close`` it takes what
+        was left in them."""
         import zenoh
 
-        taken = 0
+        batch: list[tuple[int, int, str, str, Any]] = []
         for source, handler in list(self._pulled):
-            while True:
+            for _ in range(self._capacity or 0):
                 try:
                     sample = handler.try_recv()
                 except zenoh.ZError:
                     break  # closed (undeclared) and empty
                 if sample is None:
                     break
-                taken += 1
                 key = str(sample.key_expr)
                 if source == "token":
-                    self._token(key, sample.kind == self._put_kind, time.time_ns())
+                    batch.append((time.time_ns(), len(batch), source, key, sample.kind == self._put_kind))
                 else:
-                    data, size = self.recorder.clip(key, sample.payload.to_bytes())
-                    self._sample(source, key, data, size, self._clock(sample))
-        return taken
+                    # Clipped at once, so that a flood of large messages holds no more than each key's cap here.
+                    clipped = self.recorder.clip(key, sample.payload.to_bytes())
+                    batch.append((self._clock(sample), len(batch), source, key, clipped))
+        batch.sort()
+        for t, _, source, key, payload in batch:
+            if source == "token":
+                self._token(key, payload, t)
+            else:
+                data, size = payload
+                self._sample(source, key, data, size, t)
+        return len(batch)
 
     def handle(self, item: tuple[str, str, Any, int]) -> None:
         """Hand one queued item to the recorder (callback mode)."""

@@ -256,48 +256,66 @@ def test_a_run_tap_takes_callbacks_or_channels(tmp_path):
 
 def test_a_reader_that_falls_behind_its_channels_loses_nothing(start_router, tmp_path):
     """The recorder's intake: FIFO channels far smaller than what is sent while nothing drains them. Zenoh waits
-    for room (the world's publications block); every observation is recorded once, in order, with its time."""
+    for room; every observation and action is recorded once, in order."""
     router = start_router(1)
     run = router.run
     path = tmp_path / "behind.mcap"
     recorder = SessionRecorder(McapFileWriter(path, library=LIBRARY), run, image_format="raw")
-    sent = [
+    recorder.uavs.add(0)  # known from the start: its actions are subscribed to by their exact key
+    observations = [
         codec.encode_observation(codec.Observation(run, 5, 0, step, step + 1, 0.0, False, False, frame_for(0, step, 0)))
         for step in range(120)
     ]
+    actions = [
+        codec.encode_action(codec.Action(run, 6, 0, step, step + 1, step % codec.N_ACTIONS)) for step in range(120)
+    ]
     started = time.time_ns()
-    with router.session("recorder") as session, router.session("world") as world:
+    with router.session("recorder") as session, router.session("world") as world, router.session("uav0") as uav0:
         tap = RunTap(session, run, recorder, None, arrival_ns, capacity=4)
-        publisher = world.declare_publisher(keyspace.obs_key(run, 0), **RELIABLE)
-        wait_matched(publisher)
+        obs_publisher = world.declare_publisher(keyspace.obs_key(run, 0), **RELIABLE)
+        action_publisher = uav0.declare_publisher(keyspace.action_key(run, 0), **RELIABLE)
+        wait_matched(obs_publisher)
+        wait_matched(action_publisher)
         done = threading.Event()
 
         def publish() -> None:
-            for payload in sent:
-                publisher.put(payload)
+            for observation, action in zip(observations, actions, strict=True):
+                obs_publisher.put(observation)
+                action_publisher.put(action)
             done.set()
 
         thread = threading.Thread(target=publish, daemon=True)
         thread.start()
-        time.sleep(0.5)  # nothing drains: the channel (4 samples) fills and Zenoh holds the rest back
-        wait_until(lambda: tap.drain() >= 0 and recorder.writer.counts.get(keyspace.obs_key(run, 0)) == len(sent),
-                   "every observation taken")
+        time.sleep(0.5)  # nothing drains: the channels (4 samples) fill and Zenoh holds the rest back
+
+        def all_taken() -> bool:
+            tap.drain()
+            counts = recorder.writer.counts
+            return counts.get(keyspace.obs_key(run, 0)) == counts.get(keyspace.action_key(run, 0)) == 120
+
+        wait_until(all_taken, "every observation and action taken")
         thread.join(WAIT_S)
         assert done.is_set()
         tap.close()
         assert tap.drain() == 0
-        publisher.undeclare()
+        obs_publisher.undeclare()
+        action_publisher.undeclare()
     report = recorder.finish()
     assert report.total_dropped == 0 and report.out_of_order == {}
-    assert report.before_start == {keyspace.obs_key(run, 0): 0}
-    messages = by_topic(recorded(path)[0])[keyspace.obs_key(run, 0)]
-    assert [m.data for m in messages] == sent
-    times = [m.log_time_ns for m in messages]
-    assert times == sorted(times) and started - 1_000_000_000 <= times[0] and times[-1] <= time.time_ns()
-    images = by_topic(recorded(path)[0])[camera_topic(0)]
-    assert [foxglove.read_image(m.schema_name, m.message_encoding, m.data).frame.tobytes() for m in images] == [
-        frame_for(0, step, 0).tobytes() for step in range(120)
-    ]
+    assert report.before_start == {keyspace.obs_key(run, 0): 0, keyspace.action_key(run, 0): 0}
+    messages = recorded(path)[0]
+    topics = by_topic(messages)
+    assert [m.data for m in topics[keyspace.obs_key(run, 0)]] == observations
+    assert [m.data for m in topics[keyspace.action_key(run, 0)]] == actions
+    # Each channel in the order of its times (when the router stamps them: its arrival there), all of them taken
+    # while the test ran.
+    for key in (keyspace.obs_key(run, 0), keyspace.action_key(run, 0), camera_topic(0)):
+        times = [m.log_time_ns for m in topics[key]]
+        assert times == sorted(times), key
+    assert started - 1_000_000_000 <= min(m.log_time_ns for m in messages) <= max(m.log_time_ns for m in messages)
+    assert max(m.log_time_ns for m in messages) <= time.time_ns()
+    assert [foxglove.read_image(m.schema_name, m.message_encoding, m.data).frame.tobytes()
+            for m in topics[camera_topic(0)]] == [frame_for(0, step, 0).tobytes() for step in range(120)]
 
 
 def test_replay_view_serves_protobuf_cameras_as_recorded(tmp_path):
@@ -331,3 +349,61 @@ def test_replay_view_serves_protobuf_cameras_as_recorded(tmp_path):
     finally:
         server.stop()
         thread.join(WAIT_S)
+
+
+class _FakeSample:
+    def __init__(self, key: str, payload: bytes, time_ns: int) -> None:
+        self.key_expr, self.time_ns, self.kind = key, time_ns, None
+        self.payload = type("Payload", (), {"to_bytes": lambda _: payload})()
+
+
+class _FakeChannel:
+    def __init__(self) -> None:
+        self.samples: list[_FakeSample] = []
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+class _FakeSession:
+    """Zenoh's side of a RunTap in channel mode: subscribers whose handlers are lists filled by the test."""
+
+    def __init__(self) -> None:
+        self.channels: dict[str, _FakeChannel] = {}
+
+    def declare_subscriber(self, key, handler, **_):
+        channel = self.channels[key] = _FakeChannel()
+        return type("Subscriber", (), {"handler": channel, "undeclare": lambda _: None})()
+
+    def liveliness(self):
+        return self
+
+
+def test_a_drained_batch_is_recorded_in_the_order_of_its_times(tmp_path):
+    path = tmp_path / "order.mcap"
+    recorder = SessionRecorder(McapFileWriter(path, library=LIBRARY), RUN, image_format="raw")
+    recorder.uavs.add(0)
+    session = _FakeSession()
+    tap = RunTap(session, RUN, recorder, None, lambda sample: sample.time_ns, capacity=16)
+    obs = [codec.encode_observation(codec.Observation(RUN, 5, 0, s, s + 1, 0.0, False, False, frame_for(0, s, 0)))
+           for s in range(3)]
+    action = codec.encode_action(codec.Action(RUN, 6, 0, 0, 1, 2))
+    wildcard = session.channels[keyspace.run_keyexpr(RUN)]
+    obs_key, action_key = keyspace.obs_key(RUN, 0), keyspace.action_key(RUN, 0)
+    wildcard.samples = [
+        _FakeSample(obs_key, obs[0], T0),
+        _FakeSample(obs_key, obs[1], T0 + 20),
+        _FakeSample(action_key, action, T0 + 10),  # the wildcard's copy: the exact subscription's is the one used
+        _FakeSample(obs_key, obs[2], T0 + 30),
+    ]
+    session.channels[keyspace.action_key(RUN, 0)].samples = [_FakeSample(keyspace.action_key(RUN, 0), action, T0 + 10)]
+    assert tap.drain() == 5
+    tap.close()
+    recorder.finish()
+    keyed = [(m.topic, m.log_time_ns) for m in recorded(path)[0] if m.topic.startswith("swarm/")]
+    assert keyed == [
+        (keyspace.obs_key(RUN, 0), T0),
+        (keyspace.action_key(RUN, 0), T0 + 10),
+        (keyspace.obs_key(RUN, 0), T0 + 20),
+        (keyspace.obs_key(RUN, 0), T0 + 30),
+    ]
