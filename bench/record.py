@@ -8,7 +8,9 @@ over repeats (goal >= 0.95), the median steps/s of each kind, ``bytes_per_step``
 ``recorder_cpu_ms_per_step`` (the recorder process's CPU time per world step while the world stepped: a cost
 figure that a busy machine does not blur as it blurs rates), on Linux split by thread into
 ``recorder_python_cpu_ms_per_step`` (the thread that records) and ``recorder_zenoh_cpu_ms_per_step`` (Zenoh's
-own threads, which receive), and ``dropped`` (sequence numbers the recorder never saw, worst repeat; goal 0).
+own threads, which receive), the same two parts measured without the session (``_offline``: the samples of the
+first recording through SessionRecorder and the MCAP writer in this process), and ``dropped`` (sequence numbers
+the recorder never saw, worst repeat; goal 0).
 The policies are untrained
 learner checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy
 learnt.
@@ -66,6 +68,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 f"{sizes[-1]:.0f} bytes/step, recorder {cpu[-1]:.2f} CPU ms/step, dropped {dropped[-1]}",
                 flush=True,
             )
+        offline = _offline(work / "record-0" / "session.mcap", args.repeats)
     return {
         "record_ratio": round(statistics.median(ratios), 3),
         "steps_per_s_plain": round(statistics.median(plain), 2),
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "bytes_per_step": round(statistics.median(sizes)),
         "recorder_cpu_ms_per_step": round(statistics.median(cpu), 3),
         **{f"recorder_{kind}_cpu_ms_per_step": round(statistics.median(v), 3) for kind, v in sorted(by_thread.items())},
+        **offline,
         "dropped": max(dropped),
         "scenario": args.scenario,
         "agents": agents,
@@ -168,6 +172,76 @@ def _cpu_s(child: Any) -> float:
 
     times = psutil.Process(child.pid).cpu_times()
     return times.user + times.system
+
+
+class _Discard:
+    """The writer side of McapFileWriter that SessionRecorder uses, keeping what it is given."""
+
+    path, finished, bytes_written = "discard", False, 0
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self.calls: list[tuple] = []
+
+    def channel(self, topic: str, schema: Any, encoding: str, metadata: dict | None = None) -> int:
+        self.calls.append(("channel", topic, schema, encoding, metadata))
+        return 0
+
+    def write(self, topic: str, log_time_ns: int, data: bytes, *, sequence: int = 0, publish_time_ns: Any = None):
+        self.calls.append(("write", topic, log_time_ns, data, sequence))
+
+    def metadata(self, name: str, values: dict) -> None:
+        self.calls.append(("metadata", name, values))
+
+    def tick(self) -> None:
+        pass
+
+    def finish(self) -> None:
+        self.finished = True
+
+
+def _offline(path: Path, repeats: int) -> dict[str, float]:
+    """The recorder's two parts in this process, on the samples of a recording (its observations, actions and
+    world messages, with their times): ``offline_recorder_ms_per_step`` is SessionRecorder (decoding, the
+    derived channels, the camera messages) writing nowhere, ``offline_writer_ms_per_step`` the MCAP writer
+    (records, chunks, compression) given what SessionRecorder wrote. CPU time per world step, the least of
+    ``repeats`` passes: what a session's other processes do not blur."""
+    from swarm.recording.inspection import require_recording
+    from swarm.recording.mcap_io import McapFileWriter, ReadStatus, RecordedMessage, read_messages
+    from swarm.recording.recorder import SessionRecorder
+    from swarm.recording.schemas import LIBRARY, parse_key
+
+    run = require_recording(path)["run"]
+    samples = [
+        (item.topic, item.data, item.log_time_ns)
+        for item in read_messages(path, ReadStatus())
+        if isinstance(item, RecordedMessage) and parse_key(item.topic, run) is not None
+    ]
+    steps = max(1, sum(1 for topic, _, _ in samples if topic.endswith("/world/target")))
+    recorder_s, writer_s = [], []
+    with tempfile.TemporaryDirectory(prefix="bench-record-offline-") as scratch:
+        for attempt in range(max(repeats, 3)):
+            discard = _Discard()
+            recorder = SessionRecorder(discard, run, image_format="raw")
+            start = time.process_time()
+            for key, payload, log_time_ns in samples:
+                recorder.on_sample(key, payload, log_time_ns)
+            recorder_s.append(time.process_time() - start)
+            writer = McapFileWriter(Path(scratch) / f"{attempt}.mcap", library=LIBRARY)
+            start = time.process_time()
+            for call in discard.calls:
+                if call[0] == "write":
+                    writer.write(call[1], call[2], call[3], sequence=call[4])
+                elif call[0] == "channel":
+                    writer.channel(*call[1:])
+                else:
+                    writer.metadata(*call[1:])
+            writer.finish()
+            writer_s.append(time.process_time() - start)
+    return {
+        "offline_recorder_ms_per_step": round(min(recorder_s) * 1000.0 / steps, 3),
+        "offline_writer_ms_per_step": round(min(writer_s) * 1000.0 / steps, 3),
+    }
 
 
 def _thread_cpu_s(child: Any) -> dict[str, float]:
