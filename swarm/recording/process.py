@@ -72,9 +72,10 @@ class Recorder:
     """Subscribes to a whole run and writes it to one MCAP file until ``stop()``; ``run()`` returns the report.
 
     Zenoh queues each subscription's samples in a FIFO channel of ``INTAKE_CAPACITY``; one thread takes what they
-    hold every ``POLL_S`` and writes it (see ``RunTap``), so a slow disk holds up at most the recorder's own link,
-    and the recorder never loses a sample. A message's log time is the router's timestamp of it (its arrival
-    there), or when the recorder took it where it has none.
+    hold every ``POLL_S`` and writes it (see ``RunTap``). The recorder never loses a sample: one that falls
+    ``INTAKE_CAPACITY`` samples behind (seconds of a run's traffic; a stalled disk) holds up its link, and with
+    it the run's reliable publishers, rather than drop or grow without bound. A message's log time is the
+    router's timestamp of it (its arrival there), or when the recorder took it where it has none.
     """
 
     def __init__(self, cfg: RecorderConfig, announce: Callable[[str], None] = print) -> None:
