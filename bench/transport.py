@@ -1,81 +1,127 @@
 """Transport: round trip of a camera frame to an agent process and its action back, and the lockstep ratio.
 
-`rtt_p50_us`/`rtt_p99_us`: a `world`-role session publishes an 84x84x3 observation through the router to
-a responder process connected as `uav0`, which answers each with an action; times are from the put to
-the action's arrival. `lockstep_ratio`: steps/s of the world server + one fly-mode agent process per UAV
-over Zenoh, divided by steps/s of the same scenario and the same policies stepped in one process, in
-the same run (untrained networks: the fabric's cost does not depend on the weights).
+`rtt_p50_us`/`rtt_p99_us` (one hop, as `swarm launch` runs by default): this process opens the world's
+own router session, exactly as `swarm world serve --listen` does (role `world`, the run's credentials and
+access control), and publishes an 84x84x3 observation to a responder process (`swarm bench-pong`) that
+connects to it over loopback TCP as `uav0` and answers each with an action; times are from the put to the
+action's arrival. `rtt_two_hop_*`: the same with a separate `swarm router` process between the two, the
+world a client of it (`swarm launch --router`).
+
+`lockstep_ratio`: steps/s of the world server + one fly-mode agent process per UAV over Zenoh (one hop),
+divided by steps/s of the same scenario and the same policies stepped in one process, in the same run
+(untrained networks: the fabric's cost does not depend on the weights); `lockstep_two_hop_ratio` the same
+with the separate router.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import re
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
+
+RUN = "bench-rtt"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario for the lockstep ratio (default: s1)")
     parser.add_argument("--steps", type=int, default=600, help="world steps per lockstep measurement")
     parser.add_argument("--repeats", type=int, default=3, help="lockstep measurements; the median is reported")
-    parser.add_argument("--pings", type=int, default=2000, help="round trips for the RTT figures")
+    parser.add_argument("--pings", type=int, default=2000, help="round trips for each RTT figure")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-two-hop", action="store_true", help="measure the one-hop figures only")
 
 
 def run(args: argparse.Namespace) -> dict:
+    hops = ("one", "two") if not args.no_two_hop else ("one",)
     with tempfile.TemporaryDirectory(prefix="swarm-bench-transport-") as tmp:
         root = Path(tmp)
-        rtts = _round_trips(root / "rtt", args.pings)
+        rtts = {hop: sorted(_round_trips(root / f"rtt-{hop}", args.pings, hop)) for hop in hops}
         policies = _policies(root / "policies", args.scenario, args.seed)
-        fabric, single = [], []
+        rates: dict[str, list[float]] = {"single": [], **{hop: [] for hop in hops}}
         for repeat in range(args.repeats):
-            single.append(_in_process(args.scenario, policies, args.steps, args.seed))
-            fabric.append(_over_zenoh(root / f"launch{repeat}", args.scenario, policies, args.steps, args.seed))
-            print(f"repeat {repeat}: over Zenoh {fabric[-1]:.1f} steps/s, one process {single[-1]:.1f} steps/s",
-                  file=sys.stderr, flush=True)
-    rtts.sort()
-    zenoh_rate, single_rate = statistics.median(fabric), statistics.median(single)
-    return {
-        "rtt_p50_us": round(rtts[len(rtts) // 2] * 1e6, 1),
-        "rtt_p99_us": round(rtts[int(len(rtts) * 0.99)] * 1e6, 1),
-        "rtt_samples": len(rtts),
-        "lockstep_steps_per_s": round(zenoh_rate, 1),
-        "in_process_steps_per_s": round(single_rate, 1),
-        "lockstep_ratio": round(zenoh_rate / single_rate, 3),
+            rates["single"].append(_in_process(args.scenario, policies, args.steps, args.seed))
+            for hop in hops:
+                rates[hop].append(_over_zenoh(root / f"launch{repeat}-{hop}", args.scenario, policies, args.steps,
+                                              args.seed, separate_router=hop == "two"))
+            print(f"repeat {repeat}: " + ", ".join(f"{name} {values[-1]:.1f} steps/s" for name, values in
+                                                   rates.items()), file=sys.stderr, flush=True)
+    single = statistics.median(rates["single"])
+    one = statistics.median(rates["one"])
+    figures = {
+        "rtt_p50_us": _percentile_us(rtts["one"], 0.5),
+        "rtt_p99_us": _percentile_us(rtts["one"], 0.99),
+        "rtt_samples": len(rtts["one"]),
+        "lockstep_steps_per_s": round(one, 1),
+        "in_process_steps_per_s": round(single, 1),
+        "lockstep_ratio": round(one / single, 3),
+        "lockstep_ratios": [round(a / b, 3) for a, b in zip(rates["one"], rates["single"], strict=True)],
         "scenario": args.scenario,
-        "goal_rtt_p50_us": 300,
-        "goal_lockstep_ratio": 1.0,
+        "goal_rtt_p50_us": 200,
+        "goal_lockstep_ratio": 1.2,
     }
+    if "two" in rtts:
+        two = statistics.median(rates["two"])
+        figures |= {
+            "rtt_two_hop_p50_us": _percentile_us(rtts["two"], 0.5),
+            "rtt_two_hop_p99_us": _percentile_us(rtts["two"], 0.99),
+            "lockstep_two_hop_steps_per_s": round(two, 1),
+            "lockstep_two_hop_ratio": round(two / single, 3),
+        }
+    return figures
 
 
-def _round_trips(folder: Path, pings: int) -> list[float]:
-    import numpy as np
-    import zenoh
+def _percentile_us(sorted_rtts: list[float], q: float) -> float:
+    return round(sorted_rtts[min(len(sorted_rtts) - 1, int(len(sorted_rtts) * q))] * 1e6, 1)
 
-    from swarm.fabric import codec, keyspace, open_session, wait_matched
+
+@contextlib.contextmanager
+def _world_session(folder: Path, hop: str) -> Iterator[tuple[object, str]]:
+    """The world's session and the endpoint agents connect to: the world's own router (one hop), or a client of a
+    separate `swarm router` process (two hops)."""
+    from swarm.fabric import open_session
+    from swarm.fabric.router import RouterConfig, open_router
     from swarm.launcher import free_port
     from swarm.processes import Child
 
-    run_name = "bench-rtt"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     creds = folder / "creds"
-    router = Child("router", ["router", "--run", run_name, "--agents", "1", "--listen", endpoint, "--creds-dir",
+    if hop == "one":
+        session, _ = open_router(RouterConfig(run=RUN, agents=1, creds_dir=creds, listen=(endpoint,)))
+        with session:
+            yield session, endpoint
+        return
+    router = Child("router", ["router", "--run", RUN, "--agents", "1", "--listen", endpoint, "--creds-dir",
                               str(creds)], folder / "router.log").start()
-    pong = None
     try:
         router.wait_ready(30)
-        pong = Child("pong", ["bench-pong", "--run", run_name, "--connect", endpoint, "--creds-dir", str(creds)],
+        with open_session("world", RUN, [endpoint], creds) as session:
+            yield session, endpoint
+    finally:
+        router.stop()
+
+
+def _round_trips(folder: Path, pings: int, hop: str) -> list[float]:
+    import numpy as np
+    import zenoh
+
+    from swarm.fabric import codec, keyspace, wait_matched
+    from swarm.processes import Child
+
+    with _world_session(folder, hop) as (session, endpoint):
+        pong = Child("pong", ["bench-pong", "--run", RUN, "--connect", endpoint, "--creds-dir", str(folder / "creds")],
                      folder / "pong.log").start()
-        pong.wait_ready(30)
-        with open_session("world", run_name, [endpoint], creds) as session:
+        try:
+            pong.wait_ready(30)
             # A channel read by this thread: the answer does not have to cross to another thread first.
-            answers = session.declare_subscriber(keyspace.action_key(run_name, 0))
+            answers = session.declare_subscriber(keyspace.action_key(RUN, 0))
             publisher = session.declare_publisher(
-                keyspace.obs_key(run_name, 0), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+                keyspace.obs_key(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
             if not wait_matched(publisher, 30.0):
                 raise RuntimeError("the responder's subscription never reached the router")
@@ -84,16 +130,14 @@ def _round_trips(folder: Path, pings: int) -> list[float]:
             for i in range(pings + 50):
                 start = time.perf_counter()
                 publisher.put(codec.encode_observation(
-                    codec.Observation(run_name, 1, 0, i, i + 1, 0.0, False, False, frame, run_step=i)))
+                    codec.Observation(RUN, 1, 0, i, i + 1, 0.0, False, False, frame, run_step=i)))
                 if answers.recv() is None:
                     raise RuntimeError("the responder closed")
                 if i >= 50:  # the first round trips warm up both processes
                     rtts.append(time.perf_counter() - start)
-        return rtts
-    finally:
-        if pong is not None:
+            return rtts
+        finally:
             pong.stop()
-        router.stop()
 
 
 def _policies(folder: Path, scenario: str, seed: int) -> Path:
@@ -133,12 +177,13 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
         env.close()
 
 
-def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int) -> float:
+def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool) -> float:
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
     cfg = LaunchConfig(scenario=scenario, agents=load_scenario(scenario).n_uavs, mode="fly", steps=steps, seed=seed,
-                       run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False)
+                       run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False,
+                       router=separate_router)
     Launcher(cfg, say=lambda line: None, progress=False).run()
     text = (folder / "logs" / "world.log").read_text()
     found = re.findall(r"world: (\d+) steps, .* ([\d.]+) s$", text, flags=re.MULTILINE)

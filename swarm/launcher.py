@@ -70,6 +70,9 @@ class LaunchConfig:
     router: bool = False
     """Run a separate `swarm router` process that the world joins as a client (two hops); False: the world
     process is the router (one hop), with the same credentials and access control."""
+    render_workers: int = 1
+    """Processes of the world that render some of each step's cameras while it renders the others (replicas of
+    its env, so the frames are the same bytes); 0: the world renders them all. HITL renders in the world alone."""
     lockstep_timeout_s: float = 5.0
     """Longest wait of the world for one agent's action."""
     rate_hz: float | None = None
@@ -111,6 +114,7 @@ class LaunchConfig:
         _check_int("seed", self.seed, 0)
         _check_int("port", self.port, 1, 65535, optional=True)
         _check_int("checkpoint_every", self.checkpoint_every, 1)
+        _check_int("render_workers", self.render_workers, 0, 16)
         _check_float("lockstep_timeout_s", self.lockstep_timeout_s)
         _check_float("world_timeout_s", self.world_timeout_s)
         _check_float("rate_hz", self.rate_hz, optional=True)
@@ -379,6 +383,8 @@ class Launcher:
             args += ["--steps", str(steps)]
         if cfg.episodes is not None:
             args += ["--episodes", str(cfg.episodes)]
+        if cfg.render_workers and not cfg.hitl:
+            args += ["--render-workers", str(cfg.render_workers)]
         if cfg.rate_hz is not None:
             args += ["--rate", str(cfg.rate_hz)]
         if cfg.trace is not None:

@@ -82,6 +82,9 @@ class ServerConfig:
     pose_source: str = "world"
     """'world': the world moves the UAVs by their actions; 'telemetry': each UAV is where its MAVLink gateway
     says its autopilot flew it (hardware in the loop; needs rate_hz), and cameras render there."""
+    render_workers: int = 0
+    """Processes that hold a replica of the env and render some of each step's cameras while the server renders
+    the others (`world.render_workers`); 0: the server renders every camera. Needs pose_source 'world'."""
 
     def __post_init__(self) -> None:
         if not self.linger_s >= 0:
@@ -94,6 +97,12 @@ class ServerConfig:
             raise ValueError(f"pose_source={self.pose_source!r} is unknown: 'world' or 'telemetry' is allowed")
         if self.pose_source == "telemetry" and self.rate_hz is None:
             raise ValueError("pose_source='telemetry' needs rate_hz: the vehicles fly in real time")
+        if isinstance(self.render_workers, bool) or not isinstance(self.render_workers, int) or not (
+            0 <= self.render_workers <= 16
+        ):
+            raise ValueError(f"render_workers={self.render_workers!r} is out of range: an integer in 0..16 is allowed")
+        if self.render_workers and self.pose_source != "world":
+            raise ValueError("render_workers replicate the world's own moves: they need pose_source='world'")
         for name in ("steps", "episodes"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):
@@ -230,6 +239,7 @@ class WorldServer:
         if config.pose_source == "telemetry":
             overrides["start_jitter_m"] = 0.0  # the vehicles start where they stand
         self.env: UavCityEnv = make_env(config.scenario, **overrides)
+        self._overrides = overrides
         if config.pose_source == "telemetry" and self.env.config.start_region:
             self.env.close()
             raise ValueError("pose_source='telemetry' needs fixed starts: the vehicles fly back to them between "
@@ -250,6 +260,9 @@ class WorldServer:
         self._obs_pubs: list[Any] = []
         self._telemetry: dict[int, dict[str, Any]] = {}
         self._telemetry_lock = threading.Lock()
+        self._workers = None
+        self._max_message: int | None = None
+        """With the low-latency transport on its router's links: the longest message they carry."""
 
     def stop(self) -> None:
         """End the run; once it is over (a router world serving its clients a while longer), end that too."""
@@ -285,13 +298,19 @@ class WorldServer:
     def _open(self, n: int):
         """The world's session: the run's router itself (``listen``), or a client of a separate one."""
         from swarm.fabric import open_session
+        from swarm.fabric.codec import MESSAGE_SLACK_BYTES
         from swarm.fabric.router import RouterConfig, open_router, ready_line
+        from swarm.fabric.session import LOWLATENCY_MAX_BYTES
 
         cfg = self.config
         if not cfg.listen:
             return open_session("world", cfg.run, list(cfg.connect), cfg.creds_dir)
+        # Its longest messages are its frames (its JSON messages are a few KB, checked as they go out).
+        size = self.env.config.image_size
+        fits = MESSAGE_SLACK_BYTES + size * size * 3 <= LOWLATENCY_MAX_BYTES
+        self._max_message = LOWLATENCY_MAX_BYTES if fits else None
         router = RouterConfig(run=cfg.run, agents=n, creds_dir=cfg.creds_dir, listen=tuple(cfg.listen),
-                              gateways=cfg.gateways, central=cfg.central)
+                              gateways=cfg.gateways, central=cfg.central, lowlatency=self._max_message is not None)
         session, roles = open_router(router)
         self.announce(ready_line("world", router, roles))
         return session
@@ -312,6 +331,20 @@ class WorldServer:
         cfg = self.config
         n = self.env.config.n_uavs
         stream = codec.new_stream_id()
+        if cfg.render_workers:
+            from world.render_workers import RenderWorkers
+
+            # Started first: they build their replicas while the world waits for its agents.
+            self._workers = RenderWorkers(cfg.scenario, self._overrides, cfg.render_workers)
+        try:
+            return self._serve(zenoh, codec, keyspace, n, stream, finished)
+        finally:
+            if self._workers is not None:
+                self._workers.close()
+            self.env.close()
+
+    def _serve(self, zenoh, codec, keyspace, n: int, stream: int, finished) -> ServerStats:
+        cfg = self.config
         with self._open(n) as session:
             reliable = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
             obs_pubs = [session.declare_publisher(keyspace.obs_key(cfg.run, i), **reliable) for i in range(n)]
@@ -350,7 +383,11 @@ class WorldServer:
 
             def publish_json(topic: str, body: dict[str, Any]) -> None:
                 seq = self._json_seq[topic] = self._json_seq.get(topic, 0) + 1
-                world_pubs[topic].put(codec.encode_json_message(cfg.run, topic, {**body, "seq": seq, "stream": stream}))
+                data = codec.encode_json_message(cfg.run, topic, {**body, "seq": seq, "stream": stream})
+                if self._max_message is not None and len(data) > self._max_message:
+                    raise RuntimeError(f"a {topic} message of {len(data)} bytes is longer than the router's "
+                                       f"low-latency links carry ({self._max_message})")
+                world_pubs[topic].put(data)
 
             trace = open(cfg.trace, "w", buffering=1) if cfg.trace is not None else None  # noqa: SIM115
             self._trace = trace
@@ -373,7 +410,6 @@ class WorldServer:
                 finished(self.stats)
             if cfg.listen:
                 self._linger()
-        self.env.close()
         return self.stats
 
     def _presence_callback(self, keyspace) -> Callable[[Any], None]:
@@ -469,7 +505,7 @@ class WorldServer:
         cfg, env, stats = self.config, self.env, self.stats
         names = env.possible_agents
         index = {a: i for i, a in enumerate(names)}
-        observations, _ = env.reset(seed=episode_seed(cfg.seed, 0))
+        observations = self._reset(episode_seed(cfg.seed, 0))
         stats.episode = env.episode
         self._republish.clear()
         self.box.open((env.episode, 0))
@@ -507,18 +543,22 @@ class WorldServer:
             if cfg.pose_source == "telemetry":
                 acted, rewards, terms, truncs, infos = env.advance_to(self._flown_positions(env.agents))
             else:
+                if self._workers is not None:
+                    self._workers.advance(actions)  # the replicas step (and render) meanwhile
                 acted, rewards, terms, truncs, infos = env.advance(actions)
             stats.total_steps += 1
             self.box.open((env.episode, env.step_count))
             if self._trace is not None:
                 self._trace.write(json.dumps({"episode": episode, "step": step, "actions": actions, "rewards": rewards,
                                               "terminated": terms, "truncated": truncs}) + "\n")
-            for agent in acted:
-                i = index[agent]
+            # Each frame goes out as soon as it is rendered, so that its agent decides while the next renders.
+            for agent, frame in self._frames(acted):
                 # With poses from telemetry the world applies no action itself: it says none.
                 applied = actions[agent] if cfg.pose_source == "world" else None
-                publish_obs(i, env.episode, env.step_count, rewards[agent], terms[agent], truncs[agent],
-                            env.observe(agent), applied)
+                publish_obs(index[agent], env.episode, env.step_count, rewards[agent], terms[agent], truncs[agent],
+                            frame, applied)
+            for agent in acted:
+                i = index[agent]
                 episode_rewards[agent] += rewards[agent]
                 if terms[agent] or truncs[agent]:
                     outcomes[agent] = infos[agent]["outcome"]
@@ -541,7 +581,7 @@ class WorldServer:
                     if not self._await_return(publish_json, env.episode):
                         break
                     next_tick = time.monotonic()  # the return took its own time: no burst of steps to catch up
-                observations, _ = env.reset(seed=episode_seed(cfg.seed, env.episode + 1))
+                observations = self._reset(episode_seed(cfg.seed, env.episode + 1))
                 self.box.open((env.episode, 0))
                 stats.episode, stats.step = env.episode, 0
                 episode_rewards = dict.fromkeys(names, 0.0)
@@ -563,6 +603,23 @@ class WorldServer:
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
         stats.late_actions = self.box.late
+
+    def _reset(self, seed: int) -> dict[str, Any]:
+        """Reset the env (and its replicas, at the same time) for the next episode; its first frames."""
+        if self._workers is not None:
+            self._workers.reset(seed)
+        observations, _ = self.env.reset(seed=seed)
+        if self._workers is not None:
+            self._workers.settle(self.env)
+        return observations
+
+    def _frames(self, acted: list[str]):
+        """(agent, frame) of every UAV that acted, each as soon as it is rendered (here or by a render worker)."""
+        if self._workers is not None:
+            yield from self._workers.frames(self.env, acted)
+            return
+        for agent in acted:
+            yield agent, self.env.observe(agent)
 
     def _publish_ground_truth(self, publish_json, acted: list[str] | None = None) -> None:
         """Poses of the UAVs that flew (all of them at a reset) and the target, on the world's own keys."""

@@ -63,6 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--router", action="store_true",
                         help="run a separate swarm router process that the world joins as a client (two hops); "
                         "default: the world process is the router (one hop), with the same access control")
+    parser.add_argument("--render-workers", type=int, default=1, metavar="N",
+                        help="processes of the world that render some cameras of each step while it renders the "
+                        "others (exact replicas of its world; default 1; 0: the world renders every camera)")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
@@ -144,6 +147,7 @@ def _launch(args: argparse.Namespace) -> int:
         port=args.port,
         listen=args.listen,
         router=args.router,
+        render_workers=args.render_workers,
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=rate,
         checkpoint_every=args.checkpoint_every,

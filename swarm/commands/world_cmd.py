@@ -76,6 +76,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="with --listen: admit a gateway<i> role for every UAV (hardware in the loop)")
     serve.add_argument("--central", action="store_true",
                        help="with --listen: admit the central role (shared-policy baseline)")
+    serve.add_argument("--render-workers", type=int, default=0, metavar="N",
+                       help="processes that hold an exact replica of the world and render some of each step's "
+                       "cameras while the world renders the others (default 0: the world renders them all)")
     serve.add_argument("--linger-s", type=float, default=2.0,
                        help="with --listen: seconds the router keeps serving after the run (default 2)")
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
@@ -136,6 +139,7 @@ def _serve(args: argparse.Namespace) -> int:
         creds_dir=args.creds_dir,
         trace=args.trace,
         pose_source=args.pose_source,
+        render_workers=args.render_workers,
     )
     server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(server.stop)

@@ -39,6 +39,9 @@ class RouterConfig:
     """Create a gateway<i> role per UAV (MAVLink bridges to real vehicles)."""
     central: bool = False
     """Create the central role of the shared-policy baseline, which sees every UAV."""
+    lowlatency: bool = False
+    """Offer clients the low-latency transport: only if no message of the run is ever longer than
+    `LOWLATENCY_MAX_BYTES` (the world's own router knows its frames' size)."""
 
 
 def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], tuple[str, ...]]:
@@ -47,7 +50,8 @@ def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], tuple[str, ...]]
     roles = tuple(grant.role for grant in grants)
     ensure_credentials(cfg.creds_dir, cfg.run, roles)
     settings = router_config(
-        listen=cfg.listen, dictionary_file=dictionary_file(cfg.creds_dir), access_control=access_control(grants)
+        listen=cfg.listen, dictionary_file=dictionary_file(cfg.creds_dir), access_control=access_control(grants),
+        lowlatency=cfg.lowlatency,
     )
     return settings, roles
 

@@ -20,6 +20,13 @@ if TYPE_CHECKING:
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the router listens and clients connect unless told otherwise (loopback: a single host)."""
+LOWLATENCY_MAX_BYTES = 60_000
+"""Largest message a low-latency link carries: it has no fragmentation, and a longer message would be dropped
+(a Zenoh batch is at most 65,535 bytes, headers included). A router turns it on only when nothing longer is
+ever sent."""
+_LOWLATENCY = {"lowlatency": True, "qos": {"enabled": False}}
+"""Zenoh's low-latency unicast transport: each message is written to the link by the thread that puts it, with
+no batching task between (it needs QoS off; no key of the run uses priorities). Both ends must ask for it."""
 
 
 def _endpoints(endpoints: Sequence[str]) -> list[str]:
@@ -32,9 +39,15 @@ def _endpoints(endpoints: Sequence[str]) -> list[str]:
     return list(endpoints)
 
 
-def router_config(*, listen: Sequence[str], dictionary_file: Path, access_control: Mapping[str, Any]) -> dict[str, Any]:
-    """Settings of the router: listens, authenticates every client by user/password, applies the ACL."""
-    return {
+def router_config(
+    *, listen: Sequence[str], dictionary_file: Path, access_control: Mapping[str, Any], lowlatency: bool = False
+) -> dict[str, Any]:
+    """Settings of the router: listens, authenticates every client by user/password, applies the ACL.
+
+    ``lowlatency``: offer the low-latency transport to clients, only where no message of the run is longer than
+    LOWLATENCY_MAX_BYTES (the world's router knows its frame size; a separate router does not).
+    """
+    settings = {
         "mode": "router",
         "listen": {"endpoints": _endpoints(listen)},
         "connect": {"endpoints": []},
@@ -44,15 +57,24 @@ def router_config(*, listen: Sequence[str], dictionary_file: Path, access_contro
         "transport": {"auth": {"usrpwd": {"dictionary_file": str(Path(dictionary_file).resolve())}}},
         "access_control": dict(access_control),
     }
+    if lowlatency:
+        settings["transport"]["unicast"] = json.loads(json.dumps(_LOWLATENCY))
+    return settings
 
 
 def client_config(*, connect: Sequence[str], credentials: Credentials) -> dict[str, Any]:
-    """Settings of a process that joins the router as ``credentials.role``."""
+    """Settings of a process that joins the router as ``credentials.role``.
+
+    It asks for the low-latency transport, which the link uses only where the router offers it too.
+    """
     return {
         "mode": "client",
         "connect": {"endpoints": _endpoints(connect)},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": credentials.user, "password": credentials.password}}},
+        "transport": {
+            "auth": {"usrpwd": {"user": credentials.user, "password": credentials.password}},
+            "unicast": json.loads(json.dumps(_LOWLATENCY)),
+        },
     }
 
 
