@@ -26,6 +26,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 RUN = "bench-rtt"
+FRAME_SHAPE = (84, 84, 3)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,13 +87,17 @@ def _world_session(folder: Path, hop: str) -> Iterator[tuple[object, str]]:
     separate `swarm router` process (two hops)."""
     from swarm.fabric import open_session
     from swarm.fabric.router import RouterConfig, open_router
+    from swarm.fabric.session import lowlatency_fits
     from swarm.launcher import free_port
     from swarm.processes import Child
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     creds = folder / "creds"
     if hop == "one":
-        session, _ = open_router(RouterConfig(run=RUN, agents=1, creds_dir=creds, listen=(endpoint,)))
+        # As the world opens its router for frames of this size (low-latency links where they fit).
+        config = RouterConfig(run=RUN, agents=1, creds_dir=creds, listen=(endpoint,),
+                              lowlatency=lowlatency_fits(FRAME_SHAPE))
+        session, _ = open_router(config)
         with session:
             yield session, endpoint
         return
@@ -125,7 +130,7 @@ def _round_trips(folder: Path, pings: int, hop: str) -> list[float]:
             )
             if not wait_matched(publisher, 30.0):
                 raise RuntimeError("the responder's subscription never reached the router")
-            frame = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
+            frame = np.random.default_rng(0).integers(0, 256, FRAME_SHAPE, dtype=np.uint8)
             rtts = []
             for i in range(pings + 50):
                 start = time.perf_counter()

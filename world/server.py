@@ -298,17 +298,15 @@ class WorldServer:
     def _open(self, n: int):
         """The world's session: the run's router itself (``listen``), or a client of a separate one."""
         from swarm.fabric import open_session
-        from swarm.fabric.codec import MESSAGE_SLACK_BYTES
         from swarm.fabric.router import RouterConfig, open_router, ready_line
-        from swarm.fabric.session import LOWLATENCY_MAX_BYTES
+        from swarm.fabric.session import LOWLATENCY_MAX_BYTES, lowlatency_fits
 
         cfg = self.config
         if not cfg.listen:
             return open_session("world", cfg.run, list(cfg.connect), cfg.creds_dir)
         # Its longest messages are its frames (its JSON messages are a few KB, checked as they go out).
         size = self.env.config.image_size
-        fits = MESSAGE_SLACK_BYTES + size * size * 3 <= LOWLATENCY_MAX_BYTES
-        self._max_message = LOWLATENCY_MAX_BYTES if fits else None
+        self._max_message = LOWLATENCY_MAX_BYTES if lowlatency_fits((size, size, 3)) else None
         router = RouterConfig(run=cfg.run, agents=n, creds_dir=cfg.creds_dir, listen=tuple(cfg.listen),
                               gateways=cfg.gateways, central=cfg.central, lowlatency=self._max_message is not None)
         session, roles = open_router(router)

@@ -39,6 +39,16 @@ def _endpoints(endpoints: Sequence[str]) -> list[str]:
     return list(endpoints)
 
 
+def lowlatency_fits(frame_shape: Sequence[int]) -> bool:
+    """Whether observations of ``frame_shape`` (the longest messages of a run) fit a low-latency link."""
+    from swarm.fabric.codec import MESSAGE_SLACK_BYTES
+
+    frame = 1
+    for side in frame_shape:
+        frame *= int(side)
+    return MESSAGE_SLACK_BYTES + frame <= LOWLATENCY_MAX_BYTES
+
+
 def router_config(
     *, listen: Sequence[str], dictionary_file: Path, access_control: Mapping[str, Any], lowlatency: bool = False
 ) -> dict[str, Any]:

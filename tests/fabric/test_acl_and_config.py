@@ -13,6 +13,7 @@ import zenoh
 
 from swarm import fabric
 from swarm.fabric import acl, credentials
+from swarm.fabric.session import lowlatency_fits
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -156,6 +157,20 @@ def test_router_and_client_settings(tmp_path):
     assert client["scouting"]["multicast"]["enabled"] is False
     assert client["transport"]["auth"]["usrpwd"] == {"user": "uav0", "password": "p"}
     assert isinstance(fabric.zenoh_config(client), zenoh.Config)
+
+
+def test_the_low_latency_transport_is_asked_for_by_clients_and_offered_by_a_router_whose_frames_fit(tmp_path):
+    creds = credentials.Credentials(run="r1", role="uav0", user="uav0", password="p")
+    low = {"lowlatency": True, "qos": {"enabled": False}}
+    assert fabric.client_config(connect=["tcp/10.0.0.2:7447"], credentials=creds)["transport"]["unicast"] == low
+    plain = fabric.router_config(listen=["tcp/127.0.0.1:7447"], dictionary_file=tmp_path / "d", access_control={})
+    assert "unicast" not in plain["transport"]
+    offered = fabric.router_config(listen=["tcp/127.0.0.1:7447"], dictionary_file=tmp_path / "d", access_control={},
+                                   lowlatency=True)
+    assert offered["transport"]["unicast"] == low and isinstance(fabric.zenoh_config(offered), zenoh.Config)
+    # No fragmentation on such a link: only frames that fit one batch with room for the header.
+    assert lowlatency_fits((84, 84, 3)) and lowlatency_fits((128, 128, 3))
+    assert not lowlatency_fits((160, 160, 3))
 
 
 def test_full_router_settings_are_accepted_by_zenoh(tmp_path):
