@@ -28,7 +28,8 @@ def test_launch_hitl_emulated_flies_the_policy_through_px4_and_poses_the_world_f
     launcher = Launcher(launch, say=lambda line: None, progress=False)
     summary = launcher.run()
     assert summary["episodes"] == 2, summary  # two whole episodes: the vehicle flew back to its start in between
-    assert "vehicles flying=[0]" in launcher.children["world"].ready_line
+    # The world is the run's router: its first ready line says it listens, the next that the vehicles fly.
+    assert "vehicles flying=[0]" in (tmp_path / "run" / "logs" / "world.log").read_text()
     assert all(not child.alive() for child in launcher.children.values())
 
     poses, telemetry = [], []
