@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pings", type=int, default=2000, help="round trips for each RTT figure")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-two-hop", action="store_true", help="measure the one-hop figures only")
+    parser.add_argument("--render-workers", type=int, default=None, metavar="N",
+                        help="the world's render workers (default: as swarm launch starts it)")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> dict:
             rates["single"].append(_in_process(args.scenario, policies, args.steps, args.seed))
             for hop in hops:
                 rates[hop].append(_over_zenoh(root / f"launch{repeat}-{hop}", args.scenario, policies, args.steps,
-                                              args.seed, separate_router=hop == "two"))
+                                              args.seed, separate_router=hop == "two", workers=args.render_workers))
             print(f"repeat {repeat}: " + ", ".join(f"{name} {values[-1]:.1f} steps/s" for name, values in
                                                    rates.items()), file=sys.stderr, flush=True)
     single = statistics.median(rates["single"])
@@ -63,6 +65,7 @@ def run(args: argparse.Namespace) -> dict:
         "lockstep_ratio": round(one / single, 3),
         "lockstep_ratios": [round(a / b, 3) for a, b in zip(rates["one"], rates["single"], strict=True)],
         "scenario": args.scenario,
+        "render_workers": args.render_workers,
         "goal_rtt_p50_us": 200,
         "goal_lockstep_ratio": 1.2,
     }
@@ -182,13 +185,15 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
         env.close()
 
 
-def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool) -> float:
+def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
+                workers: int | None = None) -> float:
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
+    extra = {} if workers is None else {"render_workers": workers}
     cfg = LaunchConfig(scenario=scenario, agents=load_scenario(scenario).n_uavs, mode="fly", steps=steps, seed=seed,
                        run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False,
-                       router=separate_router)
+                       router=separate_router, **extra)
     Launcher(cfg, say=lambda line: None, progress=False).run()
     text = (folder / "logs" / "world.log").read_text()
     found = re.findall(r"world: (\d+) steps, .* ([\d.]+) s$", text, flags=re.MULTILINE)

@@ -70,9 +70,10 @@ class LaunchConfig:
     router: bool = False
     """Run a separate `swarm router` process that the world joins as a client (two hops); False: the world
     process is the router (one hop), with the same credentials and access control."""
-    render_workers: int = 1
+    render_workers: int = 0
     """Processes of the world that render some of each step's cameras while it renders the others (replicas of
-    its env, so the frames are the same bytes); 0: the world renders them all. HITL renders in the world alone."""
+    its env, so the frames are the same bytes); 0: the world renders them all. HITL renders in the world alone.
+    They pay only where a core is free while the world renders (not on a busy 2-core machine)."""
     lockstep_timeout_s: float = 5.0
     """Longest wait of the world for one agent's action."""
     rate_hz: float | None = None

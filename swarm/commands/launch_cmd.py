@@ -63,9 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--router", action="store_true",
                         help="run a separate swarm router process that the world joins as a client (two hops); "
                         "default: the world process is the router (one hop), with the same access control")
-    parser.add_argument("--render-workers", type=int, default=1, metavar="N",
+    parser.add_argument("--render-workers", type=int, default=0, metavar="N",
                         help="processes of the world that render some cameras of each step while it renders the "
-                        "others (exact replicas of its world; default 1; 0: the world renders every camera)")
+                        "others (exact replicas of its world), for hosts with cores to spare; default 0")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")

@@ -1,4 +1,4 @@
-"""`swarm world list | show`: the scenarios, and pictures of a world."""
+"""`swarm world list | show | serve`: the scenarios, pictures of a world, and the world server (the run's router)."""
 
 from __future__ import annotations
 
