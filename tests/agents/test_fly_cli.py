@@ -43,7 +43,7 @@ def test_fly_records_the_session_and_prints_and_draws_the_paths(tmp_path):
     out = done.stdout + done.stderr
     assert done.returncode == 0, out
     pids = pids_in(out)
-    assert len(pids) == 4 and all(gone(pid) for pid in pids)  # router, recorder, agent, world
+    assert len(pids) == 3 and all(gone(pid) for pid in pids)  # the world (the run's router), recorder, agent
     assert "launch: 2 episodes" in out
     assert len(re.findall(r"^episode \d+: (success|failure) in \d+ steps", out, re.MULTILINE)) == 2
 
