@@ -30,6 +30,7 @@ import shutil
 import time
 import zlib
 from collections import deque
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ SNAPSHOT_DIR = "snapshots"
 RUN_FORMAT = "uav-swarm-run"
 RUN_VERSION = 1
 
-Feed = dict[str, tuple[np.ndarray, float, bool, bool, bool]]
+Feed = Mapping[str, tuple[np.ndarray, float, bool, bool, bool]]
 """Per UAV: its next UavStream.step arguments but env_step (frame, reward, terminated, truncated, first)."""
 
 
@@ -176,10 +177,7 @@ class Trainer:
         observations, rewards, terminations, truncations, infos = self.env.step(actions)
         self.episode_actions.append([actions.get(agent, -1) for agent in self.agents])
         self.tally.add_step(rewards, terminations, truncations, infos, len(self.episode_actions))
-        self.feed = {
-            agent: (observations[agent], rewards[agent], terminations[agent], truncations[agent], False)
-            for agent in observations
-        }
+        self.feed = StepFeed(observations, rewards, terminations, truncations)
         if count and not self.env.agents:
             self.window.add(self.tally)
             self.recent.append((self.tally.success, sum(self.tally.rewards.values())))
@@ -292,6 +290,25 @@ class Trainer:
                 f"{self.run_dir}: the world did not come back to the checkpointed state "
                 "(its frames differ after replaying the episode); it cannot be resumed exactly"
             )
+
+
+class StepFeed(Mapping):
+    """A step's ``Feed``, each UAV's frame looked up only when its stream takes it: a world in a child process
+    (``world.remote``) is still rendering the next UAVs' cameras while the first ones act."""
+
+    def __init__(self, observations: Mapping, rewards: dict, terminations: dict, truncations: dict) -> None:
+        self._observations, self._rewards = observations, rewards
+        self._terminations, self._truncations = terminations, truncations
+
+    def __getitem__(self, agent: str) -> tuple[np.ndarray, float, bool, bool, bool]:
+        return (self._observations[agent], self._rewards[agent], self._terminations[agent],
+                self._truncations[agent], False)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._observations)
+
+    def __len__(self) -> int:
+        return len(self._observations)
 
 
 def keep_snapshot(run_dir: Path, step: int, files: list[str]) -> None:
