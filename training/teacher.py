@@ -44,8 +44,6 @@ class RouteTeacher:
         self.xs = self.xs[(self.xs > radius) & (self.xs < sx - radius)]
         self.ys = self.ys[(self.ys > radius) & (self.ys < sy - radius)]
         self.step = step
-        self._distances: dict[bytes, np.ndarray] = {}
-        """Distance fields already computed, by goal cells (the target crosses a cell every few steps)."""
         tall = city.box_max[:, 2] + radius > self.altitude - 0.8  # what is in the way at the band's bottom
         lo = city.box_min[tall, :2] - radius
         hi = city.box_max[tall, :2] + radius
@@ -82,10 +80,6 @@ class RouteTeacher:
         gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
         away = np.where(self.free, np.hypot(gx - target_xy[0], gy - target_xy[1]), np.inf)
         goal = away <= max(reach, float(away.min()) + 1e-9)
-        key = np.packbits(goal).tobytes()
-        cached = self._distances.get(key)
-        if cached is not None:
-            return cached
         dist = np.full(self.free.shape, np.inf)
         queue = deque(zip(*np.nonzero(goal), strict=True))
         for i, j in queue:
@@ -99,9 +93,6 @@ class RouteTeacher:
                 if 0 <= pi < nx and 0 <= pj < ny and dist[pi, pj] == np.inf and self.edges[k][pi, pj]:
                     dist[pi, pj] = dist[i, j] + 1.0
                     queue.append((pi, pj))
-        if len(self._distances) >= 256:
-            self._distances.clear()
-        self._distances[key] = dist
         return dist
 
     def action(self, position: np.ndarray, target_xy: np.ndarray) -> int:

@@ -274,7 +274,7 @@ def test_zero_turns_auto_disarm_off_as_in_px4(vehicle, client, flown):
     emulator, port = vehicle(**{**FAST_EMULATOR, "disarm_land_s": 0.0}, disarm_preflight_s=0.0)
     gcs = client(port)
     if flown:
-        gcs.stream(0.3, hz=20)
+        gcs.stream(0.5, hz=20)  # past the 0.3 s warm-up with a margin: the mode change follows the last setpoint
         assert gcs.set_mode(OFFBOARD.main) == ACCEPTED
     assert gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
     if flown:

@@ -8,7 +8,8 @@ from swarm.cli import main
 
 
 def test_bench_train_measures_serial_pipelined_and_distributed(capsys):
-    argv = ["bench", "train", "--scenario", "tiny", "--steps", "120", "--learning-starts", "30", "--repeats", "1",
+    # 500 steps: the distributed rate is read from the world's status, sent every 0.5 s; it needs two.
+    argv = ["bench", "train", "--scenario", "tiny", "--steps", "500", "--learning-starts", "30", "--repeats", "1",
             "--json"]
     assert main(argv) == 0
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
