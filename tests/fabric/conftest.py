@@ -12,31 +12,18 @@ from pathlib import Path
 
 import pytest
 
-from tests.fabric.router_harness import launch_router, open_world_router
+from tests.fabric.router_harness import launch_router, open_world_router, router_factory
 
 ROUTERS = {"swarm-router": launch_router, "world-router": open_world_router}
-
-
-def _factory(tmp_path: Path, opener) -> Iterator:
-    started = []
-
-    def start(agents: int = 2, *extra: str, creds_dir: Path | None = None, run: str = "t1", port=None):
-        router = opener(run, creds_dir or tmp_path / "creds", agents, *extra, port=port)
-        started.append(router)
-        return router
-
-    yield start
-    statuses = [router.stop() for router in started]
-    assert statuses == [0] * len(started), "a router did not exit 0 on SIGTERM"
 
 
 @pytest.fixture(params=sorted(ROUTERS))
 def start_router(request, tmp_path: Path) -> Iterator:
     """Factory: start_router(agents=2, *flags, creds_dir=None, run='t1'), of either kind; stops them after."""
-    yield from _factory(tmp_path, ROUTERS[request.param])
+    yield from router_factory(tmp_path, ROUTERS[request.param])
 
 
 @pytest.fixture
 def start_router_process(tmp_path: Path) -> Iterator:
     """Factory as ``start_router``, for `swarm router` subprocesses only."""
-    yield from _factory(tmp_path, launch_router)
+    yield from router_factory(tmp_path, launch_router)

@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -232,3 +233,19 @@ def probe_tokens(session: zenoh.Session, key_expr: str) -> Probe:
 def received_keys(probes: dict[str, Probe]) -> dict[str, set[str]]:
     """For each probe, the keys of the samples it has got so far."""
     return {name: found.keys() for name, found in probes.items()}
+
+
+def router_factory(tmp_path: Path, opener) -> Iterator:
+    """Body of a fixture: yields start(agents=2, *flags, creds_dir=None, run='t1', port=None), which opens a
+    router with ``opener`` (``launch_router`` or ``open_world_router``); afterwards stops every one it started,
+    each of which must exit 0."""
+    started = []
+
+    def start(agents: int = 2, *extra: str, creds_dir: Path | None = None, run: str = "t1", port=None):
+        router = opener(run, creds_dir or tmp_path / "creds", agents, *extra, port=port)
+        started.append(router)
+        return router
+
+    yield start
+    statuses = [router.stop() for router in started]
+    assert statuses == [0] * len(started), "a router did not exit 0 on SIGTERM"
