@@ -38,13 +38,14 @@ from training.learner import Learner, random_shift
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
-from training.teacher import RouteTeacher
+from training.teacher import RouteTeacher, StreetTeacher
 from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot
 from world import episode_seed, load_scenario
 from world.env import UavCityEnv
 
 DISTILL_FILE = "distill.toml"
 LOG_FILE = "distill.csv"
+TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
 LOG_COLUMNS = ("iteration", "env_steps", "episodes", "beta", "success_rate", "teacher_agreement", "frames_per_uav",
                "loss", "seconds")
 
@@ -75,6 +76,9 @@ class DistillConfig:
     """Time limit of a collection episode."""
     max_frames: int = 60_000
     """Frames kept per UAV (the oldest go first); 21 KB each."""
+    teacher: str = "route"
+    """``route``: every move that starts a shortest route (``RouteTeacher``); ``street``: keep to the east-west
+    streets, then sideways to the target once the blocks are behind (``StreetTeacher``, ``blocks`` layout)."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
@@ -88,6 +92,8 @@ class DistillConfig:
             raise ValueError(f"beta = {self.beta!r} is out of range: 0 .. 1")
         if not (math.isfinite(self.learning_rate) and 0 < self.learning_rate <= 1):
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"teacher = {self.teacher!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
             raise ValueError(f"augment_pad = {self.augment_pad!r} is out of range: 0 .. 16")
 
@@ -154,7 +160,7 @@ class Distiller:
         for _ in range(self.config.episodes_per_iteration):
             observations, _ = self.env.reset(seed=episode_seed(self.config.seed, self.episodes))
             self.episodes += 1
-            teachers = {a: RouteTeacher(self.world, self.env.city, self.env.positions[i])
+            teachers = {a: TEACHERS[self.config.teacher](self.world, self.env.city, self.env.positions[i])
                         for i, a in enumerate(self.agents)}
             tally, step = EpisodeTally(), 0
             while self.env.agents:
@@ -227,7 +233,8 @@ class Distiller:
         record = {"format": RUN_FORMAT, "version": RUN_VERSION, "step": self.env_steps, "algo": config.algo,
                   "policy": config.policy, "learners": files, "episode": self.episodes, "episode_actions": [],
                   "feed_crc": {}, "window": Window().to_dict(), "recent": [],
-                  "distilled": {"teacher": "RouteTeacher", "config": dataclasses.asdict(self.config)}}
+                  "distilled": {"teacher": TEACHERS[self.config.teacher].__name__,
+                                "config": dataclasses.asdict(self.config)}}
         atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
         keep = set(files)
         for path in (self.run_dir / "checkpoints").glob("learner_*.pt"):

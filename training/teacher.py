@@ -157,3 +157,70 @@ def _segments_hit(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) 
     enter = t_near.max(axis=2)
     leave = t_far.min(axis=2)
     return ((enter <= leave) & (leave >= 0.0) & (enter <= 1.0)).any(axis=1)
+
+
+class StreetTeacher:
+    """A teacher whose every move can be told from the UAV's own wide camera: it keeps to the streets.
+
+    In the take-off strip it moves sideways to the nearest east-west street, flies east along it to the open
+    ground past the last blocks, then sideways until level with the target and east into it. Every one of
+    these moves follows from what is in view: where the nearest street opens in the row of blocks ahead, that
+    the street runs on, and where the beacon stands once the blocks are behind. (The shortest route, by
+    contrast, often turns on buildings out of sight.) Off the streets (where a student has strayed) it takes
+    ``RouteTeacher``'s shortest route. Like ``RouteTeacher`` it sees the city map, its own pose and the target,
+    never another UAV. Streets come from the layout rules of the ``blocks`` layout (``world.city``).
+    """
+
+    LEVEL_M = 3.0
+    """Sideways offset from the target below which the east area's move is east."""
+
+    def __init__(self, config, city, start: np.ndarray) -> None:
+        if config.layout != "blocks":
+            raise ValueError(f"StreetTeacher needs layout 'blocks', not {config.layout!r}")
+        self.config = config
+        self.routes = RouteTeacher(config, city, start)
+        self.altitude = self.routes.altitude
+        clearance = float(config.uav_radius_m) + MARGIN_M
+        sy = float(city.size_m[1])
+        pitch = config.block_m + config.road_m
+        rows = []  # the y extents of the rows of blocks, as world.city lays them out
+        y0 = config.road_m
+        while y0 + config.block_m <= sy - config.road_m + 1e-9:
+            rows.append((y0, y0 + config.block_m))
+            y0 += pitch
+        edges = [0.0] + [v for row in rows for v in row] + [sy]
+        self.bands = [(lo + clearance, hi - clearance) for lo, hi in zip(edges[::2], edges[1::2], strict=True)
+                      if hi - lo > 2 * clearance]
+        """(y_min, y_max) of each east-west street that a UAV's centre may fly along."""
+        x0 = config.blocks_x_m[0]
+        last = x0
+        while last + config.block_m <= config.blocks_x_m[1] + 1e-9:
+            last += pitch
+        self.strip_x = x0 - clearance
+        """A UAV west of this is in the take-off strip, clear of every block."""
+        self.east_x = last - config.road_m + clearance
+        """A UAV east of this has the blocks behind it."""
+
+    def in_band(self, y: float) -> bool:
+        return any(lo <= y <= hi for lo, hi in self.bands)
+
+    def action(self, position: np.ndarray, target_xy: np.ndarray) -> int:
+        return self.actions(position, target_xy)[0]
+
+    def actions(self, position: np.ndarray, target_xy: np.ndarray) -> tuple[int, ...]:
+        position = np.asarray(position, dtype=np.float64)
+        x, y = float(position[0]), float(position[1])
+        if position[2] < self.altitude - 0.8:
+            return (UP,)
+        if x >= self.east_x:
+            dx, dy = target_xy[0] - x, target_xy[1] - y
+            if abs(dy) > self.LEVEL_M:
+                return (LEFT,) if dy > 0 else (RIGHT,)
+            return (FRONT,) if dx > 0 else (BACK,)
+        if self.in_band(y):
+            return (FRONT,)
+        if x < self.strip_x:
+            gaps = [(lo - y if y < lo else y - hi, LEFT if y < lo else RIGHT) for lo, hi in self.bands]
+            nearest = min(g for g, _ in gaps)
+            return tuple(dict.fromkeys(a for g, a in gaps if g - nearest < self.config.step_horizontal_m / 2))
+        return self.routes.actions(position, target_xy)

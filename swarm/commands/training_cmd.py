@@ -102,6 +102,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     teach.add_argument("--max-steps", type=int, default=300, help="time limit of a collection episode (default 300)")
     teach.add_argument("--max-frames", type=int, default=60_000,
                        help="frames kept per UAV, the oldest dropped first; 21 KB each (default 60000)")
+    teach.add_argument("--teacher", choices=("route", "street"), default="route",
+                       help="route: every move that starts a shortest route; street: along the east-west streets, "
+                       "then sideways to the target once the blocks are behind, moves a wide camera can tell "
+                       "(default route)")
     teach.set_defaults(handler=_distill)
 
     curve = subparsers.add_parser(
@@ -226,7 +230,7 @@ def _distill(args: argparse.Namespace) -> int:
     config = DistillConfig(scenario=args.scenario, city_seeds=args.city_seeds, seed=args.seed,
                            iterations=args.iterations, episodes_per_iteration=args.episodes,
                            updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
-                           max_frames=args.max_frames)
+                           max_frames=args.max_frames, teacher=args.teacher)
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

@@ -49,12 +49,13 @@ def test_shipped_training_pools_keep_off_the_held_out_seeds():
         config = load_scenario(name)
         pools[name] = parse_city_seeds(config.city_seeds) if config.city_seeds else parse_city_seeds(
             str(config.city_seed))
-    assert pools["s1-held-out"].ranges == HELD_OUT.ranges
+    assert pools["s1-held-out"].ranges == HELD_OUT.ranges == pools["s1-held-out-cam150"].ranges
     assert 7 in HELD_OUT  # s1's own city is never trained on by a generalist
-    for name in ("s1-wide", "s1-wide-1", "s1-wide-fresh"):
+    for name in ("s1-wide", "s1-wide-1", "s1-wide-fresh", "s1-wide-cam150", "s1-wide-1-cam150",
+                 "s1-wide-fresh-cam150"):
         assert is_training_pool(pools[name]), name
         assert not pools[name].overlaps(HELD_OUT), name
-    assert not is_training_pool(pools["s1"])
+    assert not is_training_pool(pools["s1"]) and not is_training_pool(pools["s1-cam150"])
 
 
 def test_the_same_episode_seed_gives_the_same_city_and_starts():

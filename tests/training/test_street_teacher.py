@@ -1,0 +1,88 @@
+"""The street teacher: moves a wide camera can tell, and the camera that shows them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from training.teacher import BACK, FRONT, LEFT, RIGHT, UP, StreetTeacher
+from world import episode_seed, make_env
+from world.scene import BEACON_RGBA
+
+BEACON = np.array(BEACON_RGBA[:3]) * 255
+
+
+def fly_street_teacher(scenario: str, episodes: int, **overrides) -> tuple[int, dict[str, int]]:
+    env = make_env(scenario, **overrides)
+    successes, endings = 0, {}
+    try:
+        for k in range(episodes):
+            env.reset(seed=episode_seed(21, k))
+            teachers = {a: StreetTeacher(env.config, env.city, env.positions[i])
+                        for i, a in enumerate(env.possible_agents)}
+            arrived = 0
+            while env.agents:
+                actions = {a: teachers[a].action(env.positions[int(a[4:])], env.target_xy) for a in env.agents}
+                _, _, terms, truncs, infos = env.step(actions)
+                for agent, info in infos.items():
+                    if terms.get(agent) or truncs.get(agent):
+                        ending = info.get("collided_with", info.get("outcome", "time limit"))
+                        endings[ending] = endings.get(ending, 0) + 1
+                        arrived += info.get("outcome") == "arrived"
+            successes += arrived == env.config.n_uavs
+    finally:
+        env.close()
+    return successes, endings
+
+
+def test_the_street_teacher_flies_held_out_cities_without_touching_a_building():
+    successes, endings = fly_street_teacher("s1-held-out", 12, max_steps=200)
+    assert "building" not in endings and "time limit" not in endings, endings
+    assert endings.get("arrived", 0) >= 30, endings  # of 36 flights; the rest meet another UAV
+    assert successes >= 8, (successes, endings)
+
+
+def test_its_moves_follow_from_where_the_uav_is_along_the_streets():
+    env = make_env("s1-cam150")
+    try:
+        env.reset(seed=0)
+        teacher = StreetTeacher(env.config, env.city, np.array([8.0, 40.0, 10.0]))
+        target = np.array([180.0, 110.0])
+        assert teacher.bands[0] == pytest.approx((0.85, 9.15)) and teacher.bands[1] == pytest.approx((35.85, 44.15))
+        assert teacher.actions(np.array([8.0, 40.0, 10.0]), target) == (FRONT,)  # on a street: along it
+        assert teacher.actions(np.array([100.0, 40.0, 10.0]), target) == (FRONT,)
+        assert teacher.actions(np.array([8.0, 30.0, 10.0]), target) == (LEFT,)  # the nearest street is north
+        assert teacher.actions(np.array([8.0, 14.0, 10.0]), target) == (RIGHT,)  # ... south
+        assert teacher.actions(np.array([8.0, 40.0, 6.0]), target) == (UP,)  # below its band: climb first
+        # past the blocks: level with the target first, then into it
+        assert teacher.actions(np.array([160.0, 40.0, 10.0]), target) == (LEFT,)
+        assert teacher.actions(np.array([160.0, 150.0, 10.0]), target) == (RIGHT,)
+        assert teacher.actions(np.array([160.0, 111.0, 10.0]), target) == (FRONT,)
+        assert teacher.actions(np.array([190.0, 111.0, 10.0]), target) == (BACK,)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="layout 'blocks'"):
+        wall = make_env("tiny-wall")
+        try:
+            StreetTeacher(wall.config, wall.city, wall.positions[0] if len(wall.positions) else np.zeros(3))
+        finally:
+            wall.close()
+
+
+def beacon_pixels(frame: np.ndarray) -> int:
+    return int((np.abs(frame.astype(int) - BEACON).sum(axis=2) < 60).sum())
+
+
+def test_the_150_degree_camera_sees_the_beacon_from_the_end_of_an_outer_street_where_s1s_does_not():
+    seen = {}
+    for scenario in ("s1", "s1-cam150"):
+        env = make_env(scenario)
+        try:
+            env.reset(seed=0)
+            env._scene.place_target(np.array([180.0, 110.0]))
+            seen[scenario] = beacon_pixels(env._scene.render_first_person(np.array([158.0, 40.0, 10.0])))
+            ahead = beacon_pixels(env._scene.render_first_person(np.array([158.0, 110.0, 10.0])))
+        finally:
+            env.close()
+        assert ahead > 5, scenario  # straight ahead, either camera shows it
+    assert seen["s1"] == 0 and seen["s1-cam150"] > 20, seen
