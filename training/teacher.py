@@ -162,10 +162,9 @@ def _segments_hit(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) 
 class StreetTeacher:
     """A teacher whose every move can be told from the UAV's own wide camera: it keeps to the streets.
 
-    In the take-off strip it moves sideways to the nearest east-west street, flies east along it to the open
+    In the take-off strip it moves north to the next east-west street, flies east along it to the open
     ground past the last blocks, then sideways until level with the target and east into it. Every one of
-    these moves follows from what is in view: where the nearest street opens in the row of blocks ahead, that
-    the street runs on, and where the beacon stands once the blocks are behind. (The shortest route, by
+    these moves follows from what is in view: whether a street opens straight ahead, that it runs on, and where the beacon stands once the blocks are behind. (The shortest route, by
     contrast, often turns on buildings out of sight.) Off the streets (where a student has strayed) it takes
     ``RouteTeacher``'s shortest route. Like ``RouteTeacher`` it sees the city map, its own pose and the target,
     never another UAV. Streets come from the layout rules of the ``blocks`` layout (``world.city``).
@@ -220,7 +219,8 @@ class StreetTeacher:
         if self.in_band(y):
             return (FRONT,)
         if x < self.strip_x:
-            gaps = [(lo - y if y < lo else y - hi, LEFT if y < lo else RIGHT) for lo, hi in self.bands]
-            nearest = min(g for g, _ in gaps)
-            return tuple(dict.fromkeys(a for g, a in gaps if g - nearest < self.config.step_horizontal_m / 2))
+            # Always north to the next street, not to the nearest one: the nearest is a choice between two
+            # directions, made at a boundary a camera places only roughly, and a policy that places it wrong
+            # turns back and forth across it; north needs only "is a street ahead?".
+            return (LEFT,) if any(lo > y for lo, _ in self.bands) else (RIGHT,)
         return self.routes.actions(position, target_xy)

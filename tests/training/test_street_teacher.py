@@ -51,8 +51,8 @@ def test_its_moves_follow_from_where_the_uav_is_along_the_streets():
         assert teacher.bands[0] == pytest.approx((0.85, 9.15)) and teacher.bands[1] == pytest.approx((35.85, 44.15))
         assert teacher.actions(np.array([8.0, 40.0, 10.0]), target) == (FRONT,)  # on a street: along it
         assert teacher.actions(np.array([100.0, 40.0, 10.0]), target) == (FRONT,)
-        assert teacher.actions(np.array([8.0, 30.0, 10.0]), target) == (LEFT,)  # the nearest street is north
-        assert teacher.actions(np.array([8.0, 14.0, 10.0]), target) == (RIGHT,)  # ... south
+        assert teacher.actions(np.array([8.0, 30.0, 10.0]), target) == (LEFT,)  # north to the next street
+        assert teacher.actions(np.array([8.0, 14.0, 10.0]), target) == (LEFT,)  # north, even where south is nearer
         assert teacher.actions(np.array([8.0, 40.0, 6.0]), target) == (UP,)  # below its band: climb first
         # past the blocks: level with the target first, then into it
         assert teacher.actions(np.array([160.0, 40.0, 10.0]), target) == (LEFT,)
