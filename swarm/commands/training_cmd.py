@@ -122,6 +122,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     curve.add_argument("--max-steps", type=int, default=300,
                        help="time limit of an evaluation episode (default 300; s1 routes take 50-100 steps)")
     curve.add_argument("--no-eval", action="store_true", help="draw what the CSV files hold, evaluate nothing")
+    curve.add_argument("--every", type=int, default=1, metavar="K",
+                       help="evaluate every K-th snapshot (and the last) only (default 1: every one)")
     curve.add_argument("--label", action="append", default=None, metavar="TEXT", help="legend text of each run")
     curve.add_argument("--title", default=None, help="figure title")
     curve.set_defaults(handler=_generalization)
@@ -236,13 +238,18 @@ def _distill(args: argparse.Namespace) -> int:
 
 
 def _generalization(args: argparse.Namespace) -> int:
-    from training.generalization import evaluate_run, plot_curves
+    from training.generalization import evaluate_run, plot_curves, snapshot_steps
 
     if args.episodes < 1 or args.max_steps < 1:
         raise ValueError(f"--episodes {args.episodes} and --max-steps {args.max_steps} must be at least 1")
+    if args.every < 1:
+        raise ValueError(f"--every {args.every} must be at least 1")
     if not args.no_eval:
         for run in args.runs:
-            evaluate_run(run, episodes=args.episodes, max_steps=args.max_steps)
+            steps = snapshot_steps(run)
+            if args.every > 1 and steps:
+                steps = sorted(set(steps[args.every - 1::args.every]) | {steps[-1]})
+            evaluate_run(run, episodes=args.episodes, max_steps=args.max_steps, steps=steps or None)
     if args.out is not None:
         print(plot_curves(args.runs, args.out, labels=args.label, title=args.title))
     return 0

@@ -29,6 +29,13 @@ def test_snapshots_are_evaluated_once_and_drawn(tmp_path, capsys):
     assert main(argv) == 0  # nothing new to evaluate: the CSV keeps one row per snapshot and condition
     assert len(read_curve(run)) == 4
     assert "step 30" not in capsys.readouterr().out
+    thin = tmp_path / "thin"
+    assert main(["train", "--scenario", "tiny-wall", "--steps", "90", "--log-every", "30", "--snapshot-every", "30",
+                 "--config", str(settings), "--out", str(thin), "--no-progress"]) == 0
+    assert main(["generalization", str(thin), "--episodes", "2", "--max-steps", "10", "--every", "2"]) == 0
+    assert sorted({r["step"] for r in read_curve(thin)}) == [60, 90]  # every second snapshot, and the last
+    assert main(["generalization", str(thin), "--every", "0"]) == 2
+    assert "--every 0 must be at least 1" in capsys.readouterr().err
 
 
 def test_a_run_without_snapshots_is_a_one_line_error(tmp_path, capsys):
