@@ -162,12 +162,13 @@ def _segments_hit(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) 
 class StreetTeacher:
     """A teacher whose every move can be told from the UAV's own wide camera: it keeps to the streets.
 
-    In the take-off strip it moves north to the next east-west street, flies east along it to the open
-    ground past the last blocks, then sideways until level with the target and east into it. Every one of
-    these moves follows from what is in view: whether a street opens straight ahead, that it runs on, and where the beacon stands once the blocks are behind. (The shortest route, by
-    contrast, often turns on buildings out of sight.) Off the streets (where a student has strayed) it takes
-    ``RouteTeacher``'s shortest route. Like ``RouteTeacher`` it sees the city map, its own pose and the target,
-    never another UAV. Streets come from the layout rules of the ``blocks`` layout (``world.city``).
+    In the take-off strip it moves north to the next east-west street, flies east along it to the open ground
+    past the last blocks, then sideways until level with the target and east into it. Every one of these moves
+    follows from what is in view: whether a street opens straight ahead, that it runs on, and where the beacon
+    stands once the blocks are behind. (The shortest route, by contrast, often turns on buildings out of
+    sight.) Off the streets (where a student has strayed) it takes ``RouteTeacher``'s shortest route. Like
+    ``RouteTeacher`` it sees the city map, its own pose and the target, never another UAV. Streets come from
+    the layout rules of the ``blocks`` layout (``world.city``).
     """
 
     LEVEL_M = 3.0

@@ -70,8 +70,9 @@ def test_step_after_the_episode_is_over():
 
 
 def test_unknown_scenario():
-    with pytest.raises(ValueError, match="unknown scenario .s9.: one of s1, s1-cam150, s1-held-out, s1-held-out-cam150, "
-                       "s1-wide, s1-wide-1, s1-wide-1-cam150, s1-wide-cam150, s1-wide-fresh, s1-wide-fresh-cam150, "
+    with pytest.raises(ValueError, match="unknown scenario .s9.: one of s1, s1-cam150, s1-held-out, "
+                       "s1-held-out-cam150, s1-wide, s1-wide-1, s1-wide-1-cam150, s1-wide-cam150, s1-wide-fresh, "
+                       "s1-wide-fresh-cam150, "
                        "s2, tiny, tiny-wall or a .toml path"):
         load_scenario("s9")
 
