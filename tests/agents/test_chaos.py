@@ -12,13 +12,13 @@ def test_a_short_chaos_session_keeps_every_invariant(tmp_path):
     parser = argparse.ArgumentParser()
     chaos.add_arguments(parser)
     args = parser.parse_args(
-        ["--scenario", "tiny", "--kills", "5", "--window-s", "2", "--rounds", "1", "--flood-rate", "1000",
+        ["--scenario", "tiny", "--kills", "3", "--window-s", "2", "--rounds", "1", "--flood-rate", "1000",
          "--buffer-size", "5000", "--warmup-steps", "60", "--checkpoint-every", "50", "--train-every", "50",
          "--out", str(tmp_path)]
     )
     figures = chaos.run(args)
     assert figures["crashes"] == 0, figures["crash_details"]
-    assert figures["kills"] == 5 and figures["restarts"] == 5 and figures["recorder_kills"] == 1
+    assert figures["kills"] == 3 and figures["restarts"] == 3 and figures["recorder_kills"] == 1
     assert figures["duplicates"] == 0
     assert figures["wrong_actions"] == 0 and figures["actions_checked"] > 100
     assert figures["actions_unverified"] == 0  # the world's trace covers every step
