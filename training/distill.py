@@ -14,7 +14,9 @@ cannot be seen in a frame). Then each UAV's network takes ``updates_per_iteratio
 from everything its UAV has seen, each frame randomly shifted (DrQ), minimising the negative log of the
 probability its Q-values (as logits) give to the label's set; its greedy move is then one of the set. The run
 folder is a training run folder (``config.toml``, ``checkpoint.json``, learner checkpoints) with a snapshot
-after each iteration and ``distill.csv``.
+after each iteration and ``distill.csv``. It also keeps what a resume needs (``distill-state.json``, the
+optimisers, and every stored frame in ``distill-frames/``, one file per UAV and iteration): ``swarm distill
+--resume RUN`` runs on exactly as if it had never stopped.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import dataclasses
 import json
 import math
 import time
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +35,7 @@ import numpy as np
 import torch
 
 from swarm.fabric.actions import N_ACTIONS
-from training.checkpoint import atomic_write, save_learner
+from training.checkpoint import atomic_write, load_learner, save_learner
 from training.config import make_config
 from training.learner import Learner, random_shift
 from training.metrics import EpisodeTally, Window
@@ -44,6 +47,9 @@ from world import episode_seed, load_scenario
 from world.env import UavCityEnv
 
 DISTILL_FILE = "distill.toml"
+STATE_FILE = "distill-state.json"
+OPTIMIZERS_FILE = "distill-optimizers.pt"
+FRAMES_DIR = "distill-frames"
 LOG_FILE = "distill.csv"
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
 LOG_COLUMNS = ("iteration", "env_steps", "episodes", "beta", "success_rate", "teacher_agreement", "frames_per_uav",
@@ -101,12 +107,12 @@ class DistillConfig:
 class Distiller:
     """Runs a distillation into ``run_dir`` (a new folder)."""
 
-    def __init__(self, config: DistillConfig, run_dir: Path, announce: Any = print) -> None:
+    def __init__(self, config: DistillConfig, run_dir: Path, announce: Any = print, *, new: bool = True) -> None:
         configure_torch(1)
         self.config = config
         self.run_dir = Path(run_dir)
         self.announce = announce
-        if (self.run_dir / CONFIG_FILE).exists() or (self.run_dir / DISTILL_FILE).exists():
+        if new and ((self.run_dir / CONFIG_FILE).exists() or (self.run_dir / DISTILL_FILE).exists()):
             raise ValueError(f"{self.run_dir} already holds a run: choose another folder")
         pool = {"city_seeds": config.city_seeds} if config.city_seeds else {}
         self.world = load_scenario(config.scenario, max_steps=config.max_steps, **pool)
@@ -123,19 +129,66 @@ class Distiller:
         """Each UAV's labels: bit ``m`` set where move ``m`` starts a shortest route."""
         self.count = [0] * len(self.agents)
         self.next = [0] * len(self.agents)
+        self.serial = [0] * len(self.agents)
+        """Frames each UAV has stored since the run began (frame ``k`` lives in slot ``k % max_frames``)."""
+        self.segments: list[list[list]] = [[] for _ in self.agents]
+        """Each UAV's saved frame files: [first serial, end serial, frames file, labels file], in order."""
         self.rng = np.random.default_rng([config.seed, 7])
         self.env_steps = 0
         self.episodes = 0
+        self.iteration = 0
+
+    @classmethod
+    def resume(cls, run_dir: Path, iterations: int | None = None, announce: Any = print) -> Distiller:
+        """The distillation in ``run_dir`` as its last iteration left it, to run on to ``iterations`` in all."""
+        run_dir = Path(run_dir)
+        state_path = run_dir / STATE_FILE
+        if not (run_dir / DISTILL_FILE).is_file() or not state_path.is_file():
+            raise ValueError(f"{run_dir} holds no distillation to resume (no {DISTILL_FILE} and {STATE_FILE})")
+        saved = tomllib.loads((run_dir / DISTILL_FILE).read_text())
+        config = DistillConfig(**saved)
+        if iterations is not None:
+            config = dataclasses.replace(config, iterations=iterations)
+        state = json.loads(state_path.read_text())
+        self = cls(config, run_dir, announce, new=False)
+        record = json.loads((run_dir / CHECKPOINT_FILE).read_text())
+        for learner, name in zip(self.learners, record["learners"], strict=True):
+            load_learner(learner, run_dir / name, run_dir)
+        optimizers = torch.load(run_dir / OPTIMIZERS_FILE, weights_only=True)
+        for optimizer, saved_state in zip(self.optimizers, optimizers, strict=True):
+            optimizer.load_state_dict(saved_state)
+        self.rng.bit_generator.state = state["rng"]
+        self.env_steps, self.episodes, self.iteration = state["env_steps"], state["episodes"], state["iteration"]
+        size = config.max_frames
+        for uav, (segments, end) in enumerate(zip(state["segments"], state["serial"], strict=True)):
+            capacity = min(size, max(1024, end))
+            self.frames[uav] = np.empty((capacity, PACKED_FRAME_BYTES), dtype=np.uint8)
+            self.labels[uav] = np.empty(capacity, dtype=np.uint8)
+            covered = end
+            for first, last, frames_name, labels_name in reversed(segments):
+                frames, labels = np.load(run_dir / frames_name), np.load(run_dir / labels_name)
+                if len(frames) != last - first or len(labels) != last - first or last != covered:
+                    raise ValueError(f"{run_dir / frames_name} does not hold frames {first}..{covered}")
+                keep = slice(max(first, end - size) - first, None)  # older frames are overwritten in the ring
+                slots = np.arange(first, last)[keep] % size
+                self.frames[uav][slots], self.labels[uav][slots] = frames[keep], labels[keep]
+                covered = first
+            if covered > max(0, end - size):
+                raise ValueError(f"{run_dir / FRAMES_DIR} lacks UAV {uav}'s frames {max(0, end - size)}..{covered}")
+            self.segments[uav] = [list(seg) for seg in segments]
+            self.serial[uav], self.count[uav], self.next[uav] = end, min(end, size), end % size
+        return self
 
     def run(self) -> dict[str, Any]:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / DISTILL_FILE).write_text(
             "".join(f"{k} = {json.dumps(v)}\n" for k, v in dataclasses.asdict(self.config).items()))
-        with open(self.run_dir / LOG_FILE, "w", newline="") as handle:
-            csv.writer(handle).writerow(LOG_COLUMNS)
+        if self.iteration == 0:
+            with open(self.run_dir / LOG_FILE, "w", newline="") as handle:
+                csv.writer(handle).writerow(LOG_COLUMNS)
         row: dict[str, Any] = {}
         try:
-            for iteration in range(self.config.iterations):
+            for iteration in range(self.iteration, self.config.iterations):
                 start = time.perf_counter()
                 beta = self.config.beta ** iteration
                 flown = self._collect(beta)
@@ -145,6 +198,7 @@ class Distiller:
                        "seconds": time.perf_counter() - start}
                 with open(self.run_dir / LOG_FILE, "a", newline="") as handle:
                     csv.writer(handle).writerow([_cell(row[c]) for c in LOG_COLUMNS])
+                self.iteration = iteration + 1
                 self._save()
                 self.announce(f"iteration {iteration}: {self.env_steps} steps, beta {beta:.3f}, success while "
                               f"collecting {flown['success_rate']:.2f}, agreement with the teacher "
@@ -195,6 +249,7 @@ class Distiller:
         self.labels[uav][slot] = int(label)
         self.count[uav] = max(self.count[uav], slot + 1)
         self.next[uav] = (slot + 1) % self.config.max_frames
+        self.serial[uav] += 1
 
     # --- learning --------------------------------------------------------------------------------------
 
@@ -235,11 +290,38 @@ class Distiller:
                   "feed_crc": {}, "window": Window().to_dict(), "recent": [],
                   "distilled": {"teacher": TEACHERS[self.config.teacher].__name__,
                                 "config": dataclasses.asdict(self.config)}}
+        self._save_frames()
+        torch.save([opt.state_dict() for opt in self.optimizers], self.run_dir / OPTIMIZERS_FILE)
+        state = {"iteration": self.iteration, "env_steps": self.env_steps, "episodes": self.episodes,
+                 "rng": self.rng.bit_generator.state, "serial": self.serial, "segments": self.segments}
+        atomic_write(self.run_dir / STATE_FILE, lambda temp: temp.write_text(json.dumps(state)))
         atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
         keep = set(files)
         for path in (self.run_dir / "checkpoints").glob("learner_*.pt"):
             if path.relative_to(self.run_dir).as_posix() not in keep:
                 path.unlink()
+
+
+    def _save_frames(self) -> None:
+        """Write each UAV's frames stored since the last save to a new file; drop files the ring has overwritten."""
+        folder = self.run_dir / FRAMES_DIR
+        folder.mkdir(exist_ok=True)
+        size = self.config.max_frames
+        for uav, segments in enumerate(self.segments):
+            first = segments[-1][1] if segments else 0
+            end = self.serial[uav]
+            if end > first:
+                slots = np.arange(first, end) % size
+                stem = f"uav{uav}-{first:010d}-{end:010d}"
+                names = [f"{FRAMES_DIR}/{stem}.frames.npy", f"{FRAMES_DIR}/{stem}.labels.npy"]
+                np.save(self.run_dir / names[0], self.frames[uav][slots])
+                np.save(self.run_dir / names[1], self.labels[uav][slots])
+                segments.append([first, end, *names])
+            oldest_kept = end - size
+            for seg in [seg for seg in segments if seg[1] <= oldest_kept]:
+                segments.remove(seg)
+                for name in seg[2:]:
+                    (self.run_dir / name).unlink(missing_ok=True)
 
 
 MOVE_BITS = np.arange(N_ACTIONS, dtype=np.uint8)
@@ -258,3 +340,8 @@ def _cell(value: Any) -> Any:
 def distill(config: DistillConfig, run_dir: Path, announce: Any = print) -> dict[str, Any]:
     """Distil the teacher into one pixel policy per UAV of ``config.scenario``; returns the last log row."""
     return Distiller(config, run_dir, announce).run()
+
+
+def resume_distill(run_dir: Path, iterations: int | None = None, announce: Any = print) -> dict[str, Any]:
+    """Run a distillation on from its last iteration (to ``iterations`` in all); the same as never stopping."""
+    return Distiller.resume(run_dir, iterations, announce).run()

@@ -93,8 +93,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     teach.add_argument("--scenario", default="s1-wide", help="scenario to fly (default s1-wide: 16 cities)")
     teach.add_argument("--city-seeds", default="", metavar="POOL",
                        help="fly this pool of cities instead of the scenario's ('A-B', 'A,B,C', 'fresh')")
-    teach.add_argument("--out", type=Path, required=True, help="new run folder, e.g. runs/NAME")
-    teach.add_argument("--iterations", type=int, default=10, help="DAgger iterations (default 10)")
+    teach.add_argument("--out", type=Path, default=None, help="new run folder, e.g. runs/NAME")
+    teach.add_argument("--resume", type=Path, default=None, metavar="RUN",
+                       help="run a distillation folder on from its last iteration, exactly as if it had not "
+                       "stopped (its settings are its own; --iterations sets the new total)")
+    teach.add_argument("--iterations", type=int, default=None, help="DAgger iterations (default 10)")
     teach.add_argument("--episodes", type=int, default=16, help="episodes flown per iteration (default 16)")
     teach.add_argument("--updates", type=int, default=400, help="gradient steps per UAV per iteration (default 400)")
     teach.add_argument("--beta", type=float, default=0.5, help="teacher mixing: beta**k at iteration k (default 0.5)")
@@ -227,10 +230,16 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _distill(args: argparse.Namespace) -> int:
-    from training.distill import DistillConfig, distill
+    from training.distill import DistillConfig, distill, resume_distill
 
+    if (args.out is None) == (args.resume is None):
+        raise ValueError("give --out NEW_FOLDER for a new distillation or --resume RUN to run one on")
+    if args.resume is not None:
+        print(json.dumps(resume_distill(args.resume, args.iterations), sort_keys=True))
+        return 0
     config = DistillConfig(scenario=args.scenario, city_seeds=args.city_seeds, seed=args.seed,
-                           iterations=args.iterations, episodes_per_iteration=args.episodes,
+                           iterations=10 if args.iterations is None else args.iterations,
+                           episodes_per_iteration=args.episodes,
                            updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
                            max_frames=args.max_frames, teacher=args.teacher)
     print(json.dumps(distill(config, args.out), sort_keys=True))

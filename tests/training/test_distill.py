@@ -128,3 +128,29 @@ def test_bad_distill_settings_are_one_line_errors(tmp_path, capsys):
         assert message in err and err.count("\n") == 1
     with pytest.raises(ValueError, match="max_frames = 0"):
         DistillConfig(max_frames=0)
+
+
+def test_a_resumed_distillation_is_the_one_that_never_stopped(tmp_path, capsys):
+    settings = ["--scenario", "tiny-wall", "--episodes", "3", "--updates", "20", "--max-steps", "40",
+                "--max-frames", "40"]
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    assert main(["distill", "--out", str(straight), "--iterations", "4", *settings]) == 0
+    assert main(["distill", "--out", str(stopped), "--iterations", "2", *settings]) == 0
+    frames = sorted(p.name for p in (stopped / "distill-frames").iterdir())
+    assert frames and all(p.startswith("uav0-") for p in frames)
+    assert main(["distill", "--resume", str(stopped), "--iterations", "4"]) == 0
+    capsys.readouterr()
+    drop = lambda rows: [r.rsplit(",", 1)[0] for r in rows]  # noqa: E731 - all but the seconds column
+    assert drop((stopped / "distill.csv").read_text().splitlines()) == drop(
+        (straight / "distill.csv").read_text().splitlines())
+    a, _ = load_policies(straight)
+    b, _ = load_policies(stopped)
+    for x, y in zip(a[0].state_dict().values(), b[0].state_dict().values(), strict=True):
+        assert torch.equal(x, y)
+    # more than max_frames stored: the ring overwrote its oldest frames, whose files are gone
+    state = json.loads((stopped / "distill-state.json").read_text())
+    assert state["serial"][0] > 80 and state["segments"][0][0][0] > 0
+    assert main(["distill", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "holds no distillation to resume" in capsys.readouterr().err
+    assert main(["distill", "--scenario", "tiny-wall"]) == 2
+    assert "give --out NEW_FOLDER" in capsys.readouterr().err
