@@ -39,3 +39,19 @@ def test_shipped_policies_fly_far_better_than_random(scenario):
         env.close()
     assert flown["success_rate"] >= 0.5, flown
     assert flown["success_rate"] - chance["success_rate"] >= 0.5, (flown, chance)
+
+
+def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_random():
+    shipped = manifest("generalist")
+    assert (shipped["algo"], shipped["policy"], shipped["scenario"]) == ("c51-duel", "ip", "s1-wide-fresh-cam150")
+    held_out = shipped["evaluation"]["conditions"][0]
+    assert held_out["overrides"]["city_seeds"] == "0-999" and held_out["episodes"] >= 200  # what the manifest says was measured
+    env = make_env("s1-held-out-cam150", max_steps=300)
+    try:
+        trained = {agent: load_greedy_policy(path) for agent, path in zip(env.possible_agents,
+                                                                          policy_files("generalist"), strict=True)}
+        flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
+    finally:
+        env.close()
+    arrived = flown["outcomes"].get("arrived", 0)
+    assert arrived >= 2 * EPISODES, flown  # of 18 flights; a random policy arrives in none of them
