@@ -150,6 +150,9 @@ class Distiller:
         if iterations is not None:
             config = dataclasses.replace(config, iterations=iterations)
         state = json.loads(state_path.read_text())
+        if state["iteration"] >= config.iterations:
+            raise ValueError(f"{run_dir} has run its {state['iteration']} iterations: give --iterations N above "
+                             f"{state['iteration']} to go on")
         self = cls(config, run_dir, announce, new=False)
         record = json.loads((run_dir / CHECKPOINT_FILE).read_text())
         for learner, name in zip(self.learners, record["learners"], strict=True):

@@ -150,6 +150,8 @@ def test_a_resumed_distillation_is_the_one_that_never_stopped(tmp_path, capsys):
     # more than max_frames stored: the ring overwrote its oldest frames, whose files are gone
     state = json.loads((stopped / "distill-state.json").read_text())
     assert state["serial"][0] > 80 and state["segments"][0][0][0] > 0
+    assert main(["distill", "--resume", str(stopped)]) == 2
+    assert "has run its 4 iterations: give --iterations N above 4" in capsys.readouterr().err
     assert main(["distill", "--resume", str(tmp_path / "nothing")]) == 2
     assert "holds no distillation to resume" in capsys.readouterr().err
     assert main(["distill", "--scenario", "tiny-wall"]) == 2
