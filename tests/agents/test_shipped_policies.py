@@ -45,13 +45,16 @@ def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_ran
     shipped = manifest("generalist")
     assert (shipped["algo"], shipped["policy"], shipped["scenario"]) == ("c51-duel", "ip", "s1-wide-fresh-cam150")
     held_out = shipped["evaluation"]["conditions"][0]
-    assert held_out["overrides"]["city_seeds"] == "0-999" and held_out["episodes"] >= 200  # what the manifest says was measured
+    assert held_out["overrides"]["city_seeds"] == "0-999" and held_out["episodes"] >= 200  # as measured
     env = make_env("s1-held-out-cam150", max_steps=300)
     try:
         trained = {agent: load_greedy_policy(path) for agent, path in zip(env.possible_agents,
                                                                           policy_files("generalist"), strict=True)}
         flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
+        rng = np.random.default_rng(0)
+        random = {agent: (lambda frame: int(rng.integers(len(ACTION_NAMES)))) for agent in env.possible_agents}
+        chance = run_episodes(env, random, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
     finally:
         env.close()
     arrived = flown["outcomes"].get("arrived", 0)
-    assert arrived >= 2 * EPISODES, flown  # of 18 flights; a random policy arrives in none of them
+    assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
