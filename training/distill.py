@@ -14,7 +14,7 @@ cannot be seen in a frame). Then each UAV's network takes ``updates_per_iteratio
 from everything its UAV has seen, each frame randomly shifted (DrQ), minimising the negative log of the
 probability its Q-values (as logits) give to the label's set; its greedy move is then one of the set. The run
 folder is a training run folder (``config.toml``, ``checkpoint.json``, learner checkpoints) with a snapshot
-after each iteration and ``distill.csv``. It also keeps what a resume needs (``distill-state.json``, the
+after each iteration and ``distill.csv``. It also keeps what a resume needs (the state in ``checkpoint.json``, the
 optimisers, and every stored frame in ``distill-frames/``, one file per UAV and iteration): ``swarm distill
 --resume RUN`` runs on exactly as if it had never stopped.
 """
@@ -47,8 +47,6 @@ from world import episode_seed, load_scenario
 from world.env import UavCityEnv
 
 DISTILL_FILE = "distill.toml"
-STATE_FILE = "distill-state.json"
-OPTIMIZERS_FILE = "distill-optimizers.pt"
 FRAMES_DIR = "distill-frames"
 LOG_FILE = "distill.csv"
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
@@ -142,22 +140,23 @@ class Distiller:
     def resume(cls, run_dir: Path, iterations: int | None = None, announce: Any = print) -> Distiller:
         """The distillation in ``run_dir`` as its last iteration left it, to run on to ``iterations`` in all."""
         run_dir = Path(run_dir)
-        state_path = run_dir / STATE_FILE
-        if not (run_dir / DISTILL_FILE).is_file() or not state_path.is_file():
-            raise ValueError(f"{run_dir} holds no distillation to resume (no {DISTILL_FILE} and {STATE_FILE})")
+        if not (run_dir / DISTILL_FILE).is_file() or not (run_dir / CHECKPOINT_FILE).is_file():
+            raise ValueError(f"{run_dir} holds no distillation to resume (no {DISTILL_FILE} and {CHECKPOINT_FILE})")
         saved = tomllib.loads((run_dir / DISTILL_FILE).read_text())
         config = DistillConfig(**saved)
         if iterations is not None:
             config = dataclasses.replace(config, iterations=iterations)
-        state = json.loads(state_path.read_text())
+        record = json.loads((run_dir / CHECKPOINT_FILE).read_text())
+        state = record.get("distilled", {}).get("state")
+        if state is None:
+            raise ValueError(f"{run_dir} holds no distillation state to resume: it was not written by swarm distill")
         if state["iteration"] >= config.iterations:
             raise ValueError(f"{run_dir} has run its {state['iteration']} iterations: give --iterations N above "
                              f"{state['iteration']} to go on")
         self = cls(config, run_dir, announce, new=False)
-        record = json.loads((run_dir / CHECKPOINT_FILE).read_text())
         for learner, name in zip(self.learners, record["learners"], strict=True):
             load_learner(learner, run_dir / name, run_dir)
-        optimizers = torch.load(run_dir / OPTIMIZERS_FILE, weights_only=True)
+        optimizers = torch.load(run_dir / state["optimizers"], weights_only=True)
         for optimizer, saved_state in zip(self.optimizers, optimizers, strict=True):
             optimizer.load_state_dict(saved_state)
         self.rng.bit_generator.state = state["rng"]
@@ -293,23 +292,29 @@ class Distiller:
                   "feed_crc": {}, "window": Window().to_dict(), "recent": [],
                   "distilled": {"teacher": TEACHERS[self.config.teacher].__name__,
                                 "config": dataclasses.asdict(self.config)}}
-        self._save_frames()
-        torch.save([opt.state_dict() for opt in self.optimizers], self.run_dir / OPTIMIZERS_FILE)
-        state = {"iteration": self.iteration, "env_steps": self.env_steps, "episodes": self.episodes,
-                 "rng": self.rng.bit_generator.state, "serial": self.serial, "segments": self.segments}
-        atomic_write(self.run_dir / STATE_FILE, lambda temp: temp.write_text(json.dumps(state)))
+        overwritten = self._save_frames()
+        optimizers = f"checkpoints/distill-optimizers-{self.env_steps:010d}.pt"
+        torch.save([opt.state_dict() for opt in self.optimizers], self.run_dir / optimizers)
+        # One atomic write makes the iteration's state current; until it lands, the last one stays whole.
+        record["distilled"]["state"] = {
+            "iteration": self.iteration, "env_steps": self.env_steps, "episodes": self.episodes,
+            "rng": self.rng.bit_generator.state, "serial": self.serial, "segments": self.segments,
+            "optimizers": optimizers}
         atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
-        keep = set(files)
-        for path in (self.run_dir / "checkpoints").glob("learner_*.pt"):
+        keep = {*files, optimizers}
+        for path in (self.run_dir / "checkpoints").glob("*.pt"):
             if path.relative_to(self.run_dir).as_posix() not in keep:
                 path.unlink()
+        for name in overwritten:
+            (self.run_dir / name).unlink(missing_ok=True)
 
-
-    def _save_frames(self) -> None:
-        """Write each UAV's frames stored since the last save to a new file; drop files the ring has overwritten."""
+    def _save_frames(self) -> list[str]:
+        """Write each UAV's frames stored since the last save to a new file; returns the files the ring has
+        overwritten (deleted once the new state is written)."""
         folder = self.run_dir / FRAMES_DIR
         folder.mkdir(exist_ok=True)
         size = self.config.max_frames
+        overwritten: list[str] = []
         for uav, segments in enumerate(self.segments):
             first = segments[-1][1] if segments else 0
             end = self.serial[uav]
@@ -323,8 +328,8 @@ class Distiller:
             oldest_kept = end - size
             for seg in [seg for seg in segments if seg[1] <= oldest_kept]:
                 segments.remove(seg)
-                for name in seg[2:]:
-                    (self.run_dir / name).unlink(missing_ok=True)
+                overwritten.extend(seg[2:])
+        return overwritten
 
 
 MOVE_BITS = np.arange(N_ACTIONS, dtype=np.uint8)

@@ -148,10 +148,13 @@ def test_a_resumed_distillation_is_the_one_that_never_stopped(tmp_path, capsys):
     for x, y in zip(a[0].state_dict().values(), b[0].state_dict().values(), strict=True):
         assert torch.equal(x, y)
     # more than max_frames stored: the ring overwrote its oldest frames, whose files are gone
-    state = json.loads((stopped / "distill-state.json").read_text())
+    state = json.loads((stopped / "checkpoint.json").read_text())["distilled"]["state"]
     assert state["serial"][0] > 80 and state["segments"][0][0][0] > 0
     assert main(["distill", "--resume", str(stopped)]) == 2
     assert "has run its 4 iterations: give --iterations N above 4" in capsys.readouterr().err
+    step = state["env_steps"]  # only the current iteration's optimisers and learner are kept
+    assert sorted(p.name for p in (stopped / "checkpoints").iterdir()) == [
+        f"distill-optimizers-{step:010d}.pt", f"learner_0-{step:010d}.pt"]
     assert main(["distill", "--resume", str(tmp_path / "nothing")]) == 2
     assert "holds no distillation to resume" in capsys.readouterr().err
     assert main(["distill", "--scenario", "tiny-wall"]) == 2
