@@ -17,6 +17,7 @@ from collections import deque
 import numpy as np
 
 from swarm.fabric.actions import ACTION_NAMES, HOVER
+from world.city import block_origins
 
 UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "back", "left", "right"))
 MOVES = ((FRONT, 1, 0), (LEFT, 0, 1), (RIGHT, 0, -1), (BACK, -1, 0))
@@ -181,24 +182,14 @@ class StreetTeacher:
         self.routes = RouteTeacher(config, city, start)
         self.altitude = self.routes.altitude
         clearance = float(config.uav_radius_m) + MARGIN_M
-        sy = float(city.size_m[1])
-        pitch = config.block_m + config.road_m
-        rows = []  # the y extents of the rows of blocks, as world.city lays them out
-        y0 = config.road_m
-        while y0 + config.block_m <= sy - config.road_m + 1e-9:
-            rows.append((y0, y0 + config.block_m))
-            y0 += pitch
-        edges = [0.0] + [v for row in rows for v in row] + [sy]
+        columns, rows = block_origins(config)
+        edges = [0.0] + [v for y0 in rows for v in (y0, y0 + config.block_m)] + [float(city.size_m[1])]
         self.bands = [(lo + clearance, hi - clearance) for lo, hi in zip(edges[::2], edges[1::2], strict=True)
                       if hi - lo > 2 * clearance]
         """(y_min, y_max) of each east-west street that a UAV's centre may fly along."""
-        x0 = config.blocks_x_m[0]
-        last = x0
-        while last + config.block_m <= config.blocks_x_m[1] + 1e-9:
-            last += pitch
-        self.strip_x = x0 - clearance
+        self.strip_x = columns[0] - clearance
         """A UAV west of this is in the take-off strip, clear of every block."""
-        self.east_x = last - config.road_m + clearance
+        self.east_x = columns[-1] + config.block_m + clearance
         """A UAV east of this has the blocks behind it."""
 
     def in_band(self, y: float) -> bool:

@@ -69,18 +69,14 @@ def generate_city(config: WorldConfig) -> City:
     sx, sy = (float(v) for v in config.city_size_m)
     if config.layout == "wall":
         return _wall_field(config, rng)
-    pitch = config.block_m + config.road_m
     boxes: list[tuple[list[float], list[float], str]] = []
-    x0 = config.blocks_x_m[0]
-    while x0 + config.block_m <= config.blocks_x_m[1] + 1e-9:
-        y0 = config.road_m
-        while y0 + config.block_m <= sy - config.road_m + 1e-9:
+    columns, rows = block_origins(config)
+    for x0 in columns:
+        for y0 in rows:
             if rng.random() < config.tall_fraction:
                 boxes.extend(_tall_block(x0, y0, config, rng))
             else:
                 boxes.extend(_villa_block(x0, y0, config, rng))
-            y0 += pitch
-        x0 += pitch
     lo = np.array([b[0] for b in boxes], dtype=np.float64).reshape(-1, 3)
     hi = np.array([b[1] for b in boxes], dtype=np.float64).reshape(-1, 3)
     return City(
@@ -92,6 +88,22 @@ def generate_city(config: WorldConfig) -> City:
         ceiling_m=float(config.ceiling_m),
         target_zone=tuple(float(v) for v in config.target_zone),
     )
+
+
+def block_origins(config: WorldConfig) -> tuple[list[float], list[float]]:
+    """The x of each column and the y of each row of the ``blocks`` layout's blocks (their south-west corners):
+    the same in every city of a config, whatever its seed; the streets run between them."""
+    pitch = config.block_m + config.road_m
+    columns, rows = [], []
+    x0 = config.blocks_x_m[0]
+    while x0 + config.block_m <= config.blocks_x_m[1] + 1e-9:
+        columns.append(x0)
+        x0 += pitch
+    y0 = config.road_m
+    while y0 + config.block_m <= float(config.city_size_m[1]) - config.road_m + 1e-9:
+        rows.append(y0)
+        y0 += pitch
+    return columns, rows
 
 
 def _wall_field(config: WorldConfig, rng: np.random.Generator) -> City:
