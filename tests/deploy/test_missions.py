@@ -237,7 +237,13 @@ def test_offboard_lost_after_a_stalled_stream_is_asked_for_again(flight):
 
     telemetry = wait_for(recovered, "the gateway to report OFFBOARD again")
     assert telemetry.status == "flying" and telemetry.error is None
-    assert telemetry.counters["offboard_losses"] == 1 and telemetry.counters["offboard_requests"] >= 1
+    assert telemetry.counters["offboard_requests"] >= 1
+    # Every time the vehicle left OFFBOARD is reported once: the deaf spell's, and any later stall of the stream
+    # a loaded machine can cause (both count on the vehicle too).
+    vehicle_losses = emulator.snapshot().counters["offboard_losses"]
+    assert vehicle_losses >= 1
+    wait_for(lambda: gateway.telemetry().counters["offboard_losses"] >= vehicle_losses, "every loss reported")
+    assert gateway.telemetry().counters["offboard_losses"] == emulator.snapshot().counters["offboard_losses"]
     assert any(t.offboard_lost and t.mode == "LOITER" for t in seen)
     # Flying as before: an action moves the vehicle.
     assert gateway.on_action(0, ACTION["front"])
