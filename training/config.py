@@ -34,7 +34,7 @@ from typing import Any
 ALGOS = ("dqn", "duel", "c51-duel")
 POLICIES = ("ip", "sp")
 PRESETS = ("cpu", "paper")
-AUGMENTS = ("none", "shift")
+AUGMENTS = ("none", "shift", "vshift")
 # What the learners store of each world reward, in both presets: (reward - step cost) x scale (see
 # TrainConfig.reward_scale and TrainConfig.step_cost, and docs/results.md for what each did).
 DEFAULT_REWARD_SCALE = 0.05
@@ -107,9 +107,10 @@ class TrainConfig:
     augment: str = "none"
     """Image augmentation of the frames each update learns from: ``none``, or ``shift`` (DrQ's random shift:
     each frame padded by ``augment_pad`` pixels, edges repeated, and cropped back to 84x84 at a random offset,
-    drawn apart for a frame and its successor). Acting always sees the frame as it is."""
+    drawn apart for a frame and its successor), or ``vshift`` (the same shift, up and down only: a thing's
+    bearing, its column in the frame, stays where it is). Acting always sees the frame as it is."""
     augment_pad: int = 4
-    """Largest shift, in pixels, of ``augment = "shift"``."""
+    """Largest shift, in pixels, of ``augment = "shift"`` or ``"vshift"``."""
     update_lag: int = 0
     """Pipelined learning when >= 1: each learner's gradient updates run on its own thread while the world
     steps and the other UAVs act, and the weights an update leaves take effect ``update_lag`` steps later

@@ -74,8 +74,12 @@ class DistillConfig:
     """Gradient steps of each UAV's network per iteration."""
     batch_size: int = 64
     learning_rate: float = 3e-4
+    augment: str = "shift"
+    """How each training frame is shifted: ``shift`` (DrQ: up to ``augment_pad`` pixels on both axes),
+    ``vshift`` (up and down only: where a street or the beacon lies across the frame, its bearing, is what the
+    teacher's moves depend on) or ``none``."""
     augment_pad: int = 4
-    """Random shift of each training frame, in pixels (0: none)."""
+    """Largest shift of a training frame, in pixels (0: none)."""
     max_steps: int = 300
     """Time limit of a collection episode."""
     max_frames: int = 60_000
@@ -98,6 +102,8 @@ class DistillConfig:
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher = {self.teacher!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
+        if self.augment not in ("none", "shift", "vshift"):
+            raise ValueError(f"augment = {self.augment!r} is unknown: one of none, shift, vshift is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
             raise ValueError(f"augment_pad = {self.augment_pad!r} is out of range: 0 .. 16")
 
@@ -117,7 +123,7 @@ class Distiller:
         self.env = UavCityEnv(self.world)
         self.agents = list(self.env.possible_agents)
         self.train_config = make_config("c51-duel", "cpu", scenario=config.scenario, seed=config.seed,
-                                        augment="shift" if config.augment_pad else "none",
+                                        augment=config.augment if config.augment_pad else "none",
                                         augment_pad=config.augment_pad)
         self.learners = [Learner(self.train_config, config.seed + i) for i in range(len(self.agents))]
         self.optimizers = [torch.optim.Adam(ln.online.parameters(), lr=config.learning_rate) for ln in self.learners]
@@ -264,7 +270,9 @@ class Distiller:
             net, optimizer = learner.online, self.optimizers[i]
             for _ in range(self.config.updates_per_iteration):
                 rows = self.rng.integers(n, size=min(self.config.batch_size, n))
-                batch = random_shift(self.frames[i][rows], self.config.augment_pad, learner.augment_rng)
+                pad = self.config.augment_pad if self.config.augment != "none" else 0
+                batch = random_shift(self.frames[i][rows], pad, learner.augment_rng,
+                                     vertical=self.config.augment == "vshift")
                 allowed = torch.from_numpy((self.labels[i][rows, None] >> MOVE_BITS) & 1).bool()
                 loss = set_cross_entropy(net.q_values(torch.from_numpy(batch)), allowed)
                 optimizer.zero_grad(set_to_none=True)

@@ -151,9 +151,10 @@ class Learner:
 
     def gradient_step(self, batch: Batch) -> float:
         """One gradient step of the online network on ``batch`` (random shifts drawn here); returns the loss."""
-        if self.config.augment == "shift":
-            frames = torch.from_numpy(random_shift(batch.frames, self.config.augment_pad, self.augment_rng))
-            next_frames = torch.from_numpy(random_shift(batch.next_frames, self.config.augment_pad, self.augment_rng))
+        if self.config.augment != "none":
+            pad, vertical = self.config.augment_pad, self.config.augment == "vshift"
+            frames = torch.from_numpy(random_shift(batch.frames, pad, self.augment_rng, vertical=vertical))
+            next_frames = torch.from_numpy(random_shift(batch.next_frames, pad, self.augment_rng, vertical=vertical))
         else:
             frames = torch.from_numpy(batch.frames)
             next_frames = torch.from_numpy(batch.next_frames)
@@ -379,18 +380,24 @@ class UpdateWorker:
                 self._lock.notify_all()
 
 
-def random_shift(packed: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+def random_shift(packed: np.ndarray, pad: int, rng: np.random.Generator, *, vertical: bool = False) -> np.ndarray:
     """DrQ's random shift of packed frames (B, 21168) -> uint8 frames (B, 84, 84, 3), one offset per frame.
 
     Each frame is padded by ``pad`` pixels (edge pixels repeated) and cropped back at an offset drawn
-    uniformly in -pad..pad on each axis: the scene moves by up to ``pad`` pixels, its content stays.
+    uniformly in -pad..pad on each axis: the scene moves by up to ``pad`` pixels, its content stays. With
+    ``vertical`` it moves up or down only (one offset drawn per frame): every column keeps its bearing.
     """
     frames = unpack_frames(packed)
     if pad == 0:
         return frames
+    out = np.empty_like(frames)
+    if vertical:
+        padded = np.pad(frames, ((0, 0), (pad, pad), (0, 0), (0, 0)), mode="edge")
+        for i, dy in enumerate(rng.integers(0, 2 * pad + 1, size=len(frames))):
+            out[i] = padded[i, dy : dy + FRAME_SHAPE[0]]
+        return out
     padded = np.pad(frames, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
     offsets = rng.integers(0, 2 * pad + 1, size=(len(frames), 2))
-    out = np.empty_like(frames)
     for i, (dy, dx) in enumerate(offsets):
         out[i] = padded[i, dy : dy + FRAME_SHAPE[0], dx : dx + FRAME_SHAPE[1]]
     return out

@@ -109,6 +109,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="route: every move that starts a shortest route; street: along the east-west streets, "
                        "then sideways to the target once the blocks are behind, moves a wide camera can tell "
                        "(default route)")
+    teach.add_argument("--augment", choices=("shift", "vshift", "none"), default="shift",
+                       help="shift of each training frame: shift (DrQ, both axes), vshift (up and down only: every "
+                       "column keeps its bearing), none (default shift)")
+    teach.add_argument("--augment-pad", type=int, default=4, metavar="PIXELS",
+                       help="largest shift, in pixels (default 4)")
     teach.set_defaults(handler=_distill)
 
     curve = subparsers.add_parser(
@@ -241,7 +246,8 @@ def _distill(args: argparse.Namespace) -> int:
                            iterations=10 if args.iterations is None else args.iterations,
                            episodes_per_iteration=args.episodes,
                            updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
-                           max_frames=args.max_frames, teacher=args.teacher)
+                           max_frames=args.max_frames, teacher=args.teacher, augment=args.augment,
+                           augment_pad=args.augment_pad)
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import tomllib
 
 import numpy as np
 import pytest
@@ -122,12 +123,26 @@ def test_bad_distill_settings_are_one_line_errors(tmp_path, capsys):
         (["--iterations", "0"], "iterations = 0 is out of range"),
         (["--beta", "1.5"], "beta = 1.5 is out of range"),
         (["--scenario", "nowhere"], "unknown scenario 'nowhere'"),
+        (["--augment-pad", "40"], "augment_pad = 40 is out of range"),
     ):
         assert main(["distill", "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
     with pytest.raises(ValueError, match="max_frames = 0"):
         DistillConfig(max_frames=0)
+    with pytest.raises(ValueError, match="augment = 'flip' is unknown"):
+        DistillConfig(augment="flip")
+
+
+def test_the_augmentation_chosen_is_the_runs_own(tmp_path, capsys):
+    run = tmp_path / "vertical"
+    assert main(["distill", "--scenario", "tiny-wall", "--out", str(run), "--iterations", "1", "--episodes", "1",
+                 "--updates", "2", "--max-steps", "10", "--augment", "vshift", "--augment-pad", "3"]) == 0
+    capsys.readouterr()
+    saved = tomllib.loads((run / "distill.toml").read_text())
+    assert (saved["augment"], saved["augment_pad"]) == ("vshift", 3)
+    trained = tomllib.loads((run / "config.toml").read_text())
+    assert (trained["augment"], trained["augment_pad"]) == ("vshift", 3)
 
 
 def test_a_resumed_distillation_is_the_one_that_never_stopped(tmp_path, capsys):
