@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -112,6 +111,7 @@ def _session(
 ) -> tuple[float, int, float, dict[str, float]]:
     """One fly-mode session: the world's steps/s, its steps, the recorder's CPU seconds per step (0 without) and
     the same by kind of thread (``_thread_cpu_s``; empty where threads cannot be told apart)."""
+    from bench.session import cpu_s, follow, steps_per_s
     from swarm.launcher import LaunchConfig, Launcher
     from swarm.processes import Child
 
@@ -129,49 +129,37 @@ def _session(
         record=record,
     )
     launcher = Launcher(cfg, say=lambda line: None, progress=False)
-    result: list[dict] = []
-    thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
-    thread.start()
     recorder: list[Child] = []
-    samples: list[tuple[float, int]] = []
-    # The recorder's CPU seconds at the first status that reports steps, and once the world has stopped.
-    cpu_first = cpu_last = 0.0
-    threads_first: dict[str, float] = {}
-    threads_last: dict[str, float] = {}
+    # The recorder's CPU seconds (all, and by kind of thread) at the first status that reports steps, and once
+    # the world has stopped.
+    first: list[tuple[float, dict[str, float]]] = []
+    last: list[tuple[float, dict[str, float]]] = []
+
+    def each(status: dict, samples: list) -> None:
+        if record is not None and not recorder and "recorder" in launcher.children:
+            recorder.append(launcher.children["recorder"])
+        if not recorder:
+            return
+        if samples and not first:
+            first.append((cpu_s(recorder[0]), _thread_cpu_s(recorder[0])))
+        if status.get("state") == "stopped" and recorder[0].alive() and not last:
+            # The world's last message is in: stop the recorder before the launcher stops the router.
+            last.append((cpu_s(recorder[0]), _thread_cpu_s(recorder[0])))
+            recorder[0].stop()
+
     try:
-        while thread.is_alive():
-            if record is not None and not recorder and "recorder" in launcher.children:
-                recorder.append(launcher.children["recorder"])
-            status = launcher.status
-            steps = int(status.get("total_steps") or 0)
-            if steps and (not samples or samples[-1][1] != steps):
-                samples.append((time.monotonic(), steps))
-                if recorder and len(samples) == 1:
-                    cpu_first, threads_first = _cpu_s(recorder[0]), _thread_cpu_s(recorder[0])
-            if recorder and status.get("state") == "stopped" and recorder[0].alive():
-                # The world's last message is in: stop the recorder before the launcher stops the router.
-                cpu_last, threads_last = _cpu_s(recorder[0]), _thread_cpu_s(recorder[0])
-                recorder[0].stop()
-            thread.join(0.02)
+        _, samples = follow(launcher, out, each)
     finally:
-        if recorder and recorder[0].alive() and not cpu_last:
-            cpu_last, threads_last = _cpu_s(recorder[0]), _thread_cpu_s(recorder[0])
-    if not result:
-        raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
+        if recorder and recorder[0].alive() and not last:
+            last.append((cpu_s(recorder[0]), _thread_cpu_s(recorder[0])))
     if record is not None and not recorder:
         raise RuntimeError("the launcher started no recorder")
-    if len(samples) < 2:
-        raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
-    (t0, s0), (t1, s1) = samples[0], samples[-1]
+    rate = steps_per_s(samples, out)
+    (_, s0), (_, s1) = samples[0], samples[-1]
+    cpu_first, threads_first = first[0] if first else (0.0, {})
+    cpu_last, threads_last = last[0] if last else (0.0, {})
     threads = {kind: (threads_last[kind] - threads_first.get(kind, 0.0)) / (s1 - s0) for kind in threads_last}
-    return (s1 - s0) / (t1 - t0), s1, (cpu_last - cpu_first) / (s1 - s0), threads
-
-
-def _cpu_s(child: Any) -> float:
-    import psutil
-
-    times = psutil.Process(child.pid).cpu_times()
-    return times.user + times.system
+    return rate, s1, (cpu_last - cpu_first) / (s1 - s0), threads
 
 
 class _Discard:

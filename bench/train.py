@@ -21,7 +21,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -90,6 +89,7 @@ def _in_process(args: argparse.Namespace, lag: int, run_dir: Path) -> float:
 
 
 def _distributed(args: argparse.Namespace, out: Path) -> float:
+    from bench.session import follow, steps_per_s
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
@@ -97,19 +97,6 @@ def _distributed(args: argparse.Namespace, out: Path) -> float:
     cfg = LaunchConfig(scenario=args.scenario, agents=load_scenario(args.scenario).n_uavs, mode="train", steps=steps,
                        seed=args.seed, run="bench-train", out=out, restart_agents=False,
                        train_overrides=_overrides(args, args.update_lag))
-    launcher = Launcher(cfg, say=lambda line: None, progress=False)
-    result: list[dict] = []
-    thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
-    thread.start()
-    samples: list[tuple[float, int]] = []
-    while thread.is_alive():
-        done = int(launcher.status.get("total_steps") or 0)
-        if done >= args.learning_starts and (not samples or samples[-1][1] != done):
-            samples.append((time.monotonic(), done))
-        thread.join(0.01)
-    if not result:
-        raise RuntimeError(f"the launch in {out} failed; see {out / 'logs'}")
-    if len(samples) < 2:
-        raise RuntimeError(f"the launch in {out} reported fewer than two statuses after learning began; raise --steps")
-    (t0, s0), (t1, s1) = samples[0], samples[-1]
-    return (s1 - s0) / (t1 - t0)
+    _, samples = follow(Launcher(cfg, say=lambda line: None, progress=False), out,
+                        min_steps=max(1, args.learning_starts), poll_s=0.01)
+    return steps_per_s(samples, out, "launch, after learning began,")

@@ -101,6 +101,7 @@ def _quantile(values: list[float], q: float) -> float:
 
 def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *, view: bool) -> tuple[float, dict]:
     """One recorded fly-mode session: the world's steps/s, and with ``view`` what the client saw."""
+    from bench.session import cpu_s, follow, steps_per_s
     from swarm.launcher import LaunchConfig, Launcher, free_port
 
     port = free_port()
@@ -118,37 +119,32 @@ def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *
         view=f"127.0.0.1:{port}" if view else None,
     )
     launcher = Launcher(cfg, say=lambda line: None, progress=False)
-    result: list[dict] = []
-    thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
-    thread.start()
     latencies: list[float] = []
     stop_client = threading.Event()
-    client: threading.Thread | None = None
-    samples: list[tuple[float, int]] = []
+    client: list[threading.Thread] = []
     cpu = [0.0, 0.0]
     """The viewer's CPU seconds at the first status that reports steps, and once the world has stopped."""
-    while thread.is_alive():
+
+    def each(status: dict, samples: list) -> None:
         viewer = launcher.children.get("viewer")
-        if view and client is None and viewer is not None and viewer.ready.is_set():
-            client = threading.Thread(target=_watch, args=(port, latencies, stop_client), daemon=True)
-            client.start()
-        status = launcher.status
-        steps = int(status.get("total_steps") or 0)
-        if steps and (not samples or samples[-1][1] != steps):
-            samples.append((time.monotonic(), steps))
-            if viewer is not None and len(samples) == 1:
-                cpu[0] = _cpu_s(viewer)
-        if viewer is not None and status.get("state") == "stopped" and not cpu[1] and viewer.alive():
-            cpu[1] = _cpu_s(viewer)
-        thread.join(0.02)
-    stop_client.set()
-    if client is not None:
-        client.join(10.0)
-    if not result:
-        raise RuntimeError(f"the session in {out} failed; see {out / 'logs'}")
-    if len(samples) < 2:
-        raise RuntimeError(f"the session in {out} reported fewer than two statuses; raise --steps")
-    (t0, s0), (t1, s1) = samples[0], samples[-1]
+        if viewer is None:
+            return
+        if view and not client and viewer.ready.is_set():
+            client.append(threading.Thread(target=_watch, args=(port, latencies, stop_client), daemon=True))
+            client[0].start()
+        if len(samples) == 1 and not cpu[0]:
+            cpu[0] = cpu_s(viewer)
+        if status.get("state") == "stopped" and not cpu[1] and viewer.alive():
+            cpu[1] = cpu_s(viewer)
+
+    try:
+        _, samples = follow(launcher, out, each)
+    finally:
+        stop_client.set()
+        if client:
+            client[0].join(10.0)
+    rate = steps_per_s(samples, out)
+    (_, s0), (_, s1) = samples[0], samples[-1]
     seen: dict[str, Any] = {"latencies_ms": latencies, "dropped": 0, "send_p95_ms": None,
                             "cpu_ms_per_step": 1000.0 * (cpu[1] - cpu[0]) / (s1 - s0)}
     if view:
@@ -157,14 +153,7 @@ def _session(args: argparse.Namespace, agents: int, policies: Path, out: Path, *
         seen["dropped"] = int(found.group(1)) if found else -1
         found = re.search(r"publish to send p50 [\d.]+ ms, p95 ([\d.]+) ms", log)
         seen["send_p95_ms"] = float(found.group(1)) if found else None
-    return (s1 - s0) / (t1 - t0), seen
-
-
-def _cpu_s(child: Any) -> float:
-    import psutil
-
-    times = psutil.Process(child.pid).cpu_times()
-    return times.user + times.system
+    return rate, seen
 
 
 def _watch(port: int, latencies: list[float], stop: threading.Event) -> None:
