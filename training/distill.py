@@ -11,8 +11,9 @@ policy's otherwise, and the teacher's move is stored as the label of the frame t
 policy is taught in the states it reaches itself, not only along the teacher's routes). A label is the set
 of every move that starts a shortest route (lattice routes tie often, and which tied move a planner takes
 cannot be seen in a frame). Then each UAV's network takes ``updates_per_iteration`` steps on batches drawn
-from everything its UAV has seen, each frame randomly shifted (DrQ), minimising the negative log of the
-probability its Q-values (as logits) give to the label's set; its greedy move is then one of the set. The run
+from everything its UAV has seen, each frame randomly shifted (``augment``: DrQ's shift, or up and down
+only), minimising the negative log of the probability its Q-values (as logits) give to the label's set; its
+greedy move is then one of the set. The run
 folder is a training run folder (``config.toml``, ``checkpoint.json``, learner checkpoints) with a snapshot
 after each iteration and ``distill.csv``. It also keeps what a resume needs (the state in ``checkpoint.json``, the
 optimisers, and every stored frame in ``distill-frames/``, one file per UAV and iteration): ``swarm distill
