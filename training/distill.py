@@ -37,7 +37,7 @@ import torch
 
 from swarm.fabric.actions import N_ACTIONS
 from training.checkpoint import atomic_write, load_learner, save_learner
-from training.config import make_config
+from training.config import AUGMENTS, make_config
 from training.learner import Learner, random_shift
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
@@ -103,8 +103,8 @@ class DistillConfig:
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher = {self.teacher!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
-        if self.augment not in ("none", "shift", "vshift"):
-            raise ValueError(f"augment = {self.augment!r} is unknown: one of none, shift, vshift is allowed")
+        if self.augment not in AUGMENTS:
+            raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
             raise ValueError(f"augment_pad = {self.augment_pad!r} is out of range: 0 .. 16")
 

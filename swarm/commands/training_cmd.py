@@ -7,7 +7,7 @@ import json
 import math
 from pathlib import Path
 
-from training.config import ALGOS, POLICIES, PRESETS
+from training.config import ALGOS, AUGMENTS, POLICIES, PRESETS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -109,9 +109,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="route: every move that starts a shortest route; street: along the east-west streets, "
                        "then sideways to the target once the blocks are behind, moves a wide camera can tell "
                        "(default route)")
-    teach.add_argument("--augment", choices=("shift", "vshift", "none"), default="shift",
+    teach.add_argument("--augment", choices=AUGMENTS, default="shift",
                        help="shift of each training frame: shift (DrQ, both axes), vshift (up and down only: every "
-                       "column keeps its bearing), none (default shift)")
+                       "column keeps its bearing) or none (default shift)")
     teach.add_argument("--augment-pad", type=int, default=4, metavar="PIXELS",
                        help="largest shift, in pixels (default 4)")
     teach.set_defaults(handler=_distill)
