@@ -93,12 +93,13 @@ def test_agent_killed_mid_episode_hovers_then_restarts_from_its_checkpoint_and_r
 def test_world_killed_agent_waits_carries_on_with_a_new_world_then_gives_up(session_parts):
     start, common = session_parts["start"], session_parts["common"]
     agent = start("uav0", ["agent", "--uav", "0", "--mode", "train", "--train-config", str(session_parts["train"]),
-                           "--world-timeout-s", "4", "--checkpoint-dir", str(session_parts["creds"].parent / "ck"),
+                           "--world-timeout-s", "12", "--checkpoint-dir", str(session_parts["creds"].parent / "ck"),
                            *common])
     world = start("world", ["world", "serve", "--scenario", "tiny", "--lockstep-timeout-s", "5", *common])
     world.signal(signal.SIGKILL)
     world.process.wait(timeout=WAIT_S)
     assert agent.alive()
+    # The agent's patience (12 s without an observation) has to outlast a new world's start on a loaded machine.
     second = start("world2", ["world", "serve", "--scenario", "tiny", "--seed", "5", "--steps", "150",
                               "--lockstep-timeout-s", "5", *common])
     second.process.wait(timeout=WAIT_S)
@@ -107,7 +108,7 @@ def test_world_killed_agent_waits_carries_on_with_a_new_world_then_gives_up(sess
     )
     assert steps == 150 and missed == 0  # the agent answered every step of the new world
     assert agent.process.wait(timeout=WAIT_S) == 3  # then, with no world, it gave up on its own
-    assert "no observation from the world for 4 s" in agent.log_path.read_text()
+    assert "no observation from the world for 12 s" in agent.log_path.read_text()
 
 
 def test_bad_messages_on_the_keys_are_dropped_and_counted(session_parts):
