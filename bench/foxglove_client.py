@@ -50,6 +50,7 @@ class FoxgloveClient:
     server_info: dict = field(default_factory=dict)
     channels: dict[str, dict] = field(default_factory=dict)
     _subscriptions: dict[int, str] = field(default_factory=dict)
+    _subscribed_channels: set[int] = field(default_factory=set)
     wanted: set[str] = field(default_factory=set)
     """Topics to subscribe to once advertised ("*": every topic)."""
 
@@ -73,13 +74,15 @@ class FoxgloveClient:
 
     def _subscribe_advertised(self) -> None:
         wanted = set(self.channels) if "*" in self.wanted else self.wanted
-        new = [t for t in wanted if t in self.channels and t not in self._subscriptions.values()]
+        # By channel id: a topic the server advertises again (a new channel id) is subscribed to again.
+        new = [t for t in wanted if t in self.channels and self.channels[t]["id"] not in self._subscribed_channels]
         if not new:
             return
         subscriptions = []
         for topic in new:
             sub_id = len(self._subscriptions) + 1
             self._subscriptions[sub_id] = topic
+            self._subscribed_channels.add(self.channels[topic]["id"])
             subscriptions.append({"id": sub_id, "channelId": self.channels[topic]["id"]})
         self._ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
 
@@ -100,6 +103,9 @@ class FoxgloveClient:
                 if message["op"] == "advertise":
                     self.channels.update({c["topic"]: c for c in message["channels"]})
                     self._subscribe_advertised()
+                elif message["op"] == "unadvertise":
+                    gone = set(message["channelIds"])
+                    self.channels = {t: c for t, c in self.channels.items() if c["id"] not in gone}
                 continue
             opcode = frame[0]
             if opcode == 1:
