@@ -38,7 +38,7 @@ import torch
 from swarm.fabric.actions import N_ACTIONS
 from training.checkpoint import atomic_write, load_learner, save_learner
 from training.config import AUGMENTS, make_config
-from training.learner import Learner, random_shift
+from training.learner import Learner
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
@@ -271,11 +271,9 @@ class Distiller:
             net, optimizer = learner.online, self.optimizers[i]
             for _ in range(self.config.updates_per_iteration):
                 rows = self.rng.integers(n, size=min(self.config.batch_size, n))
-                pad = self.config.augment_pad if self.config.augment != "none" else 0
-                batch = random_shift(self.frames[i][rows], pad, learner.augment_rng,
-                                     vertical=self.config.augment == "vshift")
+                batch = learner.augmented(self.frames[i][rows])  # shifted as the run's train config says
                 allowed = torch.from_numpy((self.labels[i][rows, None] >> MOVE_BITS) & 1).bool()
-                loss = set_cross_entropy(net.q_values(torch.from_numpy(batch)), allowed)
+                loss = set_cross_entropy(net.q_values(batch), allowed)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()

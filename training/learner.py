@@ -149,15 +149,16 @@ class Learner:
         self.updates += 1
         return loss
 
+    def augmented(self, packed: np.ndarray) -> torch.Tensor:
+        """Packed frames as an update learns from them: shifted as ``augment`` says (its own generator)."""
+        if self.config.augment == "none":
+            return torch.from_numpy(packed)
+        return torch.from_numpy(random_shift(packed, self.config.augment_pad, self.augment_rng,
+                                             vertical=self.config.augment == "vshift"))
+
     def gradient_step(self, batch: Batch) -> float:
         """One gradient step of the online network on ``batch`` (random shifts drawn here); returns the loss."""
-        if self.config.augment != "none":
-            pad, vertical = self.config.augment_pad, self.config.augment == "vshift"
-            frames = torch.from_numpy(random_shift(batch.frames, pad, self.augment_rng, vertical=vertical))
-            next_frames = torch.from_numpy(random_shift(batch.next_frames, pad, self.augment_rng, vertical=vertical))
-        else:
-            frames = torch.from_numpy(batch.frames)
-            next_frames = torch.from_numpy(batch.next_frames)
+        frames, next_frames = self.augmented(batch.frames), self.augmented(batch.next_frames)
         actions = torch.from_numpy(batch.actions)
         returns = torch.from_numpy(batch.returns)
         discounts = torch.from_numpy(batch.discounts)
