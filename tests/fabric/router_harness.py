@@ -24,8 +24,9 @@ from swarm.fabric import open_session
 from swarm.fabric.router import READY_PREFIX, RouterConfig, open_router, ready_line
 
 ROOT = Path(__file__).resolve().parents[2]
-WAIT_S = 10.0
-"""Longest wait for anything that should happen; a passing test waits far less."""
+WAIT_S = 30.0
+"""Longest wait for anything that should happen; a passing test waits far less (a loaded 2-core machine
+has taken more than 10 s to pass 20 observations through an agent)."""
 OUTBOUND = {"congestion_control": zenoh.CongestionControl.BLOCK, "allowed_destination": zenoh.Locality.REMOTE}
 """Test samples go to other sessions only (so a publisher's matching status is about the router, not the
 sender's own probes) and are never dropped under load: a missing sample was refused by the router."""

@@ -24,15 +24,17 @@ RELIABLE = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True
 WORLD_STREAM = 4242
 
 
-def wait_until(condition: Callable[[], T], what: str, timeout: float = WAIT_S) -> T:
-    """Poll ``condition`` until it returns something truthy; fail with ``what`` after ``timeout``."""
+def wait_until(condition: Callable[[], T], what: str | Callable[[], str], timeout: float = WAIT_S) -> T:
+    """Poll ``condition`` until it returns something truthy; fail with ``what`` (or what it returns, said at
+    the time of failure) after ``timeout``."""
     deadline = time.monotonic() + timeout
     while True:
         value = condition()
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+            said = what() if callable(what) else what
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {said}")
         time.sleep(0.05)
 
 

@@ -152,6 +152,10 @@ def test_a_checkpoint_replayed_against_its_recording_repeats_its_actions(start_r
             announce=lambda line: None,
         )
         assert sent["present"] == [0] and sent["observations"] == found.channels[keyspace.obs_key(run, 0)]["messages"]
-        got = wait_until(lambda: len(answers) >= len(recorded_actions) and list(answers), "the replayed actions")
+        got = wait_until(
+            lambda: len(answers) >= len(recorded_actions) and list(answers),
+            lambda: f"the replayed actions: {len(answers)} of {len(recorded_actions)} came back; the agent's "
+            f"stats {replayed.agent.stats}, its errors {replayed.errors}",
+        )
     replayed.stop()
     assert decisions(got) == recorded_actions
