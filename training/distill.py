@@ -88,6 +88,9 @@ class DistillConfig:
     teacher: str = "route"
     """``route``: every move that starts a shortest route (``RouteTeacher``); ``street``: keep to the east-west
     streets, then sideways to the target once the blocks are behind (``StreetTeacher``, ``blocks`` layout)."""
+    close_in_deg: float = 0.0
+    """``street`` only: past the blocks, fly on east until the beacon is this far off the nose, then sideways
+    (0: sideways at once, onto the beacon's line, where the UAVs meet most)."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
@@ -103,6 +106,10 @@ class DistillConfig:
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher = {self.teacher!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
+        if not (isinstance(self.close_in_deg, (int, float)) and 0.0 <= self.close_in_deg < 90.0):
+            raise ValueError(f"close_in_deg = {self.close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
+        if self.close_in_deg and self.teacher != "street":
+            raise ValueError(f"close_in_deg = {self.close_in_deg!r} needs teacher = 'street', not {self.teacher!r}")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -223,8 +230,7 @@ class Distiller:
         for _ in range(self.config.episodes_per_iteration):
             observations, _ = self.env.reset(seed=episode_seed(self.config.seed, self.episodes))
             self.episodes += 1
-            teachers = {a: TEACHERS[self.config.teacher](self.world, self.env.city, self.env.positions[i])
-                        for i, a in enumerate(self.agents)}
+            teachers = {a: self._teacher(self.env.positions[i]) for i, a in enumerate(self.agents)}
             tally, step = EpisodeTally(), 0
             while self.env.agents:
                 actions = {}
@@ -243,6 +249,12 @@ class Distiller:
             successes += tally.success
         return {"success_rate": successes / self.config.episodes_per_iteration,
                 "teacher_agreement": agree / max(decisions, 1)}
+
+    def _teacher(self, start: np.ndarray) -> RouteTeacher | StreetTeacher:
+        """The teacher of one UAV for the episode now begun, from its take-off position."""
+        if self.config.teacher == "street":
+            return StreetTeacher(self.world, self.env.city, start, close_in_deg=self.config.close_in_deg)
+        return TEACHERS[self.config.teacher](self.world, self.env.city, start)
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
         """Keep a frame with its label (a bit mask of the teacher's moves)."""

@@ -122,16 +122,52 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
     return summary
 
 
+def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0) -> dict[str, Callable[..., int]]:
+    """Actors that fly ``env``'s UAVs with a privileged teacher (``training.distill.TEACHERS``), one per UAV.
+
+    Each UAV's teacher is planned afresh at the first step of every episode, from its take-off position; it
+    sees the city map, its own pose and the target, never another UAV (the frame it is handed goes unused).
+    What they score bounds what a pixel policy distilled from them can.
+    """
+    from training.distill import TEACHERS
+    from training.teacher import StreetTeacher
+
+    if name not in TEACHERS:
+        raise ValueError(f"teacher {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
+    if not 0.0 <= close_in_deg < 90.0:
+        raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
+    if close_in_deg and name != "street":
+        raise ValueError(f"close_in_deg = {close_in_deg!r} needs the street teacher, not {name!r}")
+    agents = list(env.possible_agents)
+    planned: dict[str, Any] = {}
+
+    def build(start: np.ndarray) -> Any:
+        if name == "street":
+            return StreetTeacher(env.config, env.city, start, close_in_deg=close_in_deg)
+        return TEACHERS[name](env.config, env.city, start)
+
+    def actor(agent: str, frame: np.ndarray, values: list | None = None) -> int:
+        position = env.positions[agents.index(agent)]
+        if env.step_count == 0 or agent not in planned:
+            planned[agent] = build(position)
+        return planned[agent].action(position, env.target_xy)
+
+    return {agent: functools.partial(actor, agent) for agent in agents}
+
+
 def evaluate(
-    source: Path,
+    source: Path | None,
     *,
     episodes: int = 100,
     scenario: str | None = None,
     seed: int = DEFAULT_EVAL_SEED,
     conditions: list[dict[str, Any]] | None = None,
     overrides: dict[str, Any] | None = None,
+    teacher: str | None = None,
+    close_in_deg: float = 0.0,
 ) -> dict:
-    """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``).
+    """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
+    ``teacher`` instead of a source, with a privileged teacher (``teacher_actors``; ``scenario`` is then needed).
 
     ``overrides`` are world config fields applied to every condition (``start_jitter_m``, ``max_steps``, ...);
     each condition adds its own (``{"city_seeds": "0-999"}``). The top level of the result is over every
@@ -140,7 +176,15 @@ def evaluate(
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes = {episodes!r} is out of range: at least 1")
-    actors_list, default_scenario, kind = load_actors(source)
+    if (source is None) == (teacher is None):
+        raise ValueError("fly either a policy source or a teacher, not both and not neither")
+    if teacher is not None:
+        if not scenario:
+            raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
+        actors_list, default_scenario, kind = [], scenario, "teacher"
+        source = f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")
+    else:
+        actors_list, default_scenario, kind = load_actors(source)
     scenario = scenario or default_scenario
     conditions = list(conditions or [{}])
     labels = [", ".join(f"{k}={v}" for k, v in c.items()) or "as configured" for c in conditions]
@@ -151,6 +195,16 @@ def evaluate(
     for label, condition, config in zip(labels, conditions, configs, strict=True):
         env = UavCityEnv(config)
         agents = env.possible_agents
+        if teacher is not None:
+            try:
+                actors = teacher_actors(env, teacher, close_in_deg)
+                result = run_episodes(env, actors, episodes=episodes, seed=seed)
+            finally:
+                env.close()
+            result.update(condition=label, overrides=dict(condition))
+            episodes_all.extend(result.pop("per_episode"))
+            per_condition.append(result)
+            continue
         actors_now = actors_list * len(agents) if len(actors_list) == 1 else actors_list
         if len(actors_now) != len(agents):
             env.close()

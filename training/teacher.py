@@ -164,7 +164,8 @@ class StreetTeacher:
     """A teacher whose every move can be told from the UAV's own wide camera: it keeps to the streets.
 
     In the take-off strip it moves north to the next east-west street, flies east along it to the open ground
-    past the last blocks, then sideways until level with the target and east into it. Every one of these moves
+    past the last blocks (and on, while the beacon lies less than ``close_in_deg`` off its nose), then sideways
+    until level with the target and east into it. Every one of these moves
     follows from what is in view: whether a street opens straight ahead, that it runs on, and where the beacon
     stands once the blocks are behind. (The shortest route, by contrast, often turns on buildings out of
     sight.) Off the streets (where a student has strayed) it takes ``RouteTeacher``'s shortest route. Like
@@ -175,10 +176,17 @@ class StreetTeacher:
     LEVEL_M = 3.0
     """Sideways offset from the target below which the east area's move is east."""
 
-    def __init__(self, config, city, start: np.ndarray) -> None:
+    def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0) -> None:
         if config.layout != "blocks":
             raise ValueError(f"StreetTeacher needs layout 'blocks', not {config.layout!r}")
+        if not 0.0 <= close_in_deg < 90.0:
+            raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
         self.config = config
+        self.close_in = float(np.tan(np.radians(close_in_deg)))
+        """East of the blocks, the UAV keeps flying east until the beacon lies at least this far off its nose
+        (the tangent of ``close_in_deg``; 0: it turns towards the beacon's line at once). Turning at once brings
+        every UAV onto the beacon's line, where those still flying east meet those moving sideways onto it;
+        keeping each to the line of the street it left until the beacon is well to the side spreads them out."""
         self.routes = RouteTeacher(config, city, start)
         self.altitude = self.routes.altitude
         clearance = float(config.uav_radius_m) + MARGIN_M
@@ -205,7 +213,7 @@ class StreetTeacher:
             return (UP,)
         if x >= self.east_x:
             dx, dy = target_xy[0] - x, target_xy[1] - y
-            if abs(dy) > self.LEVEL_M:
+            if abs(dy) > self.LEVEL_M and abs(dy) >= self.close_in * abs(dx):
                 return (LEFT,) if dy > 0 else (RIGHT,)
             return (FRONT,) if dx > 0 else (BACK,)
         if self.in_band(y):

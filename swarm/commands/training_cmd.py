@@ -53,7 +53,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog="example: swarm eval agents/policies/generalist --scenario s1-wide --city-seeds 1000-1015 "
         "--city-seeds 0-999 --episodes 200   (training cities, then held-out ones, each a condition)",
     )
-    evaluate.add_argument("run", type=Path, metavar="SOURCE", help="run folder, policy folder or snapshot folder")
+    evaluate.add_argument("run", type=Path, metavar="SOURCE", nargs="?", default=None,
+                          help="run folder, policy folder or snapshot folder (or none, with --teacher)")
+    evaluate.add_argument("--teacher", choices=("route", "street"), default=None,
+                          help="fly the privileged teacher that swarm distill learns from instead of a SOURCE "
+                          "(it sees the city map, its own pose and the target): what a distilled policy can "
+                          "reach at best; needs --scenario")
+    evaluate.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
+                          help="with --teacher street: as swarm distill --close-in-deg (default 0)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
     evaluate.add_argument("--scenario", help="scenario to fly (default: the source's own)")
     evaluate.add_argument("--city-seeds", action="append", default=None, metavar="POOL",
@@ -109,6 +116,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="route: every move that starts a shortest route; street: along the east-west streets, "
                        "then sideways to the target once the blocks are behind, moves a wide camera can tell "
                        "(default route)")
+    teach.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
+                       help="street teacher: past the blocks, fly on east until the beacon is DEG off the nose, "
+                       "then sideways to it (default 0: sideways at once, onto the beacon's line, where UAVs "
+                       "meet most; 45 spreads them out)")
     teach.add_argument("--augment", choices=AUGMENTS, default="shift",
                        help="shift of each training frame: shift (DrQ, both axes), vshift (up and down only: every "
                        "column keeps its bearing) or none (default shift)")
@@ -197,8 +208,15 @@ def _eval(args: argparse.Namespace) -> int:
         overrides["start_jitter_m"] = args.start_jitter
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
+    if (args.run is None) == (args.teacher is None):
+        raise ValueError("give a SOURCE (run, policy or snapshot folder) or --teacher NAME, one of them")
+    if args.close_in_deg and args.teacher != "street":
+        raise ValueError("--close-in-deg goes with --teacher street")
+    if args.teacher is not None and not args.scenario:
+        raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
     result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
-                      conditions=conditions, overrides=overrides)
+                      conditions=conditions, overrides=overrides, teacher=args.teacher,
+                      close_in_deg=args.close_in_deg)
     if args.json:
         print(json.dumps(result, sort_keys=True))
         return 0
@@ -247,7 +265,7 @@ def _distill(args: argparse.Namespace) -> int:
                            episodes_per_iteration=args.episodes,
                            updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
                            max_frames=args.max_frames, teacher=args.teacher, augment=args.augment,
-                           augment_pad=args.augment_pad)
+                           augment_pad=args.augment_pad, close_in_deg=args.close_in_deg)
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

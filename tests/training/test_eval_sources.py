@@ -91,6 +91,32 @@ def test_bad_eval_input_is_a_one_line_error(capsys, argv, message):
     assert err.startswith("swarm eval: error:") and message in err and "\n" not in err
 
 
+def test_the_privileged_teacher_flies_in_place_of_a_policy_source(capsys):
+    result = run_json(capsys, ["eval", "--teacher", "street", "--close-in-deg", "45", "--scenario", "s1-held-out",
+                               "--episodes", "3", "--max-steps", "200", "--json"])
+    assert result["source_kind"] == "teacher" and result["source"] == "teacher:street close-in 45 deg"
+    assert result["episodes"] == 3 and result["scenario"] == "s1-held-out"
+    assert result["outcomes"].get("arrived", 0) >= 7, result["outcomes"]  # of 9 flights: it sees the map
+    assert result["collisions_by_kind"].get("building", 0) == 0 and len(result["cities"]) == 3
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        ([SHIPPED_S1, "--teacher", "street", "--scenario", "s1"], "give a SOURCE"),
+        (["--scenario", "s1"], "give a SOURCE"),
+        (["--teacher", "street"], "--teacher needs --scenario"),
+        ([SHIPPED_S1, "--close-in-deg", "45"], "--close-in-deg goes with --teacher street"),
+        (["--teacher", "street", "--scenario", "s1", "--close-in-deg", "-5"], "close_in_deg = -5.0 is out of range"),
+        (["--teacher", "street", "--scenario", "tiny-wall"], "needs layout 'blocks'"),
+    ],
+)
+def test_bad_teacher_eval_input_is_a_one_line_error(capsys, argv, message):
+    assert main(["eval", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("swarm eval: error:") and message in err and "\n" not in err
+
+
 def test_a_folder_that_is_no_source_is_a_one_line_error(capsys, tmp_path):
     assert main(["eval", str(tmp_path / "missing")]) == 2
     assert "does not exist" in capsys.readouterr().err

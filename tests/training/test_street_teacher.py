@@ -12,13 +12,14 @@ from world.scene import BEACON_RGBA
 BEACON = np.array(BEACON_RGBA[:3]) * 255
 
 
-def fly_street_teacher(scenario: str, episodes: int, **overrides) -> tuple[int, dict[str, int]]:
+def fly_street_teacher(scenario: str, episodes: int, close_in_deg: float = 0.0,
+                       **overrides) -> tuple[int, dict[str, int]]:
     env = make_env(scenario, **overrides)
     successes, endings = 0, {}
     try:
         for k in range(episodes):
             env.reset(seed=episode_seed(21, k))
-            teachers = {a: StreetTeacher(env.config, env.city, env.positions[i])
+            teachers = {a: StreetTeacher(env.config, env.city, env.positions[i], close_in_deg=close_in_deg)
                         for i, a in enumerate(env.possible_agents)}
             arrived = 0
             while env.agents:
@@ -35,11 +36,15 @@ def fly_street_teacher(scenario: str, episodes: int, **overrides) -> tuple[int, 
     return successes, endings
 
 
-def test_the_street_teacher_flies_held_out_cities_without_touching_a_building():
-    successes, endings = fly_street_teacher("s1-held-out", 12, max_steps=200)
-    assert "building" not in endings and "time limit" not in endings, endings
-    assert endings.get("arrived", 0) >= 30, endings  # of 36 flights; the rest meet another UAV
-    assert successes >= 8, (successes, endings)
+def test_the_street_teacher_flies_held_out_cities_without_touching_a_building_and_closing_in_late_meets_less():
+    flown = {deg: fly_street_teacher("s1-held-out", 24, close_in_deg=deg, max_steps=200) for deg in (0.0, 45.0)}
+    for successes, endings in flown.values():
+        assert "building" not in endings and "time limit" not in endings, flown
+        assert endings.get("arrived", 0) >= 60, flown  # of 72 flights; the rest meet another UAV
+        assert successes >= 18, flown
+    # Sideways at once puts every UAV on the beacon's line, where they meet; at 45 degrees off the nose, fewer do.
+    assert flown[45.0][1].get("uav", 0) < flown[0.0][1].get("uav", 0), flown
+    assert flown[45.0][0] > flown[0.0][0], flown
 
 
 def test_its_moves_follow_from_where_the_uav_is_along_the_streets():
@@ -59,6 +64,15 @@ def test_its_moves_follow_from_where_the_uav_is_along_the_streets():
         assert teacher.actions(np.array([160.0, 150.0, 10.0]), target) == (RIGHT,)
         assert teacher.actions(np.array([160.0, 111.0, 10.0]), target) == (FRONT,)
         assert teacher.actions(np.array([190.0, 111.0, 10.0]), target) == (BACK,)
+        late = StreetTeacher(env.config, env.city, np.array([8.0, 40.0, 10.0]), close_in_deg=45.0)
+        assert late.actions(np.array([8.0, 30.0, 10.0]), target) == (LEFT,)  # the same west of the blocks
+        assert late.actions(np.array([160.0, 40.0, 10.0]), target) == (LEFT,)  # beacon 74 degrees off: sideways
+        assert late.actions(np.array([160.0, 100.0, 10.0]), target) == (FRONT,)  # 27 degrees: on east
+        assert teacher.actions(np.array([160.0, 100.0, 10.0]), target) == (LEFT,)
+        assert late.actions(np.array([176.0, 100.0, 10.0]), target) == (LEFT,)  # 68 degrees: now sideways
+        assert late.actions(np.array([176.0, 108.0, 10.0]), target) == (FRONT,)  # level: into it
+        with pytest.raises(ValueError, match="close_in_deg"):
+            StreetTeacher(env.config, env.city, np.array([8.0, 40.0, 10.0]), close_in_deg=90.0)
     finally:
         env.close()
     with pytest.raises(ValueError, match="layout 'blocks'"):
