@@ -136,8 +136,14 @@ def test_a_checkpoint_replayed_against_its_recording_repeats_its_actions(start_r
     assert len(recorded_actions) == live.agent.stats.actions > 2
     assert len({action for _, _, action in recorded_actions}) > 1, "the policy's actions depend on the frames"
 
-    replayed = AgentThread(router, policy)
     with router.session("world") as observer:
+        # The router must know the replayed agent's subscription (and no longer the live one's) before the
+        # frames go out: a frame routed before it does reaches no one.
+        probe = observer.declare_publisher(keyspace.obs_key(run, 0))
+        wait_until(lambda: not probe.matching_status.matching, "the live agent's subscription to go")
+        replayed = AgentThread(router, policy)
+        wait_until(lambda: probe.matching_status.matching, "the replayed agent's subscription at the router")
+        probe.undeclare()
         answers = collect(observer, action_key)
         sent = republish(
             RepublishConfig(
