@@ -91,6 +91,9 @@ class DistillConfig:
     close_in_deg: float = 0.0
     """``street`` only: past the blocks, fly on east until the beacon is this far off the nose, then sideways
     (0: sideways at once, onto the beacon's line, where the UAVs meet most)."""
+    turn_margin_m: float = 0.0
+    """``street`` only: turn into a street from the strip only this far inside its band, and sideways past the
+    blocks only this far beyond them, so that a student turning a little early still clears the corner."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
@@ -108,6 +111,10 @@ class DistillConfig:
             raise ValueError(f"teacher = {self.teacher!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
         if not (isinstance(self.close_in_deg, (int, float)) and 0.0 <= self.close_in_deg < 90.0):
             raise ValueError(f"close_in_deg = {self.close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
+        if not (isinstance(self.turn_margin_m, (int, float)) and 0.0 <= self.turn_margin_m <= 2.0):
+            raise ValueError(f"turn_margin_m = {self.turn_margin_m!r} is out of range: 0 .. 2")
+        if self.turn_margin_m and self.teacher != "street":
+            raise ValueError(f"turn_margin_m = {self.turn_margin_m!r} needs teacher = 'street', not {self.teacher!r}")
         if self.close_in_deg and self.teacher != "street":
             raise ValueError(f"close_in_deg = {self.close_in_deg!r} needs teacher = 'street', not {self.teacher!r}")
         if self.augment not in AUGMENTS:
@@ -253,7 +260,8 @@ class Distiller:
     def _teacher(self, start: np.ndarray) -> RouteTeacher | StreetTeacher:
         """The teacher of one UAV for the episode now begun, from its take-off position."""
         if self.config.teacher == "street":
-            return StreetTeacher(self.world, self.env.city, start, close_in_deg=self.config.close_in_deg)
+            return StreetTeacher(self.world, self.env.city, start, close_in_deg=self.config.close_in_deg,
+                                 turn_margin_m=self.config.turn_margin_m)
         return TEACHERS[self.config.teacher](self.world, self.env.city, start)
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:

@@ -122,7 +122,8 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
     return summary
 
 
-def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0) -> dict[str, Callable[..., int]]:
+def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
+                   turn_margin_m: float = 0.0) -> dict[str, Callable[..., int]]:
     """Actors that fly ``env``'s UAVs with a privileged teacher (``training.distill.TEACHERS``), one per UAV.
 
     Each UAV's teacher is planned afresh at the first step of every episode, from its take-off position; it
@@ -136,14 +137,17 @@ def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0) -> dict[str, 
         raise ValueError(f"teacher {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
     if not 0.0 <= close_in_deg < 90.0:
         raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
-    if close_in_deg and name != "street":
-        raise ValueError(f"close_in_deg = {close_in_deg!r} needs the street teacher, not {name!r}")
+    if not 0.0 <= turn_margin_m <= 2.0:
+        raise ValueError(f"turn_margin_m = {turn_margin_m!r} is out of range: 0 .. 2")
+    if (close_in_deg or turn_margin_m) and name != "street":
+        raise ValueError(f"close_in_deg and turn_margin_m need the street teacher, not {name!r}")
     agents = list(env.possible_agents)
     planned: dict[str, Any] = {}
 
     def build(start: np.ndarray) -> Any:
         if name == "street":
-            return StreetTeacher(env.config, env.city, start, close_in_deg=close_in_deg)
+            return StreetTeacher(env.config, env.city, start, close_in_deg=close_in_deg,
+                                 turn_margin_m=turn_margin_m)
         return TEACHERS[name](env.config, env.city, start)
 
     def actor(agent: str, frame: np.ndarray, values: list | None = None) -> int:
@@ -165,6 +169,7 @@ def evaluate(
     overrides: dict[str, Any] | None = None,
     teacher: str | None = None,
     close_in_deg: float = 0.0,
+    turn_margin_m: float = 0.0,
 ) -> dict:
     """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
     ``teacher`` instead of a source, with a privileged teacher (``teacher_actors``; ``scenario`` is then needed).
@@ -182,7 +187,8 @@ def evaluate(
         if not scenario:
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
         actors_list, default_scenario, kind = [], scenario, "teacher"
-        source = f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")
+        source = (f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")
+                  + (f" turn margin {turn_margin_m:g} m" if turn_margin_m else ""))
     else:
         actors_list, default_scenario, kind = load_actors(source)
     scenario = scenario or default_scenario
@@ -197,7 +203,7 @@ def evaluate(
         agents = env.possible_agents
         if teacher is not None:
             try:
-                actors = teacher_actors(env, teacher, close_in_deg)
+                actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m)
                 result = run_episodes(env, actors, episodes=episodes, seed=seed)
             finally:
                 env.close()

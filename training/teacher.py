@@ -176,12 +176,19 @@ class StreetTeacher:
     LEVEL_M = 3.0
     """Sideways offset from the target below which the east area's move is east."""
 
-    def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0) -> None:
+    def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
         if config.layout != "blocks":
             raise ValueError(f"StreetTeacher needs layout 'blocks', not {config.layout!r}")
         if not 0.0 <= close_in_deg < 90.0:
             raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
+        if not 0.0 <= turn_margin_m <= 2.0:
+            raise ValueError(f"turn_margin_m = {turn_margin_m!r} is out of range: 0 .. 2")
         self.config = config
+        self.turn_margin = float(turn_margin_m)
+        """How far past the line where a turn first becomes safe the teacher turns: into a street from the strip
+        only this far inside its band, sideways past the blocks only this far beyond their clearance. A student
+        judges those lines from pixels and turns a little early now and then; with the margin, early is still
+        clear of the corner."""
         self.close_in = float(np.tan(np.radians(close_in_deg)))
         """East of the blocks, the UAV keeps flying east until the beacon lies at least this far off its nose
         (the tangent of ``close_in_deg``; 0: it turns towards the beacon's line at once). Turning at once brings
@@ -195,6 +202,11 @@ class StreetTeacher:
         self.bands = [(lo + clearance, hi - clearance) for lo, hi in zip(edges[::2], edges[1::2], strict=True)
                       if hi - lo > 2 * clearance]
         """(y_min, y_max) of each east-west street that a UAV's centre may fly along."""
+        step = float(config.step_horizontal_m)
+        self.turn_bands = [(lo + m, hi - m) for lo, hi in self.bands
+                           for m in [min(self.turn_margin, max(0.0, (hi - lo - step) / 2))]]
+        """The bands less the turn margin (never narrower than a step, so every street still has a lattice
+        point to turn at): where a UAV in the strip turns east."""
         self.strip_x = columns[0] - clearance
         """A UAV west of this is in the take-off strip, clear of every block."""
         self.east_x = columns[-1] + config.block_m + clearance
@@ -211,16 +223,18 @@ class StreetTeacher:
         x, y = float(position[0]), float(position[1])
         if position[2] < self.altitude - 0.8:
             return (UP,)
-        if x >= self.east_x:
+        if x >= self.east_x + self.turn_margin:
             dx, dy = target_xy[0] - x, target_xy[1] - y
             if abs(dy) > self.LEVEL_M and abs(dy) >= self.close_in * abs(dx):
                 return (LEFT,) if dy > 0 else (RIGHT,)
             return (FRONT,) if dx > 0 else (BACK,)
-        if self.in_band(y):
-            return (FRONT,)
         if x < self.strip_x:
+            if any(lo <= y <= hi for lo, hi in self.turn_bands):
+                return (FRONT,)
             # Always north to the next street, not to the nearest one: the nearest is a choice between two
             # directions, made at a boundary a camera places only roughly, and a policy that places it wrong
             # turns back and forth across it; north needs only "is a street ahead?".
-            return (LEFT,) if any(lo > y for lo, _ in self.bands) else (RIGHT,)
+            return (LEFT,) if any(lo > y for lo, _ in self.turn_bands) else (RIGHT,)
+        if self.in_band(y):
+            return (FRONT,)
         return self.routes.actions(position, target_xy)

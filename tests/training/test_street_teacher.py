@@ -71,6 +71,18 @@ def test_its_moves_follow_from_where_the_uav_is_along_the_streets():
         assert teacher.actions(np.array([160.0, 100.0, 10.0]), target) == (LEFT,)
         assert late.actions(np.array([176.0, 100.0, 10.0]), target) == (LEFT,)  # 68 degrees: now sideways
         assert late.actions(np.array([176.0, 108.0, 10.0]), target) == (FRONT,)  # level: into it
+        # with a turn margin: into a street only well inside its band, sideways only well past the blocks
+        wary = StreetTeacher(env.config, env.city, np.array([8.0, 40.0, 10.0]), turn_margin_m=1.5)
+        assert wary.turn_bands[1] == pytest.approx((37.35, 42.65))
+        assert teacher.actions(np.array([8.0, 36.5, 10.0]), target) == (FRONT,)  # inside the band, near its edge
+        assert wary.actions(np.array([8.0, 36.5, 10.0]), target) == (LEFT,)  # on north, to its middle
+        assert wary.actions(np.array([8.0, 40.0, 10.0]), target) == (FRONT,)
+        assert wary.actions(np.array([100.0, 36.5, 10.0]), target) == (FRONT,)  # along a street: unchanged
+        assert teacher.actions(np.array([156.5, 40.0, 10.0]), target) == (LEFT,)  # just past the blocks
+        assert wary.actions(np.array([156.5, 40.0, 10.0]), target) == (FRONT,)  # on east, clear of the corner
+        assert wary.actions(np.array([157.5, 40.0, 10.0]), target) == (LEFT,)
+        with pytest.raises(ValueError, match="turn_margin_m"):
+            StreetTeacher(env.config, env.city, np.array([8.0, 40.0, 10.0]), turn_margin_m=2.5)
         with pytest.raises(ValueError, match="close_in_deg"):
             StreetTeacher(env.config, env.city, np.array([8.0, 40.0, 10.0]), close_in_deg=90.0)
     finally:
