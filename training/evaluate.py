@@ -122,6 +122,20 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
     return summary
 
 
+def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
+    """A one-line ValueError for a teacher name or option that ``teacher_actors`` would not take."""
+    from training.distill import TEACHERS
+
+    if name not in TEACHERS:
+        raise ValueError(f"teacher {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
+    if not 0.0 <= close_in_deg < 90.0:
+        raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
+    if not 0.0 <= turn_margin_m <= 2.0:
+        raise ValueError(f"turn_margin_m = {turn_margin_m!r} is out of range: 0 .. 2")
+    if (close_in_deg or turn_margin_m) and name != "street":
+        raise ValueError(f"close_in_deg and turn_margin_m need the street teacher, not {name!r}")
+
+
 def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
                    turn_margin_m: float = 0.0) -> dict[str, Callable[..., int]]:
     """Actors that fly ``env``'s UAVs with a privileged teacher (``training.distill.TEACHERS``), one per UAV.
@@ -133,14 +147,7 @@ def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
     from training.distill import TEACHERS
     from training.teacher import StreetTeacher
 
-    if name not in TEACHERS:
-        raise ValueError(f"teacher {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
-    if not 0.0 <= close_in_deg < 90.0:
-        raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
-    if not 0.0 <= turn_margin_m <= 2.0:
-        raise ValueError(f"turn_margin_m = {turn_margin_m!r} is out of range: 0 .. 2")
-    if (close_in_deg or turn_margin_m) and name != "street":
-        raise ValueError(f"close_in_deg and turn_margin_m need the street teacher, not {name!r}")
+    check_teacher(name, close_in_deg, turn_margin_m)
     agents = list(env.possible_agents)
     planned: dict[str, Any] = {}
 
@@ -186,6 +193,7 @@ def evaluate(
     if teacher is not None:
         if not scenario:
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
+        check_teacher(teacher, close_in_deg, turn_margin_m)
         actors_list, default_scenario, kind = [], scenario, "teacher"
         source = (f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")
                   + (f" turn margin {turn_margin_m:g} m" if turn_margin_m else ""))
@@ -202,23 +210,15 @@ def evaluate(
         env = UavCityEnv(config)
         agents = env.possible_agents
         if teacher is not None:
-            try:
-                actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m)
-                result = run_episodes(env, actors, episodes=episodes, seed=seed)
-            finally:
+            actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m)
+        else:
+            actors_now = actors_list * len(agents) if len(actors_list) == 1 else actors_list
+            if len(actors_now) != len(agents):
                 env.close()
-            result.update(condition=label, overrides=dict(condition))
-            episodes_all.extend(result.pop("per_episode"))
-            per_condition.append(result)
-            continue
-        actors_now = actors_list * len(agents) if len(actors_list) == 1 else actors_list
-        if len(actors_now) != len(agents):
-            env.close()
-            raise ValueError(
-                f"{source} has {len(actors_list)} independent policies but scenario {scenario!r} has {len(agents)} UAVs"
-            )
-        actors = {agent: functools.partial(actor, values=values)
-                  for agent, actor in zip(agents, actors_now, strict=True)}
+                raise ValueError(f"{source} has {len(actors_list)} independent policies but scenario {scenario!r} "
+                                 f"has {len(agents)} UAVs")
+            actors = {agent: functools.partial(actor, values=values)
+                      for agent, actor in zip(agents, actors_now, strict=True)}
         try:
             result = run_episodes(env, actors, episodes=episodes, seed=seed)
         finally:
