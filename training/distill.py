@@ -42,7 +42,7 @@ from training.learner import Learner
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
-from training.teacher import RouteTeacher, StreetTeacher
+from training.teacher import TEACHERS, RouteTeacher, StreetTeacher, check_teacher, make_teacher
 from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot
 from world import episode_seed, load_scenario
 from world.env import UavCityEnv
@@ -50,7 +50,6 @@ from world.env import UavCityEnv
 DISTILL_FILE = "distill.toml"
 FRAMES_DIR = "distill-frames"
 LOG_FILE = "distill.csv"
-TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
 LOG_COLUMNS = ("iteration", "env_steps", "episodes", "beta", "success_rate", "teacher_agreement", "frames_per_uav",
                "loss", "seconds")
 
@@ -107,16 +106,7 @@ class DistillConfig:
             raise ValueError(f"beta = {self.beta!r} is out of range: 0 .. 1")
         if not (math.isfinite(self.learning_rate) and 0 < self.learning_rate <= 1):
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
-        if self.teacher not in TEACHERS:
-            raise ValueError(f"teacher = {self.teacher!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
-        if not (isinstance(self.close_in_deg, (int, float)) and 0.0 <= self.close_in_deg < 90.0):
-            raise ValueError(f"close_in_deg = {self.close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
-        if not (isinstance(self.turn_margin_m, (int, float)) and 0.0 <= self.turn_margin_m <= 2.0):
-            raise ValueError(f"turn_margin_m = {self.turn_margin_m!r} is out of range: 0 .. 2")
-        if self.turn_margin_m and self.teacher != "street":
-            raise ValueError(f"turn_margin_m = {self.turn_margin_m!r} needs teacher = 'street', not {self.teacher!r}")
-        if self.close_in_deg and self.teacher != "street":
-            raise ValueError(f"close_in_deg = {self.close_in_deg!r} needs teacher = 'street', not {self.teacher!r}")
+        check_teacher(self.teacher, self.close_in_deg, self.turn_margin_m)
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -259,10 +249,8 @@ class Distiller:
 
     def _teacher(self, start: np.ndarray) -> RouteTeacher | StreetTeacher:
         """The teacher of one UAV for the episode now begun, from its take-off position."""
-        if self.config.teacher == "street":
-            return StreetTeacher(self.world, self.env.city, start, close_in_deg=self.config.close_in_deg,
-                                 turn_margin_m=self.config.turn_margin_m)
-        return TEACHERS[self.config.teacher](self.world, self.env.city, start)
+        return make_teacher(self.config.teacher, self.world, self.env.city, start,
+                            close_in_deg=self.config.close_in_deg, turn_margin_m=self.config.turn_margin_m)
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
         """Keep a frame with its label (a bit mask of the teacher's moves)."""

@@ -122,45 +122,24 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
     return summary
 
 
-def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
-    """A one-line ValueError for a teacher name or option that ``teacher_actors`` would not take."""
-    from training.distill import TEACHERS
-
-    if name not in TEACHERS:
-        raise ValueError(f"teacher {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
-    if not 0.0 <= close_in_deg < 90.0:
-        raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
-    if not 0.0 <= turn_margin_m <= 2.0:
-        raise ValueError(f"turn_margin_m = {turn_margin_m!r} is out of range: 0 .. 2")
-    if (close_in_deg or turn_margin_m) and name != "street":
-        raise ValueError(f"close_in_deg and turn_margin_m need the street teacher, not {name!r}")
-
-
 def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
                    turn_margin_m: float = 0.0) -> dict[str, Callable[..., int]]:
-    """Actors that fly ``env``'s UAVs with a privileged teacher (``training.distill.TEACHERS``), one per UAV.
+    """Actors that fly ``env``'s UAVs with a privileged teacher (``training.teacher.TEACHERS``), one per UAV.
 
     Each UAV's teacher is planned afresh at the first step of every episode, from its take-off position; it
     sees the city map, its own pose and the target, never another UAV (the frame it is handed goes unused).
     What they score bounds what a pixel policy distilled from them can.
     """
-    from training.distill import TEACHERS
-    from training.teacher import StreetTeacher
+    from training.teacher import check_teacher, make_teacher
 
     check_teacher(name, close_in_deg, turn_margin_m)
     agents = list(env.possible_agents)
     planned: dict[str, Any] = {}
 
-    def build(start: np.ndarray) -> Any:
-        if name == "street":
-            return StreetTeacher(env.config, env.city, start, close_in_deg=close_in_deg,
-                                 turn_margin_m=turn_margin_m)
-        return TEACHERS[name](env.config, env.city, start)
-
     def actor(agent: str, frame: np.ndarray, values: list | None = None) -> int:
         position = env.positions[agents.index(agent)]
         if env.step_count == 0 or agent not in planned:
-            planned[agent] = build(position)
+            planned[agent] = make_teacher(name, env.config, env.city, position, close_in_deg, turn_margin_m)
         return planned[agent].action(position, env.target_xy)
 
     return {agent: functools.partial(actor, agent) for agent in agents}
@@ -193,6 +172,8 @@ def evaluate(
     if teacher is not None:
         if not scenario:
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
+        from training.teacher import check_teacher
+
         check_teacher(teacher, close_in_deg, turn_margin_m)
         actors_list, default_scenario, kind = [], scenario, "teacher"
         source = (f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")

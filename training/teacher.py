@@ -179,10 +179,7 @@ class StreetTeacher:
     def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
         if config.layout != "blocks":
             raise ValueError(f"StreetTeacher needs layout 'blocks', not {config.layout!r}")
-        if not 0.0 <= close_in_deg < 90.0:
-            raise ValueError(f"close_in_deg = {close_in_deg!r} is out of range: 0 .. 90 (exclusive)")
-        if not 0.0 <= turn_margin_m <= 2.0:
-            raise ValueError(f"turn_margin_m = {turn_margin_m!r} is out of range: 0 .. 2")
+        check_teacher("street", close_in_deg, turn_margin_m)
         self.config = config
         self.turn_margin = float(turn_margin_m)
         """How far past the line where a turn first becomes safe the teacher turns: into a street from the strip
@@ -238,3 +235,29 @@ class StreetTeacher:
         if self.in_band(y):
             return (FRONT,)
         return self.routes.actions(position, target_xy)
+
+
+TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
+"""The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
+
+
+def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
+    """A one-line ValueError for a teacher name or option that ``make_teacher`` would not take."""
+    if name not in TEACHERS:
+        raise ValueError(f"teacher = {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
+    for option, value, top, closed in (("close_in_deg", close_in_deg, 90.0, False),
+                                       ("turn_margin_m", turn_margin_m, 2.0, True)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                0.0 <= value <= top if closed else 0.0 <= value < top):
+            raise ValueError(f"{option} = {value!r} is out of range: 0 .. {top:g}" + ("" if closed else " (exclusive)"))
+        if value and name != "street":
+            raise ValueError(f"{option} = {value!r} needs teacher = 'street', not {name!r}")
+
+
+def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float = 0.0,
+                 turn_margin_m: float = 0.0) -> RouteTeacher | StreetTeacher:
+    """The teacher ``name`` of one UAV for one episode, planned from its take-off position ``start``."""
+    check_teacher(name, close_in_deg, turn_margin_m)
+    if name == "street":
+        return StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m)
+    return TEACHERS[name](config, city, start)
