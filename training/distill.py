@@ -93,6 +93,9 @@ class DistillConfig:
     turn_margin_m: float = 0.0
     """``street`` only: turn into a street from the strip only this far inside its band, and sideways past the
     blocks only this far beyond them, so that a student turning a little early still clears the corner."""
+    layer_steps: int = 0
+    """``street`` only: UAV i flies ``i * layer_steps`` vertical steps above its take-off altitude, so that no
+    two UAVs' paths cross at one height (0: all at the take-off altitude)."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
@@ -106,7 +109,7 @@ class DistillConfig:
             raise ValueError(f"beta = {self.beta!r} is out of range: 0 .. 1")
         if not (math.isfinite(self.learning_rate) and 0 < self.learning_rate <= 1):
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
-        check_teacher(self.teacher, self.close_in_deg, self.turn_margin_m)
+        check_teacher(self.teacher, self.close_in_deg, self.turn_margin_m, self.layer_steps)
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -227,7 +230,7 @@ class Distiller:
         for _ in range(self.config.episodes_per_iteration):
             observations, _ = self.env.reset(seed=episode_seed(self.config.seed, self.episodes))
             self.episodes += 1
-            teachers = {a: self._teacher(self.env.positions[i]) for i, a in enumerate(self.agents)}
+            teachers = {a: self._teacher(self.env.positions[i], i) for i, a in enumerate(self.agents)}
             tally, step = EpisodeTally(), 0
             while self.env.agents:
                 actions = {}
@@ -247,10 +250,11 @@ class Distiller:
         return {"success_rate": successes / self.config.episodes_per_iteration,
                 "teacher_agreement": agree / max(decisions, 1)}
 
-    def _teacher(self, start: np.ndarray) -> RouteTeacher | StreetTeacher:
-        """The teacher of one UAV for the episode now begun, from its take-off position."""
+    def _teacher(self, start: np.ndarray, index: int) -> RouteTeacher | StreetTeacher:
+        """The teacher of UAV number ``index`` for the episode now begun, from its take-off position."""
         return make_teacher(self.config.teacher, self.world, self.env.city, start,
-                            close_in_deg=self.config.close_in_deg, turn_margin_m=self.config.turn_margin_m)
+                            close_in_deg=self.config.close_in_deg, turn_margin_m=self.config.turn_margin_m,
+                            layer_steps=self.config.layer_steps, index=index)
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
         """Keep a frame with its label (a bit mask of the teacher's moves)."""

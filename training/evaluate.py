@@ -123,7 +123,7 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
 
 
 def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
-                   turn_margin_m: float = 0.0) -> dict[str, Callable[..., int]]:
+                   turn_margin_m: float = 0.0, layer_steps: int = 0) -> dict[str, Callable[..., int]]:
     """Actors that fly ``env``'s UAVs with a privileged teacher (``training.teacher.TEACHERS``), one per UAV.
 
     Each UAV's teacher is planned afresh at the first step of every episode, from its take-off position; it
@@ -132,14 +132,16 @@ def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
     """
     from training.teacher import check_teacher, make_teacher
 
-    check_teacher(name, close_in_deg, turn_margin_m)
+    check_teacher(name, close_in_deg, turn_margin_m, layer_steps)
     agents = list(env.possible_agents)
     planned: dict[str, Any] = {}
 
     def actor(agent: str, frame: np.ndarray, values: list | None = None) -> int:
-        position = env.positions[agents.index(agent)]
+        index = agents.index(agent)
+        position = env.positions[index]
         if env.step_count == 0 or agent not in planned:
-            planned[agent] = make_teacher(name, env.config, env.city, position, close_in_deg, turn_margin_m)
+            planned[agent] = make_teacher(name, env.config, env.city, position, close_in_deg, turn_margin_m,
+                                          layer_steps, index)
         return planned[agent].action(position, env.target_xy)
 
     return {agent: functools.partial(actor, agent) for agent in agents}
@@ -156,6 +158,7 @@ def evaluate(
     teacher: str | None = None,
     close_in_deg: float = 0.0,
     turn_margin_m: float = 0.0,
+    layer_steps: int = 0,
 ) -> dict:
     """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
     ``teacher`` instead of a source, with a privileged teacher (``teacher_actors``; ``scenario`` is then needed).
@@ -174,10 +177,11 @@ def evaluate(
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
         from training.teacher import check_teacher
 
-        check_teacher(teacher, close_in_deg, turn_margin_m)
+        check_teacher(teacher, close_in_deg, turn_margin_m, layer_steps)
         actors_list, default_scenario, kind = [], scenario, "teacher"
         source = (f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")
-                  + (f" turn margin {turn_margin_m:g} m" if turn_margin_m else ""))
+                  + (f" turn margin {turn_margin_m:g} m" if turn_margin_m else "")
+                  + (f" layers {layer_steps} steps apart" if layer_steps else ""))
     else:
         actors_list, default_scenario, kind = load_actors(source)
     scenario = scenario or default_scenario
@@ -191,7 +195,7 @@ def evaluate(
         env = UavCityEnv(config)
         agents = env.possible_agents
         if teacher is not None:
-            actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m)
+            actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m, layer_steps)
         else:
             actors_now = actors_list * len(agents) if len(actors_list) == 1 else actors_list
             if len(actors_now) != len(agents):

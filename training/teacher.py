@@ -19,7 +19,7 @@ import numpy as np
 from swarm.fabric.actions import ACTION_NAMES, HOVER
 from world.city import block_origins
 
-UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "back", "left", "right"))
+UP, DOWN, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "down", "front", "back", "left", "right"))
 MOVES = ((FRONT, 1, 0), (LEFT, 0, 1), (RIGHT, 0, -1), (BACK, -1, 0))
 """Lattice moves in order of preference on ties: east first (where the target zone is)."""
 MARGIN_M = 0.15
@@ -171,16 +171,30 @@ class StreetTeacher:
     sight.) Off the streets (where a student has strayed) it takes ``RouteTeacher``'s shortest route. Like
     ``RouteTeacher`` it sees the city map, its own pose and the target, never another UAV. Streets come from
     the layout rules of the ``blocks`` layout (``world.city``).
+
+    With ``layer_steps`` K, UAV number ``index`` first climbs ``index * K`` vertical steps and then holds that
+    altitude (climbing when below it, descending when above): each UAV flies its own layer, so two UAVs never
+    meet, whichever streets they share, with no word between them. Its layer is a fixed part of each UAV's own
+    policy, as the UAV's index is.
     """
 
     LEVEL_M = 3.0
     """Sideways offset from the target below which the east area's move is east."""
 
-    def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
+    def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0, turn_margin_m: float = 0.0,
+                 layer_steps: int = 0, index: int = 0) -> None:
         if config.layout != "blocks":
             raise ValueError(f"StreetTeacher needs layout 'blocks', not {config.layout!r}")
-        check_teacher("street", close_in_deg, turn_margin_m)
+        check_teacher("street", close_in_deg, turn_margin_m, layer_steps)
+        if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+            raise ValueError(f"index = {index!r} is out of range: an integer >= 0 is allowed")
         self.config = config
+        self.layered = layer_steps > 0
+        start = np.array(start, dtype=np.float64)
+        start[2] += index * layer_steps * float(config.step_vertical_m)
+        if start[2] + float(config.uav_radius_m) >= float(config.ceiling_m):
+            raise ValueError(f"layer_steps = {layer_steps} puts UAV {index} at {start[2]:g} m, at or above the "
+                             f"ceiling ({config.ceiling_m:g} m less the UAV's radius): fewer steps are allowed")
         self.turn_margin = float(turn_margin_m)
         """How far past the line where a turn first becomes safe the teacher turns: into a street from the strip
         only this far inside its band, sideways past the blocks only this far beyond their clearance. A student
@@ -220,6 +234,8 @@ class StreetTeacher:
         x, y = float(position[0]), float(position[1])
         if position[2] < self.altitude - 0.8:
             return (UP,)
+        if self.layered and position[2] > self.altitude + 0.8:
+            return (DOWN,)
         if x >= self.east_x + self.turn_margin:
             dx, dy = target_xy[0] - x, target_xy[1] - y
             if abs(dy) > self.LEVEL_M and abs(dy) >= self.close_in * abs(dx):
@@ -238,13 +254,19 @@ class StreetTeacher:
 
 
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
+MAX_LAYER_STEPS = 8
+"""Most vertical steps between two UAVs' layers that ``layer_steps`` takes."""
 """The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
 
 
-def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0) -> None:
+def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0, layer_steps: int = 0) -> None:
     """A one-line ValueError for a teacher name or option that ``make_teacher`` would not take."""
     if name not in TEACHERS:
         raise ValueError(f"teacher = {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
+    if isinstance(layer_steps, bool) or not isinstance(layer_steps, int) or not 0 <= layer_steps <= MAX_LAYER_STEPS:
+        raise ValueError(f"layer_steps = {layer_steps!r} is out of range: an integer 0 .. {MAX_LAYER_STEPS}")
+    if layer_steps and name != "street":
+        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street', not {name!r}")
     for option, value, top, closed in (("close_in_deg", close_in_deg, 90.0, False),
                                        ("turn_margin_m", turn_margin_m, 2.0, True)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
@@ -255,9 +277,10 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
 
 
 def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float = 0.0,
-                 turn_margin_m: float = 0.0) -> RouteTeacher | StreetTeacher:
-    """The teacher ``name`` of one UAV for one episode, planned from its take-off position ``start``."""
-    check_teacher(name, close_in_deg, turn_margin_m)
+                 turn_margin_m: float = 0.0, layer_steps: int = 0, index: int = 0) -> RouteTeacher | StreetTeacher:
+    """The teacher ``name`` of UAV number ``index`` for one episode, planned from its take-off position ``start``."""
+    check_teacher(name, close_in_deg, turn_margin_m, layer_steps)
     if name == "street":
-        return StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m)
+        return StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
+                             layer_steps=layer_steps, index=index)
     return TEACHERS[name](config, city, start)

@@ -63,6 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="with --teacher street: as swarm distill --close-in-deg (default 0)")
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
+    evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
+                          help="with --teacher street: as swarm distill --layer-steps (default 0)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
     evaluate.add_argument("--scenario", help="scenario to fly (default: the source's own)")
     evaluate.add_argument("--city-seeds", action="append", default=None, metavar="POOL",
@@ -126,6 +128,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="street teacher: turn into a street only M inside its band, and sideways past the "
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
+    teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
+                       help="street teacher: UAV i first climbs i*K vertical steps and holds that altitude, so "
+                       "that the UAVs' paths never cross at one height and they cannot meet (0 .. 8, default 0: "
+                       "all at the take-off altitude)")
     teach.add_argument("--augment", choices=AUGMENTS, default="shift",
                        help="shift of each training frame: shift (DrQ, both axes), vshift (up and down only: every "
                        "column keeps its bearing) or none (default shift)")
@@ -216,13 +222,14 @@ def _eval(args: argparse.Namespace) -> int:
         overrides["max_steps"] = args.max_steps
     if (args.run is None) == (args.teacher is None):
         raise ValueError("give a SOURCE (run, policy or snapshot folder) or --teacher NAME, one of them")
-    if (args.close_in_deg or args.turn_margin_m) and args.teacher != "street":
-        raise ValueError("--close-in-deg and --turn-margin-m go with --teacher street")
+    if (args.close_in_deg or args.turn_margin_m or args.layer_steps) and args.teacher != "street":
+        raise ValueError("--close-in-deg, --turn-margin-m and --layer-steps go with --teacher street")
     if args.teacher is not None and not args.scenario:
         raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
     result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
                       conditions=conditions, overrides=overrides, teacher=args.teacher,
-                      close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m)
+                      close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
+                      layer_steps=args.layer_steps)
     if args.json:
         print(json.dumps(result, sort_keys=True))
         return 0
@@ -272,7 +279,7 @@ def _distill(args: argparse.Namespace) -> int:
                            updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
                            max_frames=args.max_frames, teacher=args.teacher, augment=args.augment,
                            augment_pad=args.augment_pad, close_in_deg=args.close_in_deg,
-                           turn_margin_m=args.turn_margin_m)
+                           turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps)
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

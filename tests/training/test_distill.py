@@ -128,6 +128,8 @@ def test_bad_distill_settings_are_one_line_errors(tmp_path, capsys):
         (["--teacher", "street", "--close-in-deg", "90"], "close_in_deg = 90.0 is out of range"),
         (["--turn-margin-m", "1"], "turn_margin_m = 1.0 needs teacher = 'street'"),
         (["--teacher", "street", "--turn-margin-m", "2.5"], "turn_margin_m = 2.5 is out of range"),
+        (["--layer-steps", "2"], "layer_steps = 2 needs teacher = 'street'"),
+        (["--teacher", "street", "--layer-steps", "-1"], "layer_steps = -1 is out of range"),
     ):
         assert main(["distill", "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err
@@ -186,17 +188,20 @@ def test_the_street_teachers_close_in_angle_is_the_runs_own(tmp_path, capsys):
 
     run = tmp_path / "late"
     assert main(["distill", "--scenario", "s1-held-out", "--teacher", "street", "--close-in-deg", "45",
-                 "--turn-margin-m", "1.5", "--out",
+                 "--turn-margin-m", "1.5", "--layer-steps", "2", "--out",
                  str(run), "--iterations", "1", "--episodes", "1", "--updates", "2", "--max-steps", "5",
                  "--max-frames", "50", "--augment", "none"]) == 0
     capsys.readouterr()
     saved = tomllib.loads((run / "distill.toml").read_text())
-    assert (saved["teacher"], saved["close_in_deg"], saved["turn_margin_m"]) == ("street", 45.0, 1.5)
+    assert (saved["teacher"], saved["close_in_deg"], saved["turn_margin_m"], saved["layer_steps"]) == (
+        "street", 45.0, 1.5, 2)
     resumed = Distiller.resume(run, iterations=2, announce=lambda line: None)
     try:
         resumed.env.reset(seed=0)
-        teacher = resumed._teacher(resumed.env.positions[0])
+        teacher = resumed._teacher(resumed.env.positions[0], 0)
         assert isinstance(teacher, StreetTeacher) and teacher.close_in == pytest.approx(1.0)
         assert teacher.turn_margin == 1.5
+        third = resumed._teacher(resumed.env.positions[2], 2)  # UAV 2's layer: 2 x 2 steps of 1.6 m up
+        assert third.altitude == pytest.approx(resumed.env.positions[2][2] + 6.4) and teacher.layered
     finally:
         resumed.env.close()

@@ -5,21 +5,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from training.teacher import BACK, FRONT, LEFT, RIGHT, UP, StreetTeacher
+from training.teacher import BACK, DOWN, FRONT, LEFT, RIGHT, UP, StreetTeacher
 from world import episode_seed, make_env
 from world.scene import BEACON_RGBA
 
 BEACON = np.array(BEACON_RGBA[:3]) * 255
 
 
-def fly_street_teacher(scenario: str, episodes: int, close_in_deg: float = 0.0,
+def fly_street_teacher(scenario: str, episodes: int, close_in_deg: float = 0.0, layer_steps: int = 0,
                        **overrides) -> tuple[int, dict[str, int]]:
     env = make_env(scenario, **overrides)
     successes, endings = 0, {}
     try:
         for k in range(episodes):
             env.reset(seed=episode_seed(21, k))
-            teachers = {a: StreetTeacher(env.config, env.city, env.positions[i], close_in_deg=close_in_deg)
+            teachers = {a: StreetTeacher(env.config, env.city, env.positions[i], close_in_deg=close_in_deg,
+                                         layer_steps=layer_steps, index=i)
                         for i, a in enumerate(env.possible_agents)}
             arrived = 0
             while env.agents:
@@ -45,6 +46,36 @@ def test_the_street_teacher_flies_held_out_cities_without_touching_a_building_an
     # Sideways at once puts every UAV on the beacon's line, where they meet; at 45 degrees off the nose, fewer do.
     assert flown[45.0][1].get("uav", 0) < flown[0.0][1].get("uav", 0), flown
     assert flown[45.0][0] > flown[0.0][0], flown
+    # Each UAV on its own layer, two vertical steps apart: on the same episodes, none meets another.
+    successes, endings = fly_street_teacher("s1-held-out", 24, close_in_deg=45.0, layer_steps=2, max_steps=200)
+    assert endings == {"arrived": 72} and successes == 24, (successes, endings, flown)
+
+
+def test_with_layers_each_uav_climbs_to_its_own_and_holds_it():
+    env = make_env("s1-cam150")
+    try:
+        env.reset(seed=0)
+        start = np.array([8.0, 40.0, 10.0])
+        target = np.array([180.0, 110.0])
+        first = StreetTeacher(env.config, env.city, start, layer_steps=2, index=0)
+        third = StreetTeacher(env.config, env.city, start, layer_steps=2, index=2)
+        assert first.altitude == 10.0 and third.altitude == pytest.approx(16.4)  # 2 x 2 steps of 1.6 m
+        assert first.actions(start, target) == (FRONT,)  # on a street already, at its layer
+        position, climbs = start.copy(), 0
+        while third.actions(position, target) == (UP,):  # up first, on the spot
+            position[2] += env.config.step_vertical_m
+            climbs += 1
+        assert climbs == 4 and third.actions(position, target) == (FRONT,)
+        assert third.actions(np.array([8.0, 40.0, 18.5]), target) == (DOWN,)  # above its layer: back down
+        assert third.actions(np.array([160.0, 40.0, 16.4]), target) == (LEFT,)  # the same rule, one layer up
+        flat = StreetTeacher(env.config, env.city, start)
+        assert flat.actions(np.array([8.0, 40.0, 18.5]), target) == (FRONT,)  # without layers: never down
+        with pytest.raises(ValueError, match="at or above the ceiling"):
+            StreetTeacher(env.config, env.city, start, layer_steps=7, index=2)
+        with pytest.raises(ValueError, match="layer_steps = 9 is out of range"):
+            StreetTeacher(env.config, env.city, start, layer_steps=9)
+    finally:
+        env.close()
 
 
 def test_its_moves_follow_from_where_the_uav_is_along_the_streets():
