@@ -10,6 +10,7 @@ process it started, by PID, at the end of the run or on Ctrl-C.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -341,6 +342,20 @@ class Launcher:
 
         return max(self.cfg.world_timeout_s, ServerConfig.return_timeout_s + 60.0)
 
+    def _camera_warning(self) -> str | None:
+        """Whether the policies flown were trained with another camera than the scenario's (from the folder's
+        manifest; a folder without one is not checked)."""
+        from agents.policies import camera_mismatch
+        from world.config import load_scenario
+
+        folder = self._policy_file(0 if self.cfg.policy != "sp" else None).parent
+        try:
+            trained = json.loads((folder / "manifest.json").read_text())["scenario"]
+            config = load_scenario(str(self.cfg.scenario))
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return camera_mismatch(trained, config)
+
     def _policy_file(self, uav: int | None) -> Path:
         if self.cfg.policy_dir is None:
             from agents.policies import policy_dir
@@ -429,6 +444,9 @@ class Launcher:
         if self.cfg.mode == "fly":
             for uav in uavs:
                 self._policy_file(uav)  # a missing policy is an error before any process starts
+            warning = self._camera_warning()
+            if warning:
+                self.say(f"warning: {warning}")
         self.out.mkdir(parents=True, exist_ok=True)
         if self.cfg.latest is not None and not point_link(self.cfg.latest, self.out):
             self.say(f"{self.cfg.latest} is not a link: left as it is")

@@ -159,6 +159,7 @@ def evaluate(
     close_in_deg: float = 0.0,
     turn_margin_m: float = 0.0,
     layer_steps: int = 0,
+    warn: Callable[[str], None] | None = None,
 ) -> dict:
     """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
     ``teacher`` instead of a source, with a privileged teacher (``teacher_actors``; ``scenario`` is then needed).
@@ -166,7 +167,8 @@ def evaluate(
     ``overrides`` are world config fields applied to every condition (``start_jitter_m``, ``max_steps``, ...);
     each condition adds its own (``{"city_seeds": "0-999"}``). The top level of the result is over every
     condition's episodes together; ``conditions`` lists each with its own success and Wilson interval, and
-    ``cities`` the success per city flown.
+    ``cities`` the success per city flown. Where the scenario's camera differs from the one the policies were
+    trained with, ``warnings`` says so (and ``warn`` is called with it before any episode).
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes = {episodes!r} is out of range: at least 1")
@@ -189,6 +191,13 @@ def evaluate(
     labels = [", ".join(f"{k}={v}" for k, v in c.items()) or "as configured" for c in conditions]
     # Build every condition's world first: a bad override fails before any episode is flown.
     configs = [load_scenario(scenario, **(overrides or {}), **condition) for condition in conditions]
+    warnings: list[str] = []
+    if teacher is None:
+        from agents.policies import camera_mismatch
+
+        warnings = sorted({w for w in (camera_mismatch(default_scenario, c) for c in configs) if w})
+        for warning in warnings if warn is not None else ():
+            warn(warning)  # before the episodes: they may take minutes
     values: list[tuple[float, float, float]] = []
     per_condition, episodes_all = [], []
     for label, condition, config in zip(labels, conditions, configs, strict=True):
@@ -214,7 +223,7 @@ def evaluate(
     overall = summarise(episodes_all)
     overall.update(
         source=str(source), source_kind=kind, scenario=scenario, seed=seed, overrides=dict(overrides or {}),
-        conditions=per_condition, cities=_by_city(episodes_all), values=value_summary(values),
+        conditions=per_condition, cities=_by_city(episodes_all), values=value_summary(values), warnings=warnings,
     )
     return overall
 

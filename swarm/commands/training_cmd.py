@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from training.config import ALGOS, AUGMENTS, POLICIES, PRESETS
@@ -229,7 +230,8 @@ def _eval(args: argparse.Namespace) -> int:
     result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
                       conditions=conditions, overrides=overrides, teacher=args.teacher,
                       close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
-                      layer_steps=args.layer_steps)
+                      layer_steps=args.layer_steps,
+                      warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(result, sort_keys=True))
         return 0

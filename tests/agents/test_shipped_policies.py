@@ -3,6 +3,8 @@ far more often than the random policy does."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -58,3 +60,35 @@ def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_ran
         env.close()
     arrived = flown["outcomes"].get("arrived", 0)
     assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
+
+
+def test_flying_policies_with_another_camera_than_they_were_trained_with_is_warned_of(tmp_path, capsys):
+    from agents.policies import HERE, camera_mismatch
+    from swarm.cli import main
+    from swarm.launcher import LaunchConfig, Launcher
+    from world import load_scenario
+
+    warning = camera_mismatch("s1-wide-fresh-cam150", load_scenario("s1"))
+    assert "fov_deg 90.0 here, 150.0 there" in warning and "'s1-wide-fresh-cam150'" in warning
+    assert camera_mismatch("s1-wide-fresh-cam150", load_scenario("s1-held-out-cam150")) is None
+    assert camera_mismatch("s1", load_scenario("s2")) is None  # another city, the same camera
+    assert camera_mismatch("no-such-scenario", load_scenario("s1")) is None
+    assert "image_size 42 here, 84 there" in camera_mismatch("s1", load_scenario("s1", image_size=42))
+
+    generalist = str(HERE / "generalist")
+    assert main(["eval", generalist, "--scenario", "s1", "--episodes", "1", "--max-steps", "3", "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert err.startswith("swarm eval: warning: scenario 's1' has another camera") and err.count("\n") == 1
+    assert json.loads(out)["warnings"] == [err.strip().removeprefix("swarm eval: warning: ")]
+    assert main(["eval", generalist, "--scenario", "s1-held-out-cam150", "--episodes", "1", "--max-steps", "3",
+                 "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["warnings"] == [] and "warning" not in err
+
+    for scenario, warned in (("s1", True), ("s1-cam150", False)):  # swarm launch says it before starting
+        launch = LaunchConfig(scenario=scenario, agents=3, mode="fly", out=tmp_path / scenario,
+                              policy_dir=HERE / "generalist")
+        found = Launcher(launch, say=lambda line: None)._camera_warning()
+        assert (found is not None) == warned, found
+    own = LaunchConfig(scenario="s1", agents=3, mode="fly", out=tmp_path / "own")  # s1's own shipped policies
+    assert Launcher(own, say=lambda line: None)._camera_warning() is None
