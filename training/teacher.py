@@ -172,10 +172,13 @@ class StreetTeacher:
     ``RouteTeacher`` it sees the city map, its own pose and the target, never another UAV. Streets come from
     the layout rules of the ``blocks`` layout (``world.city``).
 
-    With ``layer_steps`` K, UAV number ``index`` first climbs ``index * K`` vertical steps and then holds that
-    altitude (climbing when below it, descending when above): each UAV flies its own layer, so two UAVs never
-    meet, whichever streets they share, with no word between them. Its layer is a fixed part of each UAV's own
-    policy, as the UAV's index is.
+    With ``layer_steps`` K, UAV number ``index`` first climbs ``index * K`` vertical steps, to the bottom of its
+    layer, and then keeps within the layer: K - 1 steps above that bottom are as good, and only above them does
+    it descend. So each UAV flies its own layer, one step clear of the next, and two UAVs never meet, whichever
+    streets they share, with no word between them. The layer's slack is for the student: a frame shows the
+    altitude only faintly (the ground is flat), so a student that has climbed one step too many keeps flying
+    instead of being told down, then up, then down again. Its layer is a fixed part of each UAV's own policy, as
+    the UAV's index is.
     """
 
     LEVEL_M = 3.0
@@ -192,9 +195,11 @@ class StreetTeacher:
         self.layered = layer_steps > 0
         start = np.array(start, dtype=np.float64)
         start[2] += index * layer_steps * float(config.step_vertical_m)
-        if start[2] + float(config.uav_radius_m) >= float(config.ceiling_m):
-            raise ValueError(f"layer_steps = {layer_steps} puts UAV {index} at {start[2]:g} m, at or above the "
-                             f"ceiling ({config.ceiling_m:g} m less the UAV's radius): fewer steps are allowed")
+        self.layer_top = start[2] + max(0, layer_steps - 1) * float(config.step_vertical_m)
+        """The highest altitude of the UAV's layer (its bottom is ``altitude``); above it the teacher descends."""
+        if self.layer_top + float(config.uav_radius_m) >= float(config.ceiling_m):
+            raise ValueError(f"layer_steps = {layer_steps} puts UAV {index} up to {self.layer_top:g} m, at or above "
+                             f"the ceiling ({config.ceiling_m:g} m less the UAV's radius): fewer steps are allowed")
         self.turn_margin = float(turn_margin_m)
         """How far past the line where a turn first becomes safe the teacher turns: into a street from the strip
         only this far inside its band, sideways past the blocks only this far beyond their clearance. A student
@@ -234,7 +239,7 @@ class StreetTeacher:
         x, y = float(position[0]), float(position[1])
         if position[2] < self.altitude - 0.8:
             return (UP,)
-        if self.layered and position[2] > self.altitude + 0.8:
+        if self.layered and position[2] > self.layer_top + 0.8:
             return (DOWN,)
         if x >= self.east_x + self.turn_margin:
             dx, dy = target_xy[0] - x, target_xy[1] - y

@@ -109,7 +109,7 @@ def test_the_privileged_teacher_flies_in_place_of_a_policy_source(capsys):
         ([SHIPPED_S1, "--close-in-deg", "45"], "--close-in-deg, --turn-margin-m and --layer-steps go with --teacher"),
         ([SHIPPED_S1, "--layer-steps", "2"], "go with --teacher street"),
         (["--teacher", "street", "--scenario", "s1", "--layer-steps", "9"], "layer_steps = 9 is out of range"),
-        (["--teacher", "street", "--scenario", "s1", "--layer-steps", "8"], "at or above the ceiling"),
+        (["--teacher", "street", "--scenario", "s1", "--layer-steps", "7"], "at or above the ceiling"),
         (["--teacher", "route", "--scenario", "s1", "--turn-margin-m", "1"], "go with --teacher street"),
         (["--teacher", "street", "--scenario", "s1", "--turn-margin-m", "3"], "turn_margin_m = 3.0 is out of range"),
         (["--teacher", "street", "--scenario", "s1", "--close-in-deg", "-5"], "close_in_deg = -5.0 is out of range"),

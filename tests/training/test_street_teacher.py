@@ -51,7 +51,7 @@ def test_the_street_teacher_flies_held_out_cities_without_touching_a_building_an
     assert endings == {"arrived": 72} and successes == 24, (successes, endings, flown)
 
 
-def test_with_layers_each_uav_climbs_to_its_own_and_holds_it():
+def test_with_layers_each_uav_climbs_to_its_own_and_keeps_within_it():
     env = make_env("s1-cam150")
     try:
         env.reset(seed=0)
@@ -66,7 +66,11 @@ def test_with_layers_each_uav_climbs_to_its_own_and_holds_it():
             position[2] += env.config.step_vertical_m
             climbs += 1
         assert climbs == 4 and third.actions(position, target) == (FRONT,)
-        assert third.actions(np.array([8.0, 40.0, 18.5]), target) == (DOWN,)  # above its layer: back down
+        assert third.layer_top == pytest.approx(18.0)  # one step of slack: 16.4 and 18.0 are its layer
+        assert third.actions(np.array([8.0, 40.0, 18.0]), target) == (FRONT,)  # a step high: flies on
+        assert third.actions(np.array([8.0, 40.0, 19.6]), target) == (DOWN,)  # above its layer: back down
+        assert first.actions(np.array([8.0, 40.0, 11.6]), target) == (FRONT,)
+        assert first.actions(np.array([8.0, 40.0, 13.2]), target) == (DOWN,)  # UAV 1's layer
         assert third.actions(np.array([160.0, 40.0, 16.4]), target) == (LEFT,)  # the same rule, one layer up
         flat = StreetTeacher(env.config, env.city, start)
         assert flat.actions(np.array([8.0, 40.0, 18.5]), target) == (FRONT,)  # without layers: never down
