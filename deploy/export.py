@@ -195,6 +195,123 @@ def export_run(
     return manifest
 
 
+class EnsemblePolicy(nn.Module):
+    """Several policies of one UAV flown as one: frames in, actions out, as ``GreedyPolicy``.
+
+    An action's score is the log of the mean, over the members, of the softmax of their Q-values: a distilled
+    policy's Q-values are the logits of its move (``training.distill.set_cross_entropy``), so this is the mean
+    of the members' probabilities for each move. One member's score ranks the actions as its Q-values do.
+    """
+
+    def __init__(self, members: Sequence[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.size = len(members)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.q_values(frames).argmax(dim=-1)
+
+    @torch.jit.export
+    def q_values(self, frames: torch.Tensor) -> torch.Tensor:
+        """Ensemble scores (actions,) of one frame, or (N, actions) of N frames."""
+        total = torch.zeros(1)
+        for member in self.members:
+            total = total + torch.softmax(member.q_values(frames), dim=-1)
+        return torch.log(total / self.size)
+
+
+def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.ScriptModule]]:
+    """Each UAV's compiled greedy policy from a run folder (its latest checkpoint), a run's snapshot folder
+    (``learner_<i>.pt``) or a policy folder (``manifest.json``), with what it is (algo, policy, scenario, steps)."""
+    source = Path(source)
+    if not source.is_dir():
+        raise FileNotFoundError(f"{source} is not a run, snapshot or policy folder: it does not exist")
+    if (source / MANIFEST_FILE).is_file():
+        manifest = json.loads((source / MANIFEST_FILE).read_text())
+        with _quiet_jit():
+            modules = [torch.jit.load(str(source / name), map_location="cpu") for name in manifest["policies"]]
+        about = {k: manifest[k] for k in ("algo", "policy", "scenario", "steps")}
+        return {"source": str(source), "kind": "policies", **about}, modules
+    snapshots = sorted(source.glob("learner_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    if snapshots and not (source / "checkpoint.json").is_file():
+        files, kind = snapshots, "snapshot"
+        config = TrainConfig.from_dict(json.loads(read_learner_file(files[0])["config"]))
+        steps = int(source.name) if source.name.isdigit() else None
+    else:
+        from training.trainer import read_run
+
+        config, record = read_run(source)
+        files, kind, steps = [source / name for name in record["learners"]], "run", int(record["step"])
+    if config.policy != "ip":
+        raise ValueError(f"{source} has one shared policy (sp): an ensemble is of independent policies, one per UAV")
+    with _quiet_jit():
+        modules = [torch.jit.script(GreedyPolicy(load_policy_network(path, config).eval())) for path in files]
+    return {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
+            "scenario": config.scenario, "steps": steps}, modules
+
+
+def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Sequence[str]) -> dict[str, Any]:
+    """Each UAV's policies from several sources (``member_policies``) as one ``EnsemblePolicy`` per UAV in
+    ``out_dir``, ``uav<i>.pt``, with a manifest naming the members; returns the manifest.
+
+    The members must agree on the scenario they were trained on (so on the camera), the algorithm and the
+    number of UAVs. Each UAV's file holds only that UAV's own policies: the UAVs stay independent.
+    """
+    if len(sources) < 2:
+        raise ValueError("an ensemble needs at least two sources")
+    members = [member_policies(source) for source in sources]
+    first = members[0][0]
+    for about, modules in members:
+        for key in ("algo", "policy", "scenario"):
+            if about[key] != first[key]:
+                raise ValueError(f"{about['source']} has {key} {about[key]!r}, {first['source']} {first[key]!r}: "
+                                 "the members of an ensemble must agree")
+        if len(modules) != len(members[0][1]):
+            raise ValueError(f"{about['source']} has {len(modules)} UAVs' policies, {first['source']} "
+                             f"{len(members[0][1])}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = []
+    for uav in range(len(members[0][1])):
+        info = {
+            "format": POLICY_FORMAT,
+            "version": POLICY_VERSION,
+            "algo": first["algo"],
+            "policy": "ip",
+            "scenario": first["scenario"],
+            "uav": uav,
+            "frame_shape": list(FRAME_SHAPE),
+            "action_names": list(action_names),
+            "software_version": __version__,
+            "ensemble": [about["source"] for about, _ in members],
+        }
+        with _quiet_jit():
+            scripted = torch.jit.script(EnsemblePolicy([modules[uav] for _, modules in members]))
+            archive = io.BytesIO()
+            torch.jit.save(scripted, archive, _extra_files={METADATA_FILE: json.dumps(info, sort_keys=True)})
+        name = f"uav{uav}.pt"
+        atomic_write(out_dir / name, lambda temp, data=archive.getvalue(): temp.write_bytes(data))
+        names.append(name)
+    manifest = {
+        "format": POLICY_FORMAT,
+        "run": "ensemble of " + ", ".join(Path(about["source"]).name for about, _ in members),
+        "algo": first["algo"],
+        "policy": "ip",
+        "scenario": first["scenario"],
+        "steps": sum(int(about["steps"] or 0) for about, _ in members),
+        "ensemble": [about for about, _ in members],
+        "policies": names,
+        "software_version": __version__,
+    }
+    write_manifest(out_dir, manifest)
+    return manifest
+
+
+def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
+    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    atomic_write(Path(out_dir) / MANIFEST_FILE, lambda temp: temp.write_text(text))
+
+
 def read_policy_info(path: Path) -> dict[str, Any]:
     """The metadata of an exported policy, or a clear error if ``path`` is not one."""
     path = Path(path)

@@ -20,7 +20,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "--info prints it again from an exported file."
         ),
     )
-    export.add_argument("source", type=Path, help="run folder or learner checkpoint; with --info, an exported policy")
+    export.add_argument("source", type=Path, nargs="+",
+                        help="run folder or learner checkpoint; with --info, an exported policy; with --all, several "
+                        "run, snapshot or policy folders make an ensemble: each UAV's file flies the mean of their "
+                        "move probabilities (softmax of Q) for that UAV")
     export.add_argument(
         "--uav",
         type=int,
@@ -64,13 +67,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _export(args: argparse.Namespace) -> int:
     from deploy.export import export_policy, read_policy_info, run_learner
 
+    if len(args.source) > 1 and args.all is None:
+        raise ValueError(f"{len(args.source)} sources make an ensemble, which goes with --all DIR")
+    if args.all is not None:
+        return _export_all(args)
+    args.source = args.source[0]
     if args.info:
         if args.out is not None or args.uav is not None:
             raise ValueError("--info reads an exported policy: it takes no --out or --uav")
         print(json.dumps(read_policy_info(args.source), sort_keys=True))
         return 0
-    if args.all is not None:
-        return _export_all(args)
     if args.eval:
         raise ValueError("--eval goes with --all")
     if args.out is None:
@@ -90,13 +96,14 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _export_all(args: argparse.Namespace) -> int:
-    from deploy.export import export_run
+    from deploy.export import export_ensemble, export_run, write_manifest
     from swarm.fabric.actions import ACTION_NAMES
 
-    if args.out is not None or args.uav is not None:
-        raise ValueError("--all DIR exports every UAV of a run: it takes no --out or --uav")
-    if not args.source.is_dir():
-        raise ValueError(f"--all needs a run folder, and {args.source} is not a folder")
+    if args.out is not None or args.uav is not None or args.info:
+        raise ValueError("--all DIR exports every UAV of a run: it takes no --out, --uav or --info")
+    for source in args.source:
+        if not source.is_dir():
+            raise ValueError(f"--all needs a run folder, and {source} is not a folder")
     if args.eval < 0:
         raise ValueError(f"--eval {args.eval} is out of range: 0 or more episodes")
     if (args.eval_city_seeds or args.eval_max_steps is not None) and not args.eval:
@@ -107,7 +114,19 @@ def _export_all(args: argparse.Namespace) -> int:
 
         conditions = [parse_condition(text) for text in args.eval_city_seeds or []]
         overrides = {} if args.eval_max_steps is None else {"max_steps": args.eval_max_steps}
-        evaluation = evaluate(args.source, episodes=args.eval, conditions=conditions, overrides=overrides)
-    print(json.dumps(export_run(args.source, args.all, action_names=ACTION_NAMES, evaluation=evaluation),
+
+        def evaluated(source: Path) -> dict:
+            return evaluate(source, episodes=args.eval, conditions=conditions, overrides=overrides)
+
+    if len(args.source) > 1:
+        manifest = export_ensemble(args.source, args.all, action_names=ACTION_NAMES)
+        if args.eval:  # the ensemble is flown as written
+            manifest["evaluation"] = evaluated(args.all)
+            write_manifest(args.all, manifest)
+        print(json.dumps(manifest, sort_keys=True))
+        return 0
+    if args.eval:
+        evaluation = evaluated(args.source[0])
+    print(json.dumps(export_run(args.source[0], args.all, action_names=ACTION_NAMES, evaluation=evaluation),
                      sort_keys=True))
     return 0

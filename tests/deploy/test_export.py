@@ -243,3 +243,49 @@ def test_all_keeps_an_evaluation_per_city_condition_in_the_manifest(ip_run, tmp_
     capsys.readouterr()
     assert main(["export", str(ip_run), "--all", str(tmp_path / "x"), "--eval-city-seeds", "0-3"]) == 2
     assert "--eval-city-seeds and --eval-max-steps go with --eval N" in capsys.readouterr().err
+
+
+def test_several_sources_export_as_one_ensemble_per_uav_that_means_their_move_probabilities(
+        ip_run, frames, tmp_path, capsys):
+    from agents.policies import HERE
+
+    shipped = HERE / "s1"
+    out = tmp_path / "ensemble"
+    assert main(["export", str(ip_run), str(shipped), "--all", str(out), "--eval", "1"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == manifest
+    assert (manifest["algo"], manifest["policy"], manifest["scenario"]) == ("c51-duel", "ip", "s1")
+    assert [m["kind"] for m in manifest["ensemble"]] == ["run", "policies"]
+    assert manifest["steps"] == 12 + json.loads((shipped / "manifest.json").read_text())["steps"]
+    assert manifest["evaluation"]["episodes"] == 1 and manifest["evaluation"]["source"] == str(out)
+    batch = torch.from_numpy(frames)
+    for uav in range(3):
+        ensemble = torch.jit.load(str(out / f"uav{uav}.pt"))
+        assert read_policy_info(out / f"uav{uav}.pt")["ensemble"] == [str(ip_run), str(shipped)]
+        own = network_of(learner_file(ip_run, uav)).q_values(batch)
+        theirs = torch.jit.load(str(shipped / f"uav{uav}.pt")).q_values(batch)
+        mean = (torch.softmax(own, dim=1) + torch.softmax(theirs, dim=1)) / 2
+        assert torch.allclose(ensemble.q_values(batch), mean.log(), atol=1e-6)
+        assert torch.equal(ensemble(batch), mean.argmax(dim=1))
+        act = load_greedy_policy(out / f"uav{uav}.pt")  # as an agent process flies it
+        assert [act(frame) for frame in frames[:4]] == mean.argmax(dim=1)[:4].tolist()
+    # A run with itself is the run: the mean of one distribution ranks the actions as its Q-values do.
+    twice = tmp_path / "twice"
+    assert main(["export", str(ip_run), str(ip_run), "--all", str(twice)]) == 0
+    capsys.readouterr()
+    for uav in range(3):
+        expected = network_of(learner_file(ip_run, uav)).q_values(batch).argmax(dim=1)
+        assert torch.equal(torch.jit.load(str(twice / f"uav{uav}.pt"))(batch), expected)
+
+
+def test_an_ensemble_of_sources_that_disagree_is_refused(ip_run, tmp_path, capsys):
+    from agents.policies import HERE
+
+    assert main(["export", str(ip_run), str(HERE / "generalist"), "--all", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "has scenario 's1-wide-fresh-cam150'" in err and "must agree" in err and err.count("\n") == 1
+    assert main(["export", str(ip_run), str(HERE / "s1"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "2 sources make an ensemble, which goes with --all DIR" in capsys.readouterr().err
+    assert main(["export", str(ip_run), str(tmp_path / "missing"), "--all", str(tmp_path / "b")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
