@@ -230,7 +230,7 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
         manifest = json.loads((source / MANIFEST_FILE).read_text())
         with _quiet_jit():
             modules = [torch.jit.load(str(source / name), map_location="cpu") for name in manifest["policies"]]
-        about = {k: manifest[k] for k in ("algo", "policy", "scenario", "steps")}
+        about = {k: manifest[k] for k in ("algo", "policy", "scenario", "steps", "run")}
         return {"source": str(source), "kind": "policies", **about}, modules
     snapshots = sorted(source.glob("learner_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     if snapshots and not (source / "checkpoint.json").is_file():
@@ -246,8 +246,9 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
         raise ValueError(f"{source} has one shared policy (sp): an ensemble is of independent policies, one per UAV")
     with _quiet_jit():
         modules = [torch.jit.script(GreedyPolicy(load_policy_network(path, config).eval())) for path in files]
+    run = source.parent.parent.name if kind == "snapshot" else source.name
     return {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
-            "scenario": config.scenario, "steps": steps}, modules
+            "scenario": config.scenario, "steps": steps, "run": run}, modules
 
 
 def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Sequence[str]) -> dict[str, Any]:
@@ -294,7 +295,7 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
         names.append(name)
     manifest = {
         "format": POLICY_FORMAT,
-        "run": "ensemble of " + ", ".join(Path(about["source"]).name for about, _ in members),
+        "run": "ensemble of " + ", ".join(about["run"] for about, _ in members),
         "algo": first["algo"],
         "policy": "ip",
         "scenario": first["scenario"],

@@ -255,7 +255,7 @@ def test_several_sources_export_as_one_ensemble_per_uav_that_means_their_move_pr
     manifest = json.loads((out / "manifest.json").read_text())
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == manifest
     assert (manifest["algo"], manifest["policy"], manifest["scenario"]) == ("c51-duel", "ip", "s1")
-    assert [m["kind"] for m in manifest["ensemble"]] == ["run", "policies"]
+    assert [(m["kind"], m["run"]) for m in manifest["ensemble"]] == [("run", "ip"), ("policies", "s1-c51-duel-ip")]
     assert manifest["steps"] == 12 + json.loads((shipped / "manifest.json").read_text())["steps"]
     assert manifest["evaluation"]["episodes"] == 1 and manifest["evaluation"]["source"] == str(out)
     batch = torch.from_numpy(frames)
