@@ -290,8 +290,8 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
             scripted = torch.jit.script(EnsemblePolicy([modules[uav] for _, modules in members]))
             archive = io.BytesIO()
             torch.jit.save(scripted, archive, _extra_files={METADATA_FILE: json.dumps(info, sort_keys=True)})
-        name = f"uav{uav}.pt"
-        atomic_write(out_dir / name, lambda temp, data=archive.getvalue(): temp.write_bytes(data))
+        name, data = f"uav{uav}.pt", archive.getvalue()
+        atomic_write(out_dir / name, lambda temp, data=data: temp.write_bytes(data))
         names.append(name)
     manifest = {
         "format": POLICY_FORMAT,

@@ -345,8 +345,7 @@ class Launcher:
     def _camera_warning(self) -> str | None:
         """Whether the policies flown were trained with another camera than the scenario's (from the folder's
         manifest; a folder without one is not checked)."""
-        from agents.policies import camera_mismatch
-        from world.config import load_scenario
+        from world.config import camera_mismatch, load_scenario
 
         folder = self._policy_file(0 if self.cfg.policy != "sp" else None).parent
         try:

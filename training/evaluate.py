@@ -193,7 +193,7 @@ def evaluate(
     configs = [load_scenario(scenario, **(overrides or {}), **condition) for condition in conditions]
     warnings: list[str] = []
     if teacher is None:
-        from agents.policies import camera_mismatch
+        from world.config import camera_mismatch
 
         warnings = sorted({w for w in (camera_mismatch(default_scenario, c) for c in configs) if w})
         for warning in warnings if warn is not None else ():

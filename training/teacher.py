@@ -19,7 +19,8 @@ import numpy as np
 from swarm.fabric.actions import ACTION_NAMES, HOVER
 from world.city import block_origins
 
-UP, DOWN, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "down", "front", "back", "left", "right"))
+UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "back", "left", "right"))
+DOWN = ACTION_NAMES.index("down")
 MOVES = ((FRONT, 1, 0), (LEFT, 0, 1), (RIGHT, 0, -1), (BACK, -1, 0))
 """Lattice moves in order of preference on ties: east first (where the target zone is)."""
 MARGIN_M = 0.15

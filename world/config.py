@@ -241,4 +241,24 @@ def load_scenario(name_or_path: str, **overrides: Any) -> WorldConfig:
     return WorldConfig(**_normalise(data)).replace(**overrides) if overrides else WorldConfig(**_normalise(data))
 
 
-__all__ = ["WorldConfig", "list_scenarios", "load_scenario", "RENDERERS"]
+CAMERA_FIELDS = ("fov_deg", "image_size")
+"""The world config fields that make a UAV's camera: a policy sees frames only as the camera it was trained
+with draws them."""
+
+
+def camera_mismatch(trained_scenario: str, config: Any) -> str | None:
+    """A one-line warning when ``config``'s camera differs from that of ``trained_scenario`` (the scenario a
+    policy was trained on, from its manifest or run), or None when they agree or the scenario is not known."""
+    try:
+        trained = load_scenario(str(trained_scenario))
+    except (FileNotFoundError, ValueError, KeyError):
+        return None
+    differ = [f"{name} {getattr(config, name)!r} here, {getattr(trained, name)!r} there"
+              for name in CAMERA_FIELDS if getattr(config, name) != getattr(trained, name)]
+    if not differ:
+        return None
+    return (f"scenario {config.scenario!r} has another camera than {trained_scenario!r}, which the policies were "
+            f"trained on ({', '.join(differ)}): they will see frames unlike any they learnt from")
+
+
+__all__ = ["WorldConfig", "list_scenarios", "load_scenario", "RENDERERS", "CAMERA_FIELDS", "camera_mismatch"]

@@ -47,26 +47,4 @@ def policy_files(scenario: str) -> list[Path]:
     return files
 
 
-CAMERA_FIELDS = ("fov_deg", "image_size")
-"""The world config fields that make a UAV's camera: a policy sees frames only as the camera it was trained
-with draws them."""
-
-
-def camera_mismatch(trained_scenario: str, config: Any) -> str | None:
-    """A one-line warning when ``config``'s camera differs from that of ``trained_scenario`` (the scenario a
-    policy was trained on, from its manifest or run), or None when they agree or the scenario is not known."""
-    from world.config import load_scenario
-
-    try:
-        trained = load_scenario(str(trained_scenario))
-    except (FileNotFoundError, ValueError, KeyError):
-        return None
-    differ = [f"{name} {getattr(config, name)!r} here, {getattr(trained, name)!r} there"
-              for name in CAMERA_FIELDS if getattr(config, name) != getattr(trained, name)]
-    if not differ:
-        return None
-    return (f"scenario {config.scenario!r} has another camera than {trained_scenario!r}, which the policies were "
-            f"trained on ({', '.join(differ)}): they will see frames unlike any they learnt from")
-
-
-__all__ = ["shipped_scenarios", "policy_dir", "manifest", "policy_files", "camera_mismatch", "CAMERA_FIELDS"]
+__all__ = ["shipped_scenarios", "policy_dir", "manifest", "policy_files"]

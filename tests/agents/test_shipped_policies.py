@@ -63,10 +63,11 @@ def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_ran
 
 
 def test_flying_policies_with_another_camera_than_they_were_trained_with_is_warned_of(tmp_path, capsys):
-    from agents.policies import HERE, camera_mismatch
+    from agents.policies import HERE
     from swarm.cli import main
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
+    from world.config import camera_mismatch
 
     warning = camera_mismatch("s1-wide-fresh-cam150", load_scenario("s1"))
     assert "fov_deg 90.0 here, 150.0 there" in warning and "'s1-wide-fresh-cam150'" in warning
