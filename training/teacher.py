@@ -260,9 +260,9 @@ class StreetTeacher:
 
 
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
+"""The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
 MAX_LAYER_STEPS = 8
 """Most vertical steps between two UAVs' layers that ``layer_steps`` takes."""
-"""The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
 
 
 def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0, layer_steps: int = 0) -> None:
