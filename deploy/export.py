@@ -190,8 +190,7 @@ def export_run(
     }
     if evaluation is not None:
         manifest["evaluation"] = evaluation
-    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-    atomic_write(out_dir / MANIFEST_FILE, lambda temp: temp.write_text(text))
+    write_manifest(out_dir, manifest)
     return manifest
 
 
@@ -228,12 +227,16 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
         raise FileNotFoundError(f"{source} is not a run, snapshot or policy folder: it does not exist")
     if (source / MANIFEST_FILE).is_file():
         manifest = json.loads((source / MANIFEST_FILE).read_text())
+        about = {"source": str(source), "kind": "policies",
+                 **{k: manifest[k] for k in ("algo", "policy", "scenario", "steps", "run")}}
+        _check_independent(about)
         with _quiet_jit():
             modules = [torch.jit.load(str(source / name), map_location="cpu") for name in manifest["policies"]]
-        about = {k: manifest[k] for k in ("algo", "policy", "scenario", "steps", "run")}
-        return {"source": str(source), "kind": "policies", **about}, modules
-    snapshots = sorted(source.glob("learner_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    if snapshots and not (source / "checkpoint.json").is_file():
+        return about, modules
+    from training.evaluate import snapshot_files
+
+    snapshots = snapshot_files(source)
+    if snapshots:
         files, kind = snapshots, "snapshot"
         config = TrainConfig.from_dict(json.loads(read_learner_file(files[0])["config"]))
         steps = int(source.name) if source.name.isdigit() else None
@@ -242,13 +245,19 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
 
         config, record = read_run(source)
         files, kind, steps = [source / name for name in record["learners"]], "run", int(record["step"])
-    if config.policy != "ip":
-        raise ValueError(f"{source} has one shared policy (sp): an ensemble is of independent policies, one per UAV")
+    run = source.parent.parent.name if kind == "snapshot" else source.name
+    about = {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
+             "scenario": config.scenario, "steps": steps, "run": run}
+    _check_independent(about)
     with _quiet_jit():
         modules = [torch.jit.script(GreedyPolicy(load_policy_network(path, config).eval())) for path in files]
-    run = source.parent.parent.name if kind == "snapshot" else source.name
-    return {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
-            "scenario": config.scenario, "steps": steps, "run": run}, modules
+    return about, modules
+
+
+def _check_independent(about: dict[str, Any]) -> None:
+    if about["policy"] != "ip":
+        raise ValueError(f"{about['source']} has one shared policy ({about['policy']}): an ensemble is of "
+                         "independent policies, one per UAV")
 
 
 def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Sequence[str]) -> dict[str, Any]:

@@ -47,8 +47,8 @@ def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
         raise FileNotFoundError(f"{source} is not a run folder: it does not exist (nor a policy or snapshot folder)")
     if (source / "manifest.json").is_file():
         return _policy_folder_actors(source)
-    snapshots = sorted(source.glob("learner_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    if snapshots and not (source / "checkpoint.json").is_file():
+    snapshots = snapshot_files(source)
+    if snapshots:
         from training.checkpoint import read_learner_file
 
         config = TrainConfig.from_dict(json.loads(read_learner_file(snapshots[0])["config"]))
@@ -57,6 +57,15 @@ def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
         return [functools.partial(greedy_action, net) for net in networks], config.scenario, "snapshot"
     networks, scenario = load_policies(source)
     return [functools.partial(greedy_action, net) for net in networks], scenario, "run"
+
+
+def snapshot_files(source: Path) -> list[Path]:
+    """The learner files of a run's snapshot folder (``RUN/snapshots/<step>/learner_<i>.pt``) in UAV order, or
+    none where ``source`` is not one (a run folder has its ``checkpoint.json``)."""
+    source = Path(source)
+    if (source / "checkpoint.json").is_file():
+        return []
+    return sorted(source.glob("learner_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
 
 
 def _policy_folder_actors(folder: Path) -> tuple[list[Callable[..., int]], str, str]:

@@ -130,9 +130,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
     teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                       help="street teacher: UAV i first climbs i*K vertical steps and holds that altitude, so "
-                       "that the UAVs' paths never cross at one height and they cannot meet (0 .. 8, default 0: "
-                       "all at the take-off altitude)")
+                       help="street teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
+                       "(K - 1 steps of slack above it), so that the UAVs' paths never cross at one height and they "
+                       "cannot meet (0 .. 8, default 0: all at the take-off altitude)")
     teach.add_argument("--augment", choices=AUGMENTS, default="shift",
                        help="shift of each training frame: shift (DrQ, both axes), vshift (up and down only: every "
                        "column keeps its bearing) or none (default shift)")

@@ -288,4 +288,10 @@ def test_an_ensemble_of_sources_that_disagree_is_refused(ip_run, tmp_path, capsy
     assert "2 sources make an ensemble, which goes with --all DIR" in capsys.readouterr().err
     assert main(["export", str(ip_run), str(tmp_path / "missing"), "--all", str(tmp_path / "b")]) == 2
     assert "is not a folder" in capsys.readouterr().err
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    shared = tmp_path / "shared"  # a policy folder of one shared policy (sp): no UAV of its own to ensemble
+    shared.mkdir()
+    manifest = json.loads((HERE / "s1" / "manifest.json").read_text())
+    (shared / "manifest.json").write_text(json.dumps({**manifest, "policy": "sp", "policies": ["central.pt"]}))
+    assert main(["export", str(HERE / "s1"), str(shared), "--all", str(tmp_path / "c")]) == 2
+    assert "has one shared policy (sp): an ensemble is of independent policies" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in ("a", "b", "c"))
