@@ -3,7 +3,8 @@
 Each UAV's policy is a C51-Duel network (the same ``QNetwork`` the learners train, so ``swarm eval``,
 ``swarm export`` and ``swarm launch --mode fly`` take it as they take a trained one) that sees only that
 UAV's camera. The teacher (``training.teacher.RouteTeacher``) plans with the city map, the UAV's own pose
-and the target, and never sees another UAV; it is only the label: what the policy flies on is pixels.
+and the target, and sees another UAV only where ``give_way_m`` has it wait for one in its own camera's view;
+it is only the label: what the policy flies on is pixels.
 
 Iteration k flies ``episodes_per_iteration`` episodes of the scenario (each drawing its city and starts
 from its seed): at every step each UAV takes the teacher's move with probability ``beta ** k`` and its own
@@ -26,6 +27,8 @@ import csv
 import dataclasses
 import json
 import math
+import os
+import shutil
 import time
 import tomllib
 from dataclasses import dataclass
@@ -36,16 +39,17 @@ import numpy as np
 import torch
 
 from swarm.fabric.actions import N_ACTIONS
-from training.checkpoint import atomic_write, load_learner, save_learner
+from training.checkpoint import atomic_write, load_learner, load_policy_network, save_learner
 from training.config import AUGMENTS, make_config
 from training.learner import Learner
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
-from training.teacher import TEACHERS, RouteTeacher, StreetTeacher, check_teacher, make_teacher
-from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot
+from training.teacher import TEACHERS, GiveWay, RouteTeacher, StreetTeacher, check_teacher, make_teacher
+from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot, read_run
 from world import episode_seed, load_scenario
 from world.env import UavCityEnv
+from world.scene import CAMERA_AHEAD_M
 
 DISTILL_FILE = "distill.toml"
 FRAMES_DIR = "distill-frames"
@@ -96,6 +100,17 @@ class DistillConfig:
     layer_steps: int = 0
     """``street`` only: UAV i flies ``i * layer_steps`` vertical steps above its take-off altitude, so that no
     two UAVs' paths cross at one height (0: all at the take-off altitude)."""
+    give_way_m: float = 0.0
+    """The teacher hovers while another UAV is in its camera's view within this range (``GiveWay``; 0: never).
+    Frames where it does are rare (a few in a thousand), so each batch draws ``GIVE_WAY_SHARE`` of its frames
+    from them (and from the ``encounters`` frames)."""
+    encounters: float = 0.0
+    """With ``give_way_m``: the chance, at each UAV's decision, of also storing a frame that shows another UAV
+    at a random place ahead (within the camera's view, up to 1.75 x ``give_way_m`` away), labelled with what
+    the teacher would do were it there. Flights bring two UAVs close only a few times in a thousand frames;
+    these frames teach both when to wait and when a UAV is far enough to fly on."""
+    init_from: str = ""
+    """A run folder whose latest checkpoint starts each UAV's network (a fine-tuning run); empty: at random."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
@@ -109,7 +124,13 @@ class DistillConfig:
             raise ValueError(f"beta = {self.beta!r} is out of range: 0 .. 1")
         if not (math.isfinite(self.learning_rate) and 0 < self.learning_rate <= 1):
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
-        check_teacher(self.teacher, self.close_in_deg, self.turn_margin_m, self.layer_steps)
+        check_teacher(self.teacher, self.close_in_deg, self.turn_margin_m, self.layer_steps, self.give_way_m)
+        if isinstance(self.encounters, bool) or not isinstance(self.encounters, (int, float)) or not (
+                0.0 <= self.encounters <= 1.0):
+            raise ValueError(f"encounters = {self.encounters!r} is out of range: 0 .. 1")
+        if self.encounters and not self.give_way_m:
+            raise ValueError(f"encounters = {self.encounters!r} needs give_way_m above 0: without it, no frame "
+                             "is labelled as giving way")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -149,6 +170,8 @@ class Distiller:
         self.env_steps = 0
         self.episodes = 0
         self.iteration = 0
+        if new and config.init_from:
+            self._start_from(Path(config.init_from))
 
     @classmethod
     def resume(cls, run_dir: Path, iterations: int | None = None, announce: Any = print) -> Distiller:
@@ -175,12 +198,18 @@ class Distiller:
             optimizer.load_state_dict(saved_state)
         self.rng.bit_generator.state = state["rng"]
         self.env_steps, self.episodes, self.iteration = state["env_steps"], state["episodes"], state["iteration"]
-        size = config.max_frames
+        self._load_frames(run_dir, state)
+        return self
+
+    def _load_frames(self, run_dir: Path, state: dict[str, Any]) -> None:
+        """Each UAV's stored frames and labels, as a distillation's saved ``state`` lists them in ``run_dir``."""
+        size = self.config.max_frames
         for uav, (segments, end) in enumerate(zip(state["segments"], state["serial"], strict=True)):
             capacity = min(size, max(1024, end))
             self.frames[uav] = np.empty((capacity, PACKED_FRAME_BYTES), dtype=np.uint8)
             self.labels[uav] = np.empty(capacity, dtype=np.uint8)
             covered = end
+            segments = [seg for seg in segments if seg[1] > end - size]  # older ones the ring has overwritten
             for first, last, frames_name, labels_name in reversed(segments):
                 frames, labels = np.load(run_dir / frames_name), np.load(run_dir / labels_name)
                 if len(frames) != last - first or len(labels) != last - first or last != covered:
@@ -193,7 +222,35 @@ class Distiller:
                 raise ValueError(f"{run_dir / FRAMES_DIR} lacks UAV {uav}'s frames {max(0, end - size)}..{covered}")
             self.segments[uav] = [list(seg) for seg in segments]
             self.serial[uav], self.count[uav], self.next[uav] = end, min(end, size), end % size
-        return self
+
+    def _start_from(self, source: Path) -> None:
+        """Each UAV's networks from the latest checkpoint of the run in ``source``; where that run is a
+        distillation, its stored frames and labels too (linked into this run's folder, so that it resumes on
+        its own)."""
+        config, record = read_run(source)
+        if config.algo != self.train_config.algo or config.policy != "ip":
+            raise ValueError(f"init_from = {str(source)!r} is a {config.algo}-{config.policy} run: a c51-duel-ip "
+                             "run (one network per UAV) is needed")
+        if len(record["learners"]) != len(self.learners):
+            raise ValueError(f"init_from = {str(source)!r} has {len(record['learners'])} UAVs' networks, scenario "
+                             f"{self.config.scenario!r} has {len(self.learners)} UAVs")
+        for learner, name in zip(self.learners, record["learners"], strict=True):
+            network = load_policy_network(source / name, config)
+            learner.online.load_state_dict(network.state_dict())
+            learner.target.load_state_dict(network.state_dict())
+        state = record.get("distilled", {}).get("state")
+        if state is None:
+            return
+        if len(state["segments"]) != len(self.learners):
+            raise ValueError(f"init_from = {str(source)!r} stored frames of {len(state['segments'])} UAVs, scenario "
+                             f"{self.config.scenario!r} has {len(self.learners)} UAVs")
+        (self.run_dir / FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+        for segments, end in zip(state["segments"], state["serial"], strict=True):
+            for _, last, *names in segments:
+                for name in names if last > end - self.config.max_frames else ():  # what this run's ring keeps
+                    if not (self.run_dir / name).exists():
+                        _link_or_copy(source / name, self.run_dir / name)
+        self._load_frames(self.run_dir, state)
 
     def run(self) -> dict[str, Any]:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -236,9 +293,16 @@ class Distiller:
                 actions = {}
                 for agent in self.env.agents:
                     i = self.agents.index(agent)
-                    moves = teachers[agent].actions(self.env.positions[i], self.env.target_xy)
+                    others = [self.env.positions[self.agents.index(a)] for a in self.env.agents if a != agent]
+                    teacher = teachers[agent]
+                    if isinstance(teacher, GiveWay):
+                        moves, waits = teacher.decide(self.env.positions[i], self.env.target_xy, others)
+                    else:
+                        moves, waits = teacher.actions(self.env.positions[i], self.env.target_xy), False
                     own = self.learners[i].greedy_action(observations[agent])
-                    self._store(i, observations[agent], sum(1 << m for m in moves))
+                    self._store(i, observations[agent], sum(1 << m for m in moves) | (GIVE_WAY_FLAG if waits else 0))
+                    if self.config.encounters and self.rng.random() < self.config.encounters:
+                        self._store_encounter(agent, teacher)
                     agree += own in moves
                     decisions += 1
                     actions[agent] = moves[0] if self.rng.random() < beta else own
@@ -250,14 +314,37 @@ class Distiller:
         return {"success_rate": successes / self.config.episodes_per_iteration,
                 "teacher_agreement": agree / max(decisions, 1)}
 
-    def _teacher(self, start: np.ndarray, index: int) -> RouteTeacher | StreetTeacher:
+    def _store_encounter(self, agent: str, teacher: GiveWay) -> None:
+        """Store the frame ``agent`` would see with another UAV moved to a random place ahead of its camera,
+        labelled by the teacher as if that UAV were there (``encounters``)."""
+        i = self.agents.index(agent)
+        j = int(self.rng.choice([k for k in range(len(self.agents)) if k != i]))
+        position = self.env.positions[i]
+        ahead = self.rng.uniform(1.5, ENCOUNTER_REACH * self.config.give_way_m)
+        side = self.rng.uniform(-0.95, 0.95) * teacher.tan_half * ahead
+        shown = position + np.array([CAMERA_AHEAD_M + ahead, side, self.rng.uniform(-1.0, 1.0)])
+        radius = float(self.world.uav_radius_m)
+        size = self.env.city.size_m
+        city = self.env.city
+        if (not (radius < shown[0] < size[0] - radius and radius < shown[1] < size[1] - radius
+                 and radius < shown[2] < float(self.world.ceiling_m) - radius)
+                or bool(np.any(np.all((shown >= city.box_min - radius) & (shown <= city.box_max + radius), axis=1)))):
+            return  # no UAV can be there
+        frame = self.env.observe_as_if(agent, {j: shown})
+        live = (self.agents.index(a) for a in self.env.agents if a != agent)
+        in_view = [shown] + [self.env.positions[k] for k in live if k != j]  # j stands at ``shown`` now
+        moves = teacher.actions(position, self.env.target_xy, in_view)
+        self._store(i, frame, sum(1 << m for m in moves) | GIVE_WAY_FLAG)  # drawn as often as the waits
+
+    def _teacher(self, start: np.ndarray, index: int) -> RouteTeacher | StreetTeacher | GiveWay:
         """The teacher of UAV number ``index`` for the episode now begun, from its take-off position."""
         return make_teacher(self.config.teacher, self.world, self.env.city, start,
                             close_in_deg=self.config.close_in_deg, turn_margin_m=self.config.turn_margin_m,
-                            layer_steps=self.config.layer_steps, index=index)
+                            layer_steps=self.config.layer_steps, index=index, give_way_m=self.config.give_way_m)
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
-        """Keep a frame with its label (a bit mask of the teacher's moves)."""
+        """Keep a frame with its label (a bit mask of the teacher's moves, and ``GIVE_WAY_FLAG`` where the
+        teacher gave way)."""
         slot = self.next[uav]
         if slot >= len(self.frames[uav]):  # grow by doubling up to max_frames
             size = min(self.config.max_frames, max(1024, 2 * len(self.frames[uav])))
@@ -281,8 +368,13 @@ class Distiller:
             if not n:
                 continue
             net, optimizer = learner.online, self.optimizers[i]
+            waited = np.flatnonzero(self.labels[i][:n] & GIVE_WAY_FLAG)
+            size = min(self.config.batch_size, n)
+            extra = min(size - 1, max(1, round(GIVE_WAY_SHARE * size))) if len(waited) else 0
             for _ in range(self.config.updates_per_iteration):
-                rows = self.rng.integers(n, size=min(self.config.batch_size, n))
+                rows = self.rng.integers(n, size=size - extra)
+                if extra:  # the rare frames where the teacher gave way, a fixed share of every batch
+                    rows = np.concatenate([rows, waited[self.rng.integers(len(waited), size=extra)]])
                 batch = learner.augmented(self.frames[i][rows])  # shifted as the run's train config says
                 allowed = torch.from_numpy((self.labels[i][rows, None] >> MOVE_BITS) & 1).bool()
                 loss = set_cross_entropy(net.q_values(batch), allowed)
@@ -352,12 +444,26 @@ class Distiller:
 
 
 MOVE_BITS = np.arange(N_ACTIONS, dtype=np.uint8)
+GIVE_WAY_FLAG = 1 << N_ACTIONS
+"""The label bit above the moves' that marks a frame where the teacher gave way (``GiveWay``)."""
+ENCOUNTER_REACH = 1.75
+"""An encounter frame shows the other UAV up to this many times ``give_way_m`` ahead: about as often beyond the
+range (fly on) as within it (wait)."""
+GIVE_WAY_SHARE = 1 / 16
+"""Share of each batch drawn from the frames where the teacher gave way, while there are any."""
 
 
 def set_cross_entropy(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
     """Mean of ``-log P(allowed set)`` under ``softmax(logits)``: a one-move set is the usual cross-entropy."""
     inside = torch.logsumexp(logits.masked_fill(~allowed, float("-inf")), dim=1)
     return (torch.logsumexp(logits, dim=1) - inside).mean()
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    try:
+        os.link(source, target)
+    except OSError:  # another file system
+        shutil.copyfile(source, target)
 
 
 def _cell(value: Any) -> Any:

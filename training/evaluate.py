@@ -131,17 +131,18 @@ def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
     return summary
 
 
-def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
-                   turn_margin_m: float = 0.0, layer_steps: int = 0) -> dict[str, Callable[..., int]]:
+def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0,
+                   layer_steps: int = 0, give_way_m: float = 0.0) -> dict[str, Callable[..., int]]:
     """Actors that fly ``env``'s UAVs with a privileged teacher (``training.teacher.TEACHERS``), one per UAV.
 
     Each UAV's teacher is planned afresh at the first step of every episode, from its take-off position; it
-    sees the city map, its own pose and the target, never another UAV (the frame it is handed goes unused).
-    What they score bounds what a pixel policy distilled from them can.
+    sees the city map, its own pose and the target (the frame it is handed goes unused); with ``give_way_m``,
+    also the other UAVs that its own camera shows within that range (``training.teacher.GiveWay``). What they
+    score bounds what a pixel policy distilled from them can.
     """
     from training.teacher import check_teacher, make_teacher
 
-    check_teacher(name, close_in_deg, turn_margin_m, layer_steps)
+    check_teacher(name, close_in_deg, turn_margin_m, layer_steps, give_way_m)
     agents = list(env.possible_agents)
     planned: dict[str, Any] = {}
 
@@ -150,8 +151,9 @@ def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0,
         position = env.positions[index]
         if env.step_count == 0 or agent not in planned:
             planned[agent] = make_teacher(name, env.config, env.city, position, close_in_deg, turn_margin_m,
-                                          layer_steps, index)
-        return planned[agent].action(position, env.target_xy)
+                                          layer_steps, index, give_way_m)
+        others = [env.positions[agents.index(a)] for a in env.agents if a != agent]
+        return planned[agent].action(position, env.target_xy, others)
 
     return {agent: functools.partial(actor, agent) for agent in agents}
 
@@ -168,6 +170,7 @@ def evaluate(
     close_in_deg: float = 0.0,
     turn_margin_m: float = 0.0,
     layer_steps: int = 0,
+    give_way_m: float = 0.0,
     warn: Callable[[str], None] | None = None,
 ) -> dict:
     """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
@@ -188,11 +191,12 @@ def evaluate(
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
         from training.teacher import check_teacher
 
-        check_teacher(teacher, close_in_deg, turn_margin_m, layer_steps)
+        check_teacher(teacher, close_in_deg, turn_margin_m, layer_steps, give_way_m)
         actors_list, default_scenario, kind = [], scenario, "teacher"
         source = (f"teacher:{teacher}" + (f" close-in {close_in_deg:g} deg" if close_in_deg else "")
                   + (f" turn margin {turn_margin_m:g} m" if turn_margin_m else "")
-                  + (f" layers {layer_steps} steps apart" if layer_steps else ""))
+                  + (f" layers {layer_steps} steps apart" if layer_steps else "")
+                  + (f" giving way within {give_way_m:g} m" if give_way_m else ""))
     else:
         actors_list, default_scenario, kind = load_actors(source)
     scenario = scenario or default_scenario
@@ -213,7 +217,7 @@ def evaluate(
         env = UavCityEnv(config)
         agents = env.possible_agents
         if teacher is not None:
-            actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m, layer_steps)
+            actors = teacher_actors(env, teacher, close_in_deg, turn_margin_m, layer_steps, give_way_m)
         else:
             actors_now = actors_list * len(agents) if len(actors_list) == 1 else actors_list
             if len(actors_now) != len(agents):

@@ -7,17 +7,21 @@ starts the shortest lattice route to the cells from which the target is within r
 against the buildings grown by the UAV's radius and a margin, along the whole move. A UAV below its band
 climbs first.
 
-``swarm distill`` uses it to label what a pixel policy sees (``training.distill``).
+``swarm distill`` uses it to label what a pixel policy sees (``training.distill``). ``GiveWay`` wraps either
+teacher: it also waits while another UAV stands close ahead in its own camera's view.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
 from swarm.fabric.actions import ACTION_NAMES, HOVER
 from world.city import block_origins
+from world.scene import CAMERA_AHEAD_M
 
 UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "back", "left", "right"))
 DOWN = ACTION_NAMES.index("down")
@@ -97,15 +101,17 @@ class RouteTeacher:
                     queue.append((pi, pj))
         return dist
 
-    def action(self, position: np.ndarray, target_xy: np.ndarray) -> int:
+    def action(self, position: np.ndarray, target_xy: np.ndarray, others: Sequence[np.ndarray] = ()) -> int:
         """The teacher's move for a UAV at ``position`` with the target at ``target_xy``."""
-        return self.actions(position, target_xy)[0]
+        return self.actions(position, target_xy, others)[0]
 
-    def actions(self, position: np.ndarray, target_xy: np.ndarray) -> tuple[int, ...]:
+    def actions(self, position: np.ndarray, target_xy: np.ndarray,
+                others: Sequence[np.ndarray] = ()) -> tuple[int, ...]:
         """Every move that starts a shortest route, in order of preference (``action`` is the first).
 
         Routes on the lattice tie often (east then north, or north then east); a pixel policy cannot tell
         which of the tied moves a planner would break the tie with, and need not: any of them is right.
+        ``others`` (the other UAVs' positions) goes unused: this teacher never sees another UAV.
         """
         position = np.asarray(position, dtype=np.float64)
         if position[2] < self.altitude - 0.8:
@@ -232,10 +238,12 @@ class StreetTeacher:
     def in_band(self, y: float) -> bool:
         return any(lo <= y <= hi for lo, hi in self.bands)
 
-    def action(self, position: np.ndarray, target_xy: np.ndarray) -> int:
-        return self.actions(position, target_xy)[0]
+    def action(self, position: np.ndarray, target_xy: np.ndarray, others: Sequence[np.ndarray] = ()) -> int:
+        return self.actions(position, target_xy, others)[0]
 
-    def actions(self, position: np.ndarray, target_xy: np.ndarray) -> tuple[int, ...]:
+    def actions(self, position: np.ndarray, target_xy: np.ndarray,
+                others: Sequence[np.ndarray] = ()) -> tuple[int, ...]:
+        """The street route's move; ``others`` goes unused (see ``RouteTeacher.actions``)."""
         position = np.asarray(position, dtype=np.float64)
         x, y = float(position[0]), float(position[1])
         if position[2] < self.altitude - 0.8:
@@ -259,13 +267,62 @@ class StreetTeacher:
         return self.routes.actions(position, target_xy)
 
 
+class GiveWay:
+    """A teacher that waits (hovers) while another UAV stands close ahead in its own camera's view.
+
+    The meetings of two UAVs flown by a bare teacher, as measured (``docs/generalization.md``), are one UAV
+    flying into the path of another that it cannot see (it lies beside or behind it, out of its forward
+    camera's view), while that other one sees it ahead and flies on. ``GiveWay`` makes the one that sees give
+    way: while any other UAV lies within ``give_way_m`` of its camera, inside the camera's view and not behind
+    a building, it hovers instead of moving. Only what the UAV's own frame shows decides it (what a pixel
+    policy would have to learn); no word passes between UAVs, and the one in front never waits for the one
+    behind it (the cameras all look east), so no two UAVs wait for each other.
+    """
+
+    def __init__(self, inner: RouteTeacher | StreetTeacher, config, city, give_way_m: float) -> None:
+        self.inner = inner
+        self.range = float(give_way_m)
+        self.tan_half = math.tan(math.radians(float(config.fov_deg) / 2.0))
+        self.box_min, self.box_max = np.asarray(city.box_min), np.asarray(city.box_max)
+
+    def sees(self, position: np.ndarray, other: np.ndarray) -> bool:
+        """Whether ``other`` is within range of the UAV's camera, inside its view and not behind a building."""
+        eye = np.asarray(position, dtype=np.float64) + (CAMERA_AHEAD_M, 0.0, 0.0)
+        other = np.asarray(other, dtype=np.float64)
+        d = other - eye
+        if d[0] <= 0.0 or float(np.linalg.norm(d)) > self.range:
+            return False
+        if abs(d[1]) > self.tan_half * d[0] or abs(d[2]) > self.tan_half * d[0]:
+            return False
+        return not bool(_segments_hit(eye[None], other[None], self.box_min, self.box_max)[0])
+
+    def action(self, position: np.ndarray, target_xy: np.ndarray, others: Sequence[np.ndarray] = ()) -> int:
+        return self.actions(position, target_xy, others)[0]
+
+    def actions(self, position: np.ndarray, target_xy: np.ndarray,
+                others: Sequence[np.ndarray] = ()) -> tuple[int, ...]:
+        """Hover while another live UAV (``others``: their positions) is in view within range; else the
+        wrapped teacher's moves."""
+        return self.decide(position, target_xy, others)[0]
+
+    def decide(self, position: np.ndarray, target_xy: np.ndarray,
+               others: Sequence[np.ndarray]) -> tuple[tuple[int, ...], bool]:
+        """``actions``, and whether the UAV waits for one of ``others`` (whatever its route's move would be)."""
+        waits = any(self.sees(position, other) for other in others)
+        moves = self.inner.actions(position, target_xy)
+        return ((HOVER,) if waits and moves[0] != HOVER else moves), waits
+
+
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
 """The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
 MAX_LAYER_STEPS = 8
 """Most vertical steps between two UAVs' layers that ``layer_steps`` takes."""
+MAX_GIVE_WAY_M = 30.0
+"""Longest range of ``give_way_m``."""
 
 
-def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0, layer_steps: int = 0) -> None:
+def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0.0, layer_steps: int = 0,
+                  give_way_m: float = 0.0) -> None:
     """A one-line ValueError for a teacher name or option that ``make_teacher`` would not take."""
     if name not in TEACHERS:
         raise ValueError(f"teacher = {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
@@ -273,6 +330,9 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
         raise ValueError(f"layer_steps = {layer_steps!r} is out of range: an integer 0 .. {MAX_LAYER_STEPS}")
     if layer_steps and name != "street":
         raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street', not {name!r}")
+    if isinstance(give_way_m, bool) or not isinstance(give_way_m, (int, float)) or not (
+            0.0 <= give_way_m <= MAX_GIVE_WAY_M):
+        raise ValueError(f"give_way_m = {give_way_m!r} is out of range: 0 .. {MAX_GIVE_WAY_M:g} (0: never)")
     for option, value, top, closed in (("close_in_deg", close_in_deg, 90.0, False),
                                        ("turn_margin_m", turn_margin_m, 2.0, True)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
@@ -283,10 +343,14 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
 
 
 def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float = 0.0,
-                 turn_margin_m: float = 0.0, layer_steps: int = 0, index: int = 0) -> RouteTeacher | StreetTeacher:
-    """The teacher ``name`` of UAV number ``index`` for one episode, planned from its take-off position ``start``."""
-    check_teacher(name, close_in_deg, turn_margin_m, layer_steps)
+                 turn_margin_m: float = 0.0, layer_steps: int = 0, index: int = 0,
+                 give_way_m: float = 0.0) -> RouteTeacher | StreetTeacher | GiveWay:
+    """The teacher ``name`` of UAV number ``index`` for one episode, planned from its take-off position ``start``
+    (wrapped in ``GiveWay`` where ``give_way_m`` is above 0)."""
+    check_teacher(name, close_in_deg, turn_margin_m, layer_steps, give_way_m)
     if name == "street":
-        return StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
-                             layer_steps=layer_steps, index=index)
-    return TEACHERS[name](config, city, start)
+        teacher = StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
+                                layer_steps=layer_steps, index=index)
+    else:
+        teacher = TEACHERS[name](config, city, start)
+    return GiveWay(teacher, config, city, give_way_m) if give_way_m else teacher

@@ -215,6 +215,26 @@ class UavCityEnv(ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}: one of {self.possible_agents} is allowed")
         return self._scene.render_first_person(self.positions[self._index[agent]])
 
+    def observe_as_if(self, agent: str, moved: dict[int, Any]) -> np.ndarray:
+        """The frame ``agent`` would see were the UAVs numbered in ``moved`` at those positions.
+
+        Only the picture changes: the world's state is untouched, and every body is back in its place on
+        return. A distillation uses it to show a UAV another one close ahead, far more often than flights
+        bring two together.
+        """
+        if agent not in self._index:
+            raise ValueError(f"unknown agent {agent!r}: one of {self.possible_agents} is allowed")
+        try:
+            for index, position in moved.items():
+                self._scene.place_uav(index, np.asarray(position, dtype=np.float64))
+            return self.observe(agent)
+        finally:
+            for index in moved:
+                if self.possible_agents[index] in self.agents:
+                    self._scene.place_uav(index, self.positions[index])
+                else:
+                    self._scene.hide_uav(index)
+
     def render(self) -> np.ndarray | None:
         """With render_mode 'rgb_array': the cameras of all UAVs side by side."""
         if self.render_mode is None:

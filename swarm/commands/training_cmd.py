@@ -66,6 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
                           help="with --teacher street: as swarm distill --layer-steps (default 0)")
+    evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
+                          help="with --teacher: as swarm distill --give-way (default 0: never)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
     evaluate.add_argument("--scenario", help="scenario to fly (default: the source's own)")
     evaluate.add_argument("--city-seeds", action="append", default=None, metavar="POOL",
@@ -95,7 +97,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "distill",
         help="teach one pixel policy per UAV from a privileged route planner (DAgger), into a run folder",
         description="Distil a privileged teacher (a route planner that sees the city map, its own UAV's pose and "
-        "the target, never another UAV) into one C51-Duel network per UAV that sees only its camera. Each "
+        "the target, and another UAV only where --give-way has it look at its own camera's view) into one "
+        "C51-Duel network per UAV that sees only its camera. Each "
         "iteration flies episodes of the scenario, mixing the teacher's moves (probability beta**k) with the "
         "policies' own, labels every frame with the teacher's move, and trains each UAV's network on its own "
         "frames (cross-entropy on the Q-values, each frame randomly shifted: --augment). The folder is a run folder: "
@@ -133,6 +136,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="street teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
                        "(K - 1 steps of slack above it), so that the UAVs' paths never cross at one height and they "
                        "cannot meet (0 .. 8, default 0: all at the take-off altitude)")
+    teach.add_argument("--give-way", type=float, default=0.0, metavar="M",
+                       help="the teacher hovers while another UAV is within M metres of its camera and in its view "
+                       "(not behind a building): the UAV that sees the other one gives way, on what its own frame "
+                       "shows; frames where it does are drawn more often in training (0 .. 30, default 0: never)")
+    teach.add_argument("--encounters", type=float, default=0.0, metavar="P",
+                       help="with --give-way: at each UAV decision, with chance P, also store a frame showing "
+                       "another UAV at a random place ahead (up to 1.75 x the range), labelled with what the "
+                       "teacher would do were it there: flights bring UAVs close only a few times in a thousand "
+                       "frames (0 .. 1, default 0)")
+    teach.add_argument("--init-from", type=Path, default=None, metavar="RUN",
+                       help="start each UAV's network from RUN's latest checkpoint (a swarm distill or swarm train "
+                       "run of the same scenario's UAVs) instead of at random: a fine-tuning run, e.g. with "
+                       "--give-way; from a swarm distill run, its stored frames and labels come too (linked into "
+                       "the new folder)")
     teach.add_argument("--augment", choices=AUGMENTS, default="shift",
                        help="shift of each training frame: shift (DrQ, both axes), vshift (up and down only: every "
                        "column keeps its bearing) or none (default shift)")
@@ -227,10 +244,12 @@ def _eval(args: argparse.Namespace) -> int:
         raise ValueError("--close-in-deg, --turn-margin-m and --layer-steps go with --teacher street")
     if args.teacher is not None and not args.scenario:
         raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
+    if args.give_way and args.teacher is None:
+        raise ValueError("--give-way goes with --teacher")
     result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
                       conditions=conditions, overrides=overrides, teacher=args.teacher,
                       close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
-                      layer_steps=args.layer_steps,
+                      layer_steps=args.layer_steps, give_way_m=args.give_way,
                       warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(result, sort_keys=True))
@@ -281,7 +300,9 @@ def _distill(args: argparse.Namespace) -> int:
                            updates_per_iteration=args.updates, beta=args.beta, max_steps=args.max_steps,
                            max_frames=args.max_frames, teacher=args.teacher, augment=args.augment,
                            augment_pad=args.augment_pad, close_in_deg=args.close_in_deg,
-                           turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps)
+                           turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps,
+                           give_way_m=args.give_way, encounters=args.encounters,
+                           init_from="" if args.init_from is None else str(args.init_from))
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

@@ -25,7 +25,7 @@ def fly_street_teacher(scenario: str, episodes: int, close_in_deg: float = 0.0, 
             arrived = 0
             while env.agents:
                 actions = {a: teachers[a].action(env.positions[int(a[4:])], env.target_xy) for a in env.agents}
-                _, _, terms, truncs, infos = env.step(actions)
+                _, _, terms, truncs, infos = env.advance(actions)  # no frames: the teacher needs none
                 for agent, info in infos.items():
                     if terms.get(agent) or truncs.get(agent):
                         ending = info.get("collided_with", info.get("outcome", "time limit"))
