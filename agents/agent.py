@@ -163,7 +163,9 @@ class Policy:
         applied at the previous step, ``resent`` whether the world marked the frame as sent again.
         """
         if self._greedy is not None:
-            return None if (terminated or truncated) else self._greedy(frame)
+            if terminated or truncated:
+                return None
+            return self._greedy(frame, step=None if key is None else key[2])
         stream = self.streams[slot]
         pending = self.learner.replay.pending(stream.index) if stream.in_episode else None
         last, self._last_key[slot] = self._last_key[slot], key
@@ -228,22 +230,41 @@ class Policy:
             self.learner.close()
 
 
-def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:
-    """A function frame -> greedy action, from a learner checkpoint or an exported TorchScript policy."""
+def load_greedy_policy(path: Path) -> Callable[..., int]:
+    """A function (frame, step=None) -> greedy action, from a learner checkpoint or an exported TorchScript
+    policy. An exported policy with a flight level (its metadata's ``climb_steps``, ``training.levels``) keeps
+    to it, and needs the episode's ``step``."""
     import torch
+
+    from agents.levels import LEVEL_KEY, check_climb, level_action, vertical_moves
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"policy {path} does not exist")
-    scripted = torch.jit.load(str(path)) if _is_torchscript(path) else None
-    if scripted is not None:
+    if _is_torchscript(path):
+        extra = {"policy.json": ""}
+        scripted = torch.jit.load(str(path), _extra_files=extra)
         scripted.eval()
+        try:
+            info = json.loads(extra["policy.json"]) if extra["policy.json"] else {}
+        except json.JSONDecodeError:
+            info = {}
+        climb = check_climb(info.get(LEVEL_KEY) if isinstance(info, dict) else None, str(path))
+        if climb is not None:
+            up, down = vertical_moves(info.get("action_names", ()))
+        if climb is None:
+            def act_scripted(frame: np.ndarray, step: int | None = None) -> int:
+                with torch.no_grad():
+                    return int(scripted(torch.from_numpy(np.ascontiguousarray(frame))).item())
 
-        def act_scripted(frame: np.ndarray) -> int:
+            return act_scripted
+
+        def act_level(frame: np.ndarray, step: int | None = None) -> int:
             with torch.no_grad():
-                return int(scripted(torch.from_numpy(np.ascontiguousarray(frame))).item())
+                q = scripted.q_values(torch.from_numpy(np.ascontiguousarray(frame)))
+            return level_action(q, step, climb, up, down)
 
-        return act_scripted
+        return act_level
     from training.checkpoint import load_policy_network, read_learner_file
     from training.config import TrainConfig
 
@@ -251,7 +272,7 @@ def load_greedy_policy(path: Path) -> Callable[[np.ndarray], int]:
     net = load_policy_network(path, config)
     net.eval()
 
-    def act_network(frame: np.ndarray) -> int:
+    def act_network(frame: np.ndarray, step: int | None = None) -> int:
         with torch.no_grad():
             q = net.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
         return int(q.argmax(dim=1).item())

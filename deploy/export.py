@@ -26,6 +26,7 @@ from torch import nn
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
+from training.levels import LEVEL_KEY, check_flight_levels, climb_steps, run_flight_levels
 from training.networks import CHANNELS, FRAME_SHAPE, QNetwork
 
 POLICY_FORMAT = "uav-swarm-policy"
@@ -116,12 +117,15 @@ def run_learner(run_dir: Path, config: TrainConfig, record: dict[str, Any], uav:
     return Path(run_dir) / learners[uav]
 
 
-def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names: Sequence[str]) -> dict[str, Any]:
+def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names: Sequence[str],
+                  flight_levels: int = 0) -> dict[str, Any]:
     """Write the greedy policy of a learner checkpoint to ``out`` (TorchScript); returns its metadata.
 
     ``uav``: the UAV it flies. An independent learner flies its own UAV (its seed is the run seed plus the
     UAV's index), so ``None`` means that one and another index is refused; a shared learner flies any of its
-    UAVs, and ``None`` leaves the UAV unnamed.
+    UAVs, and ``None`` leaves the UAV unnamed. With ``flight_levels`` (a run taught with them), the metadata's
+    ``climb_steps`` is its UAV's climb at take-off, which every flier of the file keeps to
+    (``training.levels``).
     """
     checkpoint = Path(checkpoint)
     state = read_learner_file(checkpoint)
@@ -142,6 +146,11 @@ def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names:
         "checkpoint": str(checkpoint),
         "updates": int(state["updates"]),
     }
+    if flight_levels:
+        if info["uav"] is None:
+            raise ValueError(f"{checkpoint}: a policy with flight levels flies one UAV's level, and this one "
+                             "names no UAV")
+        info[LEVEL_KEY] = climb_steps(flight_levels, info["uav"])
     with _quiet_jit():
         scripted = torch.jit.script(GreedyPolicy(network))
         # Saved to memory first: saved to atomic_write's temporary file, the archive would be named after it.
@@ -166,13 +175,15 @@ def export_run(
     from training.trainer import read_run
 
     config, record = read_run(run_dir)
+    levels = run_flight_levels(run_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     uavs: list[int | None] = [None] if config.policy == "sp" else list(range(len(record["learners"])))
     names = []
     for uav in uavs:
         name = "central.pt" if uav is None else f"uav{uav}.pt"
-        export_policy(run_learner(run_dir, config, record, uav), out_dir / name, uav=uav, action_names=action_names)
+        export_policy(run_learner(run_dir, config, record, uav), out_dir / name, uav=uav, action_names=action_names,
+                      flight_levels=levels)
         names.append(name)
     manifest = {
         "format": POLICY_FORMAT,
@@ -188,6 +199,8 @@ def export_run(
         "config": config.replace(steps=int(record["step"])).to_dict(),
         "software_version": __version__,
     }
+    if levels:
+        manifest["flight_levels"] = levels
     if evaluation is not None:
         manifest["evaluation"] = evaluation
     write_manifest(out_dir, manifest)
@@ -228,7 +241,8 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
     if (source / MANIFEST_FILE).is_file():
         manifest = json.loads((source / MANIFEST_FILE).read_text())
         about = {"source": str(source), "kind": "policies",
-                 **{k: manifest[k] for k in ("algo", "policy", "scenario", "steps", "run")}}
+                 **{k: manifest[k] for k in ("algo", "policy", "scenario", "steps", "run")},
+                 "flight_levels": check_flight_levels(manifest.get("flight_levels", 0))}
         _check_independent(about)
         with _quiet_jit():
             modules = [torch.jit.load(str(source / name), map_location="cpu") for name in manifest["policies"]]
@@ -247,7 +261,7 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
         files, kind, steps = [source / name for name in record["learners"]], "run", int(record["step"])
     run = source.parent.parent.name if kind == "snapshot" else source.name
     about = {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
-             "scenario": config.scenario, "steps": steps, "run": run}
+             "scenario": config.scenario, "steps": steps, "run": run, "flight_levels": run_flight_levels(source)}
     _check_independent(about)
     with _quiet_jit():
         modules = [torch.jit.script(GreedyPolicy(load_policy_network(path, config).eval())) for path in files]
@@ -272,7 +286,7 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
     members = [member_policies(source) for source in sources]
     first = members[0][0]
     for about, modules in members:
-        for key in ("algo", "policy", "scenario"):
+        for key in ("algo", "policy", "scenario", "flight_levels"):
             if about[key] != first[key]:
                 raise ValueError(f"{about['source']} has {key} {about[key]!r}, {first['source']} {first[key]!r}: "
                                  "the members of an ensemble must agree")
@@ -295,6 +309,8 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
             "software_version": __version__,
             "ensemble": [about["source"] for about, _ in members],
         }
+        if first["flight_levels"]:
+            info[LEVEL_KEY] = climb_steps(first["flight_levels"], uav)
         with _quiet_jit():
             scripted = torch.jit.script(EnsemblePolicy([modules[uav] for _, modules in members]))
             archive = io.BytesIO()
@@ -313,6 +329,8 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
         "policies": names,
         "software_version": __version__,
     }
+    if first["flight_levels"]:
+        manifest["flight_levels"] = first["flight_levels"]
     write_manifest(out_dir, manifest)
     return manifest
 

@@ -42,6 +42,7 @@ from swarm.fabric.actions import N_ACTIONS
 from training.checkpoint import atomic_write, load_learner, load_policy_network, save_learner
 from training.config import AUGMENTS, make_config
 from training.learner import Learner
+from training.levels import UP, check_flight_levels, climb_steps, level_action
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
@@ -109,6 +110,11 @@ class DistillConfig:
     at a random place ahead (within the camera's view, up to 1.75 x ``give_way_m`` away), labelled with what
     the teacher would do were it there. Flights bring two UAVs close only a few times in a thousand frames;
     these frames teach both when to wait and when a UAV is far enough to fly on."""
+    flight_levels: int = 0
+    """``street`` only: each UAV flies a level of its own (``training.levels``): UAV i climbs ``i *
+    flight_levels`` vertical steps at take-off (its teacher is layered so, ``layer_steps``), then its network
+    chooses among the level moves only, while collecting as when flown. Frames of the climb are not stored: the
+    rule flies it. 0: no levels."""
     init_from: str = ""
     """A run folder whose latest checkpoint starts each UAV's network (a fine-tuning run); empty: at random."""
 
@@ -125,6 +131,12 @@ class DistillConfig:
         if not (math.isfinite(self.learning_rate) and 0 < self.learning_rate <= 1):
             raise ValueError(f"learning_rate = {self.learning_rate!r} is out of range: (0, 1]")
         check_teacher(self.teacher, self.close_in_deg, self.turn_margin_m, self.layer_steps, self.give_way_m)
+        check_flight_levels(self.flight_levels)
+        if self.flight_levels and self.layer_steps:
+            raise ValueError(f"flight_levels = {self.flight_levels!r} layers the teacher itself: it takes no "
+                             f"layer_steps (got {self.layer_steps!r})")
+        if self.flight_levels and self.teacher != "street":
+            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = 'street', not {self.teacher!r}")
         if isinstance(self.encounters, bool) or not isinstance(self.encounters, (int, float)) or not (
                 0.0 <= self.encounters <= 1.0):
             raise ValueError(f"encounters = {self.encounters!r} is out of range: 0 .. 1")
@@ -293,13 +305,17 @@ class Distiller:
                 actions = {}
                 for agent in self.env.agents:
                     i = self.agents.index(agent)
+                    climb = climb_steps(self.config.flight_levels, i)
+                    if climb is not None and step < climb:
+                        actions[agent] = UP  # the level's climb: the rule flies it, and nothing is learned
+                        continue
                     others = [self.env.positions[self.agents.index(a)] for a in self.env.agents if a != agent]
                     teacher = teachers[agent]
                     if isinstance(teacher, GiveWay):
                         moves, waits = teacher.decide(self.env.positions[i], self.env.target_xy, others)
                     else:
                         moves, waits = teacher.actions(self.env.positions[i], self.env.target_xy), False
-                    own = self.learners[i].greedy_action(observations[agent])
+                    own = self._own_move(i, observations[agent], step, climb)
                     self._store(i, observations[agent], sum(1 << m for m in moves) | (GIVE_WAY_FLAG if waits else 0))
                     if self.config.encounters and self.rng.random() < self.config.encounters:
                         self._store_encounter(agent, teacher)
@@ -313,6 +329,14 @@ class Distiller:
             successes += tally.success
         return {"success_rate": successes / self.config.episodes_per_iteration,
                 "teacher_agreement": agree / max(decisions, 1)}
+
+    def _own_move(self, uav: int, frame: np.ndarray, step: int, climb: int | None) -> int:
+        """The student's move as it flies: its greedy move, kept to its level where it has one."""
+        if climb is None:
+            return self.learners[uav].greedy_action(frame)
+        with torch.no_grad():
+            q = self.learners[uav].online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        return level_action(q, step, climb)
 
     def _store_encounter(self, agent: str, teacher: GiveWay) -> None:
         """Store the frame ``agent`` would see with another UAV moved to a random place ahead of its camera,
@@ -340,7 +364,8 @@ class Distiller:
         """The teacher of UAV number ``index`` for the episode now begun, from its take-off position."""
         return make_teacher(self.config.teacher, self.world, self.env.city, start,
                             close_in_deg=self.config.close_in_deg, turn_margin_m=self.config.turn_margin_m,
-                            layer_steps=self.config.layer_steps, index=index, give_way_m=self.config.give_way_m)
+                            layer_steps=self.config.layer_steps or self.config.flight_levels, index=index,
+                            give_way_m=self.config.give_way_m)
 
     def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
         """Keep a frame with its label (a bit mask of the teacher's moves, and ``GIVE_WAY_FLAG`` where the

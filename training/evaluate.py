@@ -18,6 +18,7 @@ import torch
 
 from training.checkpoint import load_policy_network
 from training.config import TrainConfig
+from training.levels import LEVEL_KEY, check_climb, climb_steps, level_action, run_flight_levels
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork
 from training.runtime import configure_torch
@@ -36,11 +37,13 @@ def load_policies(run_dir: Path) -> tuple[list[QNetwork], str]:
 
 
 def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
-    """Greedy actors (frame, values=None) -> action of a policy source, its default scenario, and its kind.
+    """Greedy actors (frame, values=None, step=None) -> action of a policy source, its default scenario, and
+    its kind.
 
     A source is a run folder (its latest checkpoint), a policy folder (``manifest.json`` and one exported
     policy per UAV: the shipped ones, ``swarm export --all``), or a run's snapshot folder
-    (``RUN/snapshots/<step>/learner_<i>.pt``, kept by ``swarm train --snapshot-every``).
+    (``RUN/snapshots/<step>/learner_<i>.pt``, kept by ``swarm train --snapshot-every``). Policies with a
+    flight level (``training.levels``) fly it, from the episode's ``step``.
     """
     source = Path(source)
     if not source.is_dir():
@@ -54,9 +57,14 @@ def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
         config = TrainConfig.from_dict(json.loads(read_learner_file(snapshots[0])["config"]))
         configure_torch(config.torch_threads)
         networks = [load_policy_network(path, config) for path in snapshots]
-        return [functools.partial(greedy_action, net) for net in networks], config.scenario, "snapshot"
-    networks, scenario = load_policies(source)
-    return [functools.partial(greedy_action, net) for net in networks], scenario, "run"
+        kind = "snapshot"
+    else:
+        networks, scenario = load_policies(source)
+        kind = "run"
+    levels = run_flight_levels(source)
+    actors = [functools.partial(greedy_action, net, climb=climb_steps(levels, uav))
+              for uav, net in enumerate(networks)]
+    return actors, config.scenario if kind == "snapshot" else scenario, kind
 
 
 def snapshot_files(source: Path) -> list[Path]:
@@ -80,22 +88,31 @@ def _policy_folder_actors(folder: Path) -> tuple[list[Callable[..., int]], str, 
     configure_torch(1)
     actors = []
     for name in names:
-        scripted = torch.jit.load(str(folder / name))
+        extra = {"policy.json": ""}
+        scripted = torch.jit.load(str(folder / name), _extra_files=extra)
         scripted.eval()
-        actors.append(functools.partial(_scripted_action, scripted))
+        try:
+            info = json.loads(extra["policy.json"]) if extra["policy.json"] else {}
+        except json.JSONDecodeError:
+            info = {}
+        climb = check_climb(info.get(LEVEL_KEY) if isinstance(info, dict) else None, str(folder / name))
+        actors.append(functools.partial(_scripted_action, scripted, climb=climb))
     return actors, scenario, "policies"
 
 
-def _scripted_action(policy: Any, frame: np.ndarray, values: list | None = None) -> int:
+def _scripted_action(policy: Any, frame: np.ndarray, values: list | None = None, *, climb: int | None = None,
+                     step: int | None = None) -> int:
     """As ``greedy_action``, for an exported policy (its Q-values only: no C51 mass is recorded)."""
     with torch.no_grad():
         q = policy.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
-        return _chosen(q, values)
+        return _chosen(q, values, climb=climb, step=step)
 
 
-def _chosen(q: torch.Tensor, values: list | None, top: Callable[[int], float] = lambda action: float("nan")) -> int:
-    """The action of highest Q in ``q`` (1, actions); with ``values``, appends (its Q, its lead, ``top(action)``)."""
-    action = int(q.argmax(1).item())
+def _chosen(q: torch.Tensor, values: list | None, top: Callable[[int], float] = lambda action: float("nan"), *,
+            climb: int | None = None, step: int | None = None) -> int:
+    """The action of highest Q in ``q`` (1, actions), kept to a flight level where ``climb`` is set
+    (``training.levels.level_action``); with ``values``, appends (its Q, its lead, ``top(action)``)."""
+    action = level_action(q, step, climb)
     if values is not None:
         ranked = torch.sort(q[0], descending=True).values
         values.append((float(ranked[0]), float(ranked[0] - ranked[1]), top(action)))
@@ -109,14 +126,17 @@ def parse_condition(text: str) -> dict[str, Any]:
     return {"city_seeds": parse_city_seeds(text).spec}
 
 
-def greedy_action(network: QNetwork, frame: np.ndarray, values: list | None = None) -> int:
-    """The action of highest Q; with ``values``, also appends (Q of it, its lead over the next action, the
-    probability its C51 distribution puts on the top atom of the support, NaN for the other heads)."""
+def greedy_action(network: QNetwork, frame: np.ndarray, values: list | None = None, *, climb: int | None = None,
+                  step: int | None = None) -> int:
+    """The action of highest Q (kept to a flight level where ``climb`` is set, at episode step ``step``); with
+    ``values``, also appends (Q of it, its lead over the next action, the probability its C51 distribution puts
+    on the top atom of the support, NaN for the other heads)."""
     with torch.no_grad():
         out = network(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
         if not network.distributional:
-            return _chosen(out, values)
-        return _chosen(network.expected_q(out), values, lambda action: float(out[0, action, -1].exp()))
+            return _chosen(out, values, climb=climb, step=step)
+        return _chosen(network.expected_q(out), values, lambda action: float(out[0, action, -1].exp()),
+                       climb=climb, step=step)
 
 
 def value_summary(values: list[tuple[float, float, float]]) -> dict[str, float]:
@@ -224,7 +244,8 @@ def evaluate(
                 env.close()
                 raise ValueError(f"{source} has {len(actors_list)} independent policies but scenario {scenario!r} "
                                  f"has {len(agents)} UAVs")
-            actors = {agent: functools.partial(actor, values=values)
+            # The episode's step, for policies that fly a level (every UAV steps at once, so it is the world's).
+            actors = {agent: lambda frame, actor=actor, env=env: actor(frame, values=values, step=env.step_count)
                       for agent, actor in zip(agents, actors_now, strict=True)}
         try:
             result = run_episodes(env, actors, episodes=episodes, seed=seed)

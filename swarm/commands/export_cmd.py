@@ -84,6 +84,7 @@ def _export(args: argparse.Namespace) -> int:
     if not args.source.exists():
         raise FileNotFoundError(f"{args.source} does not exist: give a run folder or a learner checkpoint")
     from swarm.fabric.actions import ACTION_NAMES
+    from training.levels import run_flight_levels
 
     checkpoint = args.source
     if args.source.is_dir():
@@ -91,7 +92,11 @@ def _export(args: argparse.Namespace) -> int:
 
         config, record = read_run(args.source)
         checkpoint = run_learner(args.source, config, record, args.uav)
-    print(json.dumps(export_policy(checkpoint, args.out, uav=args.uav, action_names=ACTION_NAMES), sort_keys=True))
+        levels = run_flight_levels(args.source)
+    else:  # a learner file of a run: RUN/checkpoints/<file> or RUN/snapshots/<step>/<file>
+        levels = run_flight_levels(checkpoint.parent) or run_flight_levels(checkpoint.parent.parent)
+    print(json.dumps(export_policy(checkpoint, args.out, uav=args.uav, action_names=ACTION_NAMES,
+                                   flight_levels=levels), sort_keys=True))
     return 0
 
 

@@ -136,6 +136,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="street teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
                        "(K - 1 steps of slack above it), so that the UAVs' paths never cross at one height and they "
                        "cannot meet (0 .. 8, default 0: all at the take-off altitude)")
+    teach.add_argument("--flight-levels", type=int, default=0, metavar="K",
+                       help="street teacher: each UAV flies a level of its own, by a rule around its network: UAV i "
+                       "climbs i*K vertical steps at take-off, then its network chooses among the level moves only "
+                       "(as swarm eval, export and launch then fly it), so that no two UAVs meet; each network is "
+                       "taught at its own level (0 .. 8, default 0: no levels)")
     teach.add_argument("--give-way", type=float, default=0.0, metavar="M",
                        help="the teacher hovers while another UAV is within M metres of its camera and in its view "
                        "(not behind a building): the UAV that sees the other one gives way, on what its own frame "
@@ -302,6 +307,7 @@ def _distill(args: argparse.Namespace) -> int:
                            augment_pad=args.augment_pad, close_in_deg=args.close_in_deg,
                            turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps,
                            give_way_m=args.give_way, encounters=args.encounters,
+                           flight_levels=args.flight_levels,
                            init_from="" if args.init_from is None else str(args.init_from))
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0

@@ -1,0 +1,55 @@
+"""A flight level as a policy file flies it: climb at take-off, then never up or down (``training.levels``).
+
+Kept free of the training code and of the fabric, so that an onboard flier needs only torch: the file's own
+metadata says how far its UAV climbs (``climb_steps``) and which of its actions go up and down
+(``action_names``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+LEVEL_KEY = "climb_steps"
+"""The key of a policy file's metadata (``swarm export``) that holds its UAV's climb at take-off."""
+
+
+def check_climb(value: object, where: str) -> int | None:
+    """A policy's climb as its metadata holds it (None: no flight level), or a one-line error naming ``where``."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{where}: {LEVEL_KEY} = {value!r} is not a number of steps (an integer >= 0)")
+    return value
+
+
+def vertical_moves(action_names: Sequence[str]) -> tuple[int, int]:
+    """The indices of ``up`` and ``down`` among a policy's action names."""
+    names = list(action_names)
+    missing = [name for name in ("up", "down") if name not in names]
+    if missing:
+        raise ValueError(f"a flight level needs the actions up and down; these actions lack {', '.join(missing)}")
+    return names.index("up"), names.index("down")
+
+
+def level_action(q: torch.Tensor | np.ndarray, step: int | None, climb: int | None, up: int, down: int) -> int:
+    """The move of a UAV that climbs ``climb`` steps at take-off and then flies level, at episode step ``step``,
+    from its policy's scores ``q`` (actions,) or (1, actions); with ``climb`` None (no flight level), simply
+    the best-scored move. Once level (at once for ``climb`` 0), the best-scored move that is neither ``up``
+    nor ``down``.
+    """
+    scores = torch.as_tensor(q).reshape(-1)
+    if climb is None:
+        return int(scores.argmax().item())
+    if step is None:
+        raise ValueError(f"a policy that climbs {climb} steps at take-off needs the episode's step to fly")
+    if step < climb:
+        return up
+    level = torch.ones_like(scores, dtype=torch.bool)
+    level[[up, down]] = False
+    return int(torch.where(level, scores, torch.full_like(scores, -torch.inf)).argmax().item())
+
+
+__all__ = ["LEVEL_KEY", "check_climb", "level_action", "vertical_moves"]

@@ -1,0 +1,72 @@
+"""Flight levels: each UAV keeps an altitude of its own, by a rule around its policy, so that no two UAVs meet.
+
+Two UAVs flown by independent policies meet where their paths cross at the same moment, and no rule on one
+UAV's own pose rules that out in the plane. Above the plane it can: with flight levels K, UAV number i first
+climbs ``i * K`` vertical steps at take-off, and then flies level, its network choosing among the horizontal
+moves and hover only (its vertical moves are never chosen). The level is a fixed part of each UAV's own
+policy, as its index is; no UAV sees or hears another. Levels one vertical step apart (1.6 m) are clear of
+each other: two UAVs touch within twice the UAV's radius (1.4 m).
+
+The rule needs only the episode's step, which every process that flies a policy knows (the world's
+observations carry it). ``swarm distill --flight-levels K`` teaches each UAV's network at its own level,
+``swarm export`` writes each UAV's climb into its policy file, and ``swarm eval``, ``swarm agent --mode fly``
+and ``swarm launch --mode fly`` fly it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.levels import LEVEL_KEY, check_climb
+from agents.levels import level_action as _level_action
+from swarm.fabric.actions import ACTION_NAMES
+
+UP = ACTION_NAMES.index("up")
+DOWN = ACTION_NAMES.index("down")
+VERTICAL = (UP, DOWN)
+MAX_FLIGHT_LEVELS = 8
+"""Most vertical steps between two UAVs' levels that ``flight_levels`` takes."""
+
+
+def check_flight_levels(value: object) -> int:
+    """``value`` as a number of vertical steps between levels, or a one-line error."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_FLIGHT_LEVELS:
+        raise ValueError(f"flight_levels = {value!r} is out of range: an integer 0 .. {MAX_FLIGHT_LEVELS}")
+    return value
+
+
+def climb_steps(flight_levels: int, uav: int) -> int | None:
+    """How many vertical steps UAV number ``uav`` climbs at take-off with ``flight_levels`` between levels
+    (None for 0: no flight levels)."""
+    return check_flight_levels(flight_levels) * int(uav) if flight_levels else None
+
+
+def level_action(q: torch.Tensor | np.ndarray, step: int | None, climb: int | None) -> int:
+    """``agents.levels.level_action`` with this project's actions: the move of a UAV that climbs ``climb``
+    steps at take-off and then flies level (None: no level, the best-scored move)."""
+    return _level_action(q, step, climb, UP, DOWN)
+
+
+def run_flight_levels(source: Path) -> int:
+    """The flight levels a run was taught with (``swarm distill --flight-levels``; 0 for any other run), from
+    a run folder or one of its snapshot folders (``RUN/snapshots/<step>``)."""
+    source = Path(source)
+    for run in (source, source.parent.parent):
+        record_file = run / "checkpoint.json"
+        if record_file.is_file():
+            try:
+                record = json.loads(record_file.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{record_file} is not a run record: {exc}") from None
+            distilled = record.get("distilled") if isinstance(record, dict) else None
+            config = distilled.get("config", {}) if isinstance(distilled, dict) else {}
+            return check_flight_levels(config.get("flight_levels", 0))
+    return 0
+
+
+__all__ = ["MAX_FLIGHT_LEVELS", "LEVEL_KEY", "VERTICAL", "check_climb", "check_flight_levels", "climb_steps",
+           "level_action", "run_flight_levels"]
