@@ -255,6 +255,9 @@ def evaluate(
         episodes_all.extend(result.pop("per_episode"))
         per_condition.append(result)
     overall = summarise(episodes_all)
+    climbs = [actor.keywords.get("climb") for actor in actors_list if isinstance(actor, functools.partial)]
+    if any(climb is not None for climb in climbs):
+        overall["climb_steps"] = climbs  # each UAV's flight level (``training.levels``)
     overall.update(
         source=str(source), source_kind=kind, scenario=scenario, seed=seed, overrides=dict(overrides or {}),
         conditions=per_condition, cities=_by_city(episodes_all), values=value_summary(values), warnings=warnings,

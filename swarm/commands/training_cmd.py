@@ -261,6 +261,9 @@ def _eval(args: argparse.Namespace) -> int:
         return 0
     print(f"policies:            {result['source']} ({result['source_kind']}) on {result['scenario']}"
           + (f" with {_counts(result['overrides'])}" if result["overrides"] else ""))
+    if "climb_steps" in result:
+        print("flight levels:       each UAV climbs " + ", ".join(str(c) for c in result["climb_steps"])
+              + " vertical steps at take-off, then flies level")
     if len(result["conditions"]) > 1 or result["conditions"][0]["overrides"]:
         for condition in result["conditions"]:
             c_low, c_high = condition["success_ci95"]

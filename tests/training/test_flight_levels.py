@@ -98,7 +98,7 @@ def levelled_run(tmp_path_factory) -> Path:
     return run
 
 
-def test_a_levelled_run_exports_and_flies_its_levels(levelled_run, tmp_path):
+def test_a_levelled_run_exports_and_flies_its_levels(levelled_run, tmp_path, capsys):
     assert run_flight_levels(levelled_run) == 1
     frame = np.zeros((84, 84, 3), np.uint8)
     actors, _, kind = load_actors(levelled_run)  # swarm eval of the run folder
@@ -111,6 +111,8 @@ def test_a_levelled_run_exports_and_flies_its_levels(levelled_run, tmp_path):
     assert manifest["flight_levels"] == 1
     assert [read_policy_info(tmp_path / "policies" / f"uav{i}.pt")["climb_steps"] for i in range(3)] == [0, 1, 2]
     folder_actors, _, _ = load_actors(tmp_path / "policies")  # swarm eval of the policy folder
+    assert main(["eval", str(tmp_path / "policies"), "--episodes", "1", "--max-steps", "3"]) == 0
+    assert "flight levels:       each UAV climbs 0, 1, 2 vertical steps at take-off" in capsys.readouterr().out
     for uav in range(3):
         act = load_greedy_policy(tmp_path / "policies" / f"uav{uav}.pt")  # as an agent process flies it
         flown = [act(frame, step=step) for step in range(6)]
