@@ -50,8 +50,10 @@ def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_ran
     assert held_out["overrides"]["city_seeds"] == "0-999" and held_out["episodes"] >= 200  # as measured
     env = make_env("s1-held-out-cam150", max_steps=300)
     try:
-        trained = {agent: load_greedy_policy(path) for agent, path in zip(env.possible_agents,
-                                                                          policy_files("generalist"), strict=True)}
+        # Each UAV keeps to its flight level (the manifest's flight_levels), from the episode's step.
+        fliers = [load_greedy_policy(path) for path in policy_files("generalist")]
+        trained = {agent: lambda frame, act=act: act(frame, step=env.step_count)
+                   for agent, act in zip(env.possible_agents, fliers, strict=True)}
         flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
         rng = np.random.default_rng(0)
         random = {agent: (lambda frame: int(rng.integers(len(ACTION_NAMES)))) for agent in env.possible_agents}

@@ -135,8 +135,10 @@ def test_an_ensemble_keeps_its_members_levels_and_refuses_members_that_differ(le
     assert main(["export", str(levelled_run), str(levelled_run), "--all", str(tmp_path / "ens")]) == 0
     assert json.loads((tmp_path / "ens" / "manifest.json").read_text())["flight_levels"] == 1
     assert read_policy_info(tmp_path / "ens" / "uav2.pt")["climb_steps"] == 2
-    shipped = Path(__file__).resolve().parents[2] / "agents" / "policies" / "generalist"
-    assert main(["export", str(levelled_run), str(shipped), "--all", str(tmp_path / "mixed")]) == 2
+    level = DistillConfig(scenario="s1-wide-fresh-cam150", seed=4, iterations=1, episodes_per_iteration=1,
+                          updates_per_iteration=1, max_steps=3, teacher="street", augment="none")
+    Distiller(level, tmp_path / "level", announce=lambda text: None).run()  # the same UAVs, all at one altitude
+    assert main(["export", str(levelled_run), str(tmp_path / "level"), "--all", str(tmp_path / "mixed")]) == 2
     assert "has flight_levels 0" in capsys.readouterr().err and not (tmp_path / "mixed" / "uav0.pt").exists()
 
 
