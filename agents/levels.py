@@ -1,8 +1,8 @@
-"""A flight level as a policy file flies it: climb at take-off, then never up or down (``training.levels``).
+"""A flight level as an onboard flier flies a policy file: climb at take-off, then never up or down.
 
-Kept free of the training code and of the fabric, so that an onboard flier needs only torch: the file's own
-metadata says how far its UAV climbs (``climb_steps``) and which of its actions go up and down
-(``action_names``).
+The rule of ``training.levels``, kept free of the training code and of the fabric, so that an onboard flier
+needs only torch: the file's own metadata says how far its UAV climbs (``climb_steps``) and which of its
+actions go up and down (``action_names``).
 """
 
 from __future__ import annotations

@@ -21,8 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.levels import LEVEL_KEY, check_climb
-from agents.levels import level_action as _level_action
 from swarm.fabric.actions import ACTION_NAMES
 
 UP = ACTION_NAMES.index("up")
@@ -45,10 +43,38 @@ def climb_steps(flight_levels: int, uav: int) -> int | None:
     return check_flight_levels(flight_levels) * int(uav) if flight_levels else None
 
 
+LEVEL_KEY = "climb_steps"
+"""The key of a policy file's metadata (``swarm export``) that holds its UAV's climb at take-off; the onboard
+flier (``agents.levels``, which needs only torch) reads the same key."""
+
+
+def check_climb(value: object, where: str) -> int | None:
+    """A policy's climb as its metadata holds it (None: no flight level), or a one-line error naming ``where``."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{where}: {LEVEL_KEY} = {value!r} is not a number of steps (an integer >= 0)")
+    return value
+
+
+_LEVEL_MOVES = torch.tensor([a not in VERTICAL for a in range(len(ACTION_NAMES))])
+
+
 def level_action(q: torch.Tensor | np.ndarray, step: int | None, climb: int | None) -> int:
-    """``agents.levels.level_action`` with this project's actions: the move of a UAV that climbs ``climb``
-    steps at take-off and then flies level (None: no level, the best-scored move)."""
-    return _level_action(q, step, climb, UP, DOWN)
+    """The move of a UAV that climbs ``climb`` steps at take-off and then flies level, at episode step ``step``,
+    from its policy's scores ``q`` (actions,) or (1, actions); with ``climb`` None (no flight level), simply
+    the best-scored move. Once level (at once for ``climb`` 0), the best-scored move that is neither up nor
+    down. The onboard flier's rule is the same (``agents.levels``, kept apart so that it imports no training
+    code; ``tests/training/test_flight_levels.py`` holds the two to each other).
+    """
+    scores = torch.as_tensor(q).reshape(-1)
+    if climb is None:
+        return int(scores.argmax().item())
+    if step is None:
+        raise ValueError(f"a policy that climbs {climb} steps at take-off needs the episode's step to fly")
+    if step < climb:
+        return UP
+    return int(torch.where(_LEVEL_MOVES, scores, torch.full_like(scores, -torch.inf)).argmax().item())
 
 
 def run_flight_levels(source: Path) -> int:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from agents import levels as onboard
 from agents.agent import AgentConfig, Policy, load_greedy_policy
 from deploy.export import read_policy_info
 from swarm.cli import main
@@ -32,6 +33,11 @@ def test_a_levelled_uav_climbs_then_never_moves_up_or_down():
         assert level_action(rng.normal(size=7), int(rng.integers(3, 50)), 3) not in VERTICAL
     with pytest.raises(ValueError, match="needs the episode's step"):
         level_action(up_first, None, 1)
+    # The onboard flier's rule (torch only, the moves named by the file) chooses the same moves.
+    up, down = onboard.vertical_moves(ACTION_NAMES)
+    for _ in range(200):
+        q, step, climb = rng.normal(size=7), int(rng.integers(0, 6)), [None, 0, 1, 2, 4][int(rng.integers(5))]
+        assert onboard.level_action(q, step, climb, up, down) == level_action(q, step, climb)
     assert [climb_steps(2, uav) for uav in range(3)] == [0, 2, 4] and climb_steps(0, 2) is None
     with pytest.raises(ValueError, match="flight_levels = 9 is out of range"):
         climb_steps(9, 1)
