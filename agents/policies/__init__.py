@@ -4,6 +4,8 @@
 learner checkpoint of a C51-Duel-IP run; its Q-values are bit-identical to the checkpoint's), and
 ``<scenario>/manifest.json`` says which run, how many training steps and what its evaluation measured.
 ``swarm launch --mode fly`` flies these when no ``--policy-dir`` is given.
+A file may carry its UAV's flight level (``climb_steps`` in its metadata, ``training.levels``), as the
+``generalist`` ones do; every flier of it keeps to it.
 """
 
 from __future__ import annotations
