@@ -250,14 +250,13 @@ def load_greedy_policy(path: Path) -> Callable[..., int]:
         except json.JSONDecodeError:
             info = {}
         climb = check_climb(info.get(LEVEL_KEY) if isinstance(info, dict) else None, str(path))
-        if climb is not None:
-            up, down = vertical_moves(info.get("action_names", ()))
         if climb is None:
             def act_scripted(frame: np.ndarray, step: int | None = None) -> int:
                 with torch.no_grad():
                     return int(scripted(torch.from_numpy(np.ascontiguousarray(frame))).item())
 
             return act_scripted
+        up, down = vertical_moves(info.get("action_names", ()))
 
         def act_level(frame: np.ndarray, step: int | None = None) -> int:
             with torch.no_grad():

@@ -332,8 +332,6 @@ class Distiller:
 
     def _own_move(self, uav: int, frame: np.ndarray, step: int, climb: int | None) -> int:
         """The student's move as it flies: its greedy move, kept to its level where it has one."""
-        if climb is None:
-            return self.learners[uav].greedy_action(frame)
         with torch.no_grad():
             q = self.learners[uav].online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
         return level_action(q, step, climb)

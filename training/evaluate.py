@@ -57,14 +57,14 @@ def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
         config = TrainConfig.from_dict(json.loads(read_learner_file(snapshots[0])["config"]))
         configure_torch(config.torch_threads)
         networks = [load_policy_network(path, config) for path in snapshots]
-        kind = "snapshot"
+        scenario, kind = config.scenario, "snapshot"
     else:
         networks, scenario = load_policies(source)
         kind = "run"
     levels = run_flight_levels(source)
     actors = [functools.partial(greedy_action, net, climb=climb_steps(levels, uav))
               for uav, net in enumerate(networks)]
-    return actors, config.scenario if kind == "snapshot" else scenario, kind
+    return actors, scenario, kind
 
 
 def snapshot_files(source: Path) -> list[Path]:
