@@ -1,10 +1,11 @@
 """Recording cost: steps/s of a fly-mode `swarm launch` session recorded by `swarm record`, over steps/s without.
 
-Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twice, without and then with a
-recorder on the run, started as `swarm launch --record` starts it: its own `swarm record` process, ready
-before the world steps. steps/s is the world's stepping rate, from the first to the last of its status
-messages that report steps, so start-up and shut-down are left out. Reported: the median ``record_ratio``
-over repeats (goal >= 0.95), the median steps/s of each kind, ``bytes_per_step`` of the recordings,
+Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twice, without and with a
+recorder on the run (which of the two goes first alternates between repeats), started as `swarm launch
+--record` starts it: its own `swarm record` process, ready before the world steps. steps/s is the world's
+stepping rate, from the first to the last of its status messages that report steps, so start-up and shut-down
+are left out. Reported: the median ``record_ratio`` over repeats (goal >= 0.95) and each repeat's
+(``record_ratios``), the median steps/s of each kind, ``bytes_per_step`` of the recordings,
 ``recorder_cpu_ms_per_step`` (the recorder process's CPU time per world step while the world stepped: a cost
 figure that a busy machine does not blur as it blurs rates), on Linux split by thread into
 ``recorder_python_cpu_ms_per_step`` (the thread that records) and ``recorder_zenoh_cpu_ms_per_step`` (Zenoh's
@@ -48,11 +49,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         plain, recorded, ratios, sizes, dropped, cpu = [], [], [], [], [], []
         by_thread: dict[str, list[float]] = {}
         for repeat in range(args.repeats):
-            rate_plain, _, _, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
             path = work / f"record-{repeat}" / "session.mcap"
-            rate_record, steps, cpu_per_step, threads = _session(
-                args, agents, policies, work / f"record-{repeat}", path
-            )
+            # Alternating which kind goes first, so that a drift in the machine's speed favours neither.
+            for kind in ("plain", "record") if repeat % 2 == 0 else ("record", "plain"):
+                if kind == "plain":
+                    rate_plain, _, _, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
+                else:
+                    rate_record, steps, cpu_per_step, threads = _session(
+                        args, agents, policies, work / f"record-{repeat}", path
+                    )
             found = _inspect(path)
             plain.append(rate_plain)
             recorded.append(rate_record)
@@ -70,6 +75,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         offline = _offline(work / "record-0" / "session.mcap", args.repeats)
     return {
         "record_ratio": round(statistics.median(ratios), 3),
+        "record_ratios": [round(r, 3) for r in ratios],
         "steps_per_s_plain": round(statistics.median(plain), 2),
         "steps_per_s_recorded": round(statistics.median(recorded), 2),
         "bytes_per_step": round(statistics.median(sizes)),
