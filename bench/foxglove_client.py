@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import struct
 import time
 from dataclasses import dataclass, field
@@ -21,6 +22,10 @@ from websockets.sync.client import connect
 SUBPROTOCOL = "foxglove.sdk.v1"
 PLAY, PAUSE = 0, 1
 STATUS = {0: "playing", 1: "paused", 2: "buffering", 3: "ended"}
+STATUS_ERROR = 2
+"""Level of an error in the server's status messages (0 info, 1 warning, 2 error)."""
+RESUBSCRIBE_AFTER_S = 0.01
+"""Pause before subscribing again to a channel the server refused as unknown."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,22 @@ class FoxgloveClient:
             subscriptions.append({"id": sub_id, "channelId": self.channels[topic]["id"]})
         self._ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
 
+    def _retry_refused(self, status: dict) -> None:
+        """Subscribe again to a channel the server refused as unknown although it advertised it.
+
+        foxglove-sdk sends a channel's advertisement before it records the channel as advertised to that client,
+        so a subscription that arrives in between is refused with "Unknown channel ID: N" (seen on a loaded
+        machine). While N is still advertised, the subscription is sent again.
+        """
+        found = re.fullmatch(r"Unknown channel ID: (\d+)", str(status.get("message", "")))
+        if found is None or status.get("level") != STATUS_ERROR:
+            return
+        channel_id = int(found.group(1))
+        if channel_id in self._subscribed_channels and any(c["id"] == channel_id for c in self.channels.values()):
+            self._subscribed_channels.discard(channel_id)
+            time.sleep(RESUBSCRIBE_AFTER_S)
+            self._subscribe_advertised()
+
     def request(self, command: int, speed: float = 1.0, seek_ns: int | None = None, request_id: str = "r") -> None:
         frame = struct.pack("<BBfBQI", 3, command, speed, seek_ns is not None, seek_ns or 0, len(request_id))
         self._ws.send(frame + request_id.encode())
@@ -106,6 +127,8 @@ class FoxgloveClient:
                 elif message["op"] == "unadvertise":
                     gone = set(message["channelIds"])
                     self.channels = {t: c for t, c in self.channels.items() if c["id"] not in gone}
+                elif message["op"] == "status":
+                    self._retry_refused(message)
                 continue
             opcode = frame[0]
             if opcode == 1:
