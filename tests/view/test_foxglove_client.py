@@ -2,15 +2,32 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import struct
 import threading
+from collections.abc import Callable, Iterator
 
 from websockets.sync.server import serve
 
 from bench.foxglove_client import SUBPROTOCOL, Data, FoxgloveClient
 
 CAMERA = {"id": 4, "topic": "/uav_0/camera", "encoding": "json", "schemaName": "foxglove.RawImage", "schema": "{}"}
+
+
+@contextlib.contextmanager
+def scripted_client(session: Callable) -> Iterator[FoxgloveClient]:
+    """A client connected to a loopback server that runs ``session`` for its connection, stopped afterwards."""
+    with serve(session, "127.0.0.1", 0, subprotocols=[SUBPROTOCOL]) as server:
+        thread = threading.Thread(target=server.serve_forever, daemon=True)
+        thread.start()
+        port = server.socket.getsockname()[1]
+        try:
+            with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
+                yield client
+        finally:
+            server.shutdown()
+            thread.join(5)
 
 
 def test_a_subscription_refused_as_unknown_is_sent_again_while_the_channel_is_advertised():
@@ -32,21 +49,13 @@ def test_a_subscription_refused_as_unknown_is_sent_again_while_the_channel_is_ad
                 sub_id = message["subscriptions"][0]["id"]
                 ws.send(struct.pack("<BIQ", 1, sub_id, 123) + b'{"frame": 1}')
 
-    with serve(session, "127.0.0.1", 0, subprotocols=[SUBPROTOCOL]) as server:
-        thread = threading.Thread(target=server.serve_forever, daemon=True)
-        thread.start()
-        port = server.socket.getsockname()[1]
-        try:
-            with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
-                client.subscribe("/uav_0/camera")
-                got = None
-                for _ in range(20):
-                    got = client.poll(0.5)
-                    if isinstance(got, Data):
-                        break
-        finally:
-            server.shutdown()
-            thread.join(5)
+    with scripted_client(session) as client:
+        client.subscribe("/uav_0/camera")
+        got = None
+        for _ in range(20):
+            got = client.poll(0.5)
+            if isinstance(got, Data):
+                break
     assert isinstance(got, Data), got
     assert (got.topic, got.log_time_ns, got.json()) == ("/uav_0/camera", 123, {"frame": 1})
     assert [[s["channelId"] for s in subs] for subs in subscribes] == [[CAMERA["id"]], [CAMERA["id"]]]
@@ -69,17 +78,9 @@ def test_an_error_about_another_channel_or_a_gone_one_sends_nothing_again():
                 ws.send(json.dumps({"op": "status", "level": 2, "message": f"Unknown channel ID: {CAMERA['id']}"}))
                 done.set()
 
-    with serve(session, "127.0.0.1", 0, subprotocols=[SUBPROTOCOL]) as server:
-        thread = threading.Thread(target=server.serve_forever, daemon=True)
-        thread.start()
-        port = server.socket.getsockname()[1]
-        try:
-            with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
-                client.subscribe("/uav_0/camera")
-                assert client.poll(1.0) is None  # reads the statuses and the unadvertisement; no data comes
-                assert done.is_set()
-                assert "/uav_0/camera" not in client.channels
-        finally:
-            server.shutdown()
-            thread.join(5)
+    with scripted_client(session) as client:
+        client.subscribe("/uav_0/camera")
+        assert client.poll(1.0) is None  # reads the statuses and the unadvertisement; no data comes
+        assert done.is_set()
+        assert "/uav_0/camera" not in client.channels
     assert len(subscribes) == 1
