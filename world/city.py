@@ -7,7 +7,9 @@ The city is data (axis-aligned boxes with colours); `world.scene` turns it into 
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -34,10 +36,30 @@ class City:
     """Highest altitude a UAV's centre may reach."""
     target_zone: tuple[float, float, float, float]
     """Green zone (x_min, y_min, x_max, y_max) in which the target moves."""
+    footprints: tuple[np.ndarray, ...] = ()
+    """Each building's footprint polygon ((K, 2) corners) where the buildings are prisms (real districts);
+    empty where they are the boxes themselves. ``box_min``/``box_max`` are then the prisms' bounding boxes."""
+    start_region: tuple[float, float, float, float] | None = None
+    """This city's take-off strip (x_min, y_min, x_max, y_max), where it has its own; None: the config's."""
+    building_ids: tuple[int, ...] = ()
+    """Where the buildings come from a map: each one's id there (OpenStreetMap way or relation id)."""
+    plan: Any = field(default=None, compare=False)
+    """What a generator knows of its plan (streets, blocks), for planners; None for real districts and boxes."""
+    source: str = ""
+    """Where the city comes from, in words (the generator, or the map file and window)."""
 
     @property
     def n_buildings(self) -> int:
         return len(self.kinds)
+
+    @functools.cached_property
+    def prisms(self):  # -> world.prisms.Prisms | None
+        """The buildings as prisms for exact contact tests, or None where they are boxes."""
+        if not self.footprints:
+            return None
+        from world.prisms import Prisms
+
+        return Prisms.from_footprints(self.footprints, self.box_max[:, 2])
 
     @staticmethod
     def from_boxes(
@@ -69,16 +91,17 @@ def generate_city(config: WorldConfig) -> City:
     sx, sy = (float(v) for v in config.city_size_m)
     if config.layout == "wall":
         return _wall_field(config, rng)
+    if config.layout == "osm":
+        return _district(config)
+    if config.layout == "plan":
+        from world.plans import generate_plan
+        return generate_plan(config)
     boxes: list[tuple[list[float], list[float], str]] = []
     columns, rows = block_origins(config)
     for x0 in columns:
         for y0 in rows:
-            if rng.random() < config.tall_fraction:
-                boxes.extend(_tall_block(x0, y0, config, rng))
-            else:
-                boxes.extend(_villa_block(x0, y0, config, rng))
-    lo = np.array([b[0] for b in boxes], dtype=np.float64).reshape(-1, 3)
-    hi = np.array([b[1] for b in boxes], dtype=np.float64).reshape(-1, 3)
+            boxes.extend(fill_block(x0, y0, config, rng))
+    lo, hi = corners(boxes)
     return City(
         box_min=lo,
         box_max=hi,
@@ -87,6 +110,35 @@ def generate_city(config: WorldConfig) -> City:
         size_m=(sx, sy),
         ceiling_m=float(config.ceiling_m),
         target_zone=tuple(float(v) for v in config.target_zone),
+    )
+
+
+def _district(config: WorldConfig) -> City:
+    """A real district (``world.osm``): the footprints of the map's buildings in the window of the city seed."""
+    from world.osm import district
+
+    found = district(config)
+    rings = tuple(found.rings)
+    heights = np.asarray(found.heights, dtype=np.float64)
+    lo = np.array([[*r.min(axis=0), 0.0] for r in rings])
+    hi = np.array([[*r.max(axis=0), h] for r, h in zip(rings, heights, strict=True)])
+    rng = np.random.default_rng(config.city_seed)
+    return City(
+        box_min=lo,
+        box_max=hi,
+        colours=_distinct_colours(len(rings), rng),
+        kinds=tuple("tall" if h + config.uav_radius_m + config.step_vertical_m > config.ceiling_m else "villa"
+                    for h in heights),
+        size_m=(float(config.city_size_m[0]), float(config.city_size_m[1])),
+        ceiling_m=float(config.ceiling_m),
+        target_zone=found.target_zone,
+        footprints=rings,
+        start_region=tuple(float(v) for v in config.start_region) or None,
+        building_ids=tuple(found.ids),
+        plan={"reach": found.reach, "origin": found.origin, "split": found.split, "draws": found.draws,
+              "tile": found.tile},
+        source=f"{config.osm_file or 'bundled extract'}: {found.split} window at "
+               f"({found.origin[0]:.0f}, {found.origin[1]:.0f}) m",
     )
 
 
@@ -126,6 +178,20 @@ def _wall_field(config: WorldConfig, rng: np.random.Generator) -> City:
         ceiling_m=float(config.ceiling_m),
         target_zone=tuple(float(v) for v in config.target_zone),
     )
+
+
+def fill_block(x0: float, y0: float, cfg: WorldConfig, rng: np.random.Generator) -> list:
+    """One block's buildings: tall ones with probability ``tall_fraction``, else villas."""
+    if rng.random() < cfg.tall_fraction:
+        return _tall_block(x0, y0, cfg, rng)
+    return _villa_block(x0, y0, cfg, rng)
+
+
+def corners(boxes: list) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) lower and upper corners of (lo, hi, kind) boxes."""
+    lo = np.array([b[0] for b in boxes], dtype=np.float64).reshape(-1, 3)
+    hi = np.array([b[1] for b in boxes], dtype=np.float64).reshape(-1, 3)
+    return lo, hi
 
 
 def _tall_block(x0: float, y0: float, cfg: WorldConfig, rng: np.random.Generator) -> list:

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 RENDERERS = ("tiny", "egl")
-LAYOUTS = ("blocks", "wall")
+LAYOUTS = ("blocks", "wall", "osm", "plan")
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,42 @@ class WorldConfig:
     """City extent along x (east, the cameras' forward) and y (north); leaving it ends a UAV."""
     layout: str = "blocks"
     """``blocks``: city blocks between roads (the paper's city); ``wall``: an open field crossed by one tall wall
-    with one opening, both placed by the city seed (wall in ``blocks_x_m``, opening ``gap_m`` wide)."""
+    with one opening, both placed by the city seed (wall in ``blocks_x_m``, opening ``gap_m`` wide); ``osm``: a real
+    district (``world.osm``); ``plan``: a city of its own plan (``world.plans``): extent, block size, road width and
+    an irregular grid drawn by the city seed in the ``plan_*`` ranges; it needs ``start_region`` and
+    ``target_region``."""
+    osm_file: str = ""
+    """With ``layout = "osm"``: the ``.osm.pbf`` file whose buildings make the districts (empty: the bundled
+    central Helsinki extract, ``world/data/helsinki.osm.pbf``); see ``world.osm``."""
+    storey_m: float = 3.0
+    """With ``layout = "osm"``: height of one storey, for buildings tagged with ``building:levels`` only."""
+    untagged_height_m: tuple[float, float] = (9.0, 30.0)
+    """With ``layout = "osm"``: range of the heights drawn for buildings with neither tag."""
+    target_region: tuple[float, ...] = ()
+    """(x_min, y_min, x_max, y_max): each city places its target zone (``target_zone_size_m``) anywhere in free
+    space in it, by its seed, instead of at ``target_zone``; empty: ``target_zone`` (``layout = "osm"`` needs it).
+    With ``layout = "plan"`` it is relative to each city's drawn extent: a value below 0 is measured back from the
+    east edge (x) or the north edge (y), so ``[-46, 4, -4, -4]`` is the band 4 m to 46 m from the east edge, 4 m
+    clear of the south and north edges, in a city of any extent; values of 0 and above are plain coordinates.
+    The blocks of a plan stop one road west of the region, which stays open ground."""
+    target_zone_size_m: tuple[float, float] = (16.0, 50.0)
+    """Width (east-west) and length (north-south) of a target zone placed in ``target_region``."""
+    plan_extent_m: tuple[float, float] = (150.0, 300.0)
+    """With ``layout = "plan"``: range of a city's extent, drawn by its seed along x and along y separately;
+    ``city_size_m`` is the largest extent (it must hold this range's high on both axes)."""
+    plan_block_m: tuple[float, float] = (18.0, 35.0)
+    """With ``layout = "plan"``: range of the side of a city's blocks (one side per city, drawn by its seed)."""
+    plan_road_m: tuple[float, float] = (7.0, 14.0)
+    """With ``layout = "plan"``: range of the width of a city's roads (one width per city, drawn by its seed)."""
+    plan_offset_rows: float = 0.3
+    """With ``layout = "plan"``: chance that a column of blocks has its rows shifted north against the rows of the
+    column west of it (each column after the first drawn alone), so that the east-west streets jog there."""
+    plan_dead_ends: float = 0.05
+    """With ``layout = "plan"``: chance that a street between two blocks (or a block and the city's edge) is
+    blocked part-way by a tall building across it (each such piece of street drawn alone)."""
+    plan_merged: float = 0.05
+    """With ``layout = "plan"``: chance that a block is merged with its north or east neighbour across the road
+    between them into one tall block (each block drawn alone)."""
     block_m: float = 25.0
     """Side of a city block, the space between two roads."""
     road_m: float = 10.0
@@ -164,11 +199,71 @@ class WorldConfig:
             parse_city_seeds(self.city_seeds)
         if len(self.target_zone) != 4:
             raise ValueError(f"target_zone={self.target_zone!r} is malformed: (x_min, y_min, x_max, y_max) is allowed")
+        _check_positive("storey_m", self.storey_m)
+        lo, hi = _pair("untagged_height_m", self.untagged_height_m)
+        if not 0 < lo <= hi:
+            raise ValueError(
+                f"untagged_height_m={self.untagged_height_m!r} is out of range: 0 < low <= high is allowed")
+        zw, zl = _pair("target_zone_size_m", self.target_zone_size_m)
+        if zw <= 0 or zl <= 0:
+            raise ValueError(
+                f"target_zone_size_m={self.target_zone_size_m!r} is out of range: two sizes > 0 are allowed")
+        if self.target_region:
+            if len(self.target_region) != 4:
+                raise ValueError(
+                    f"target_region={self.target_region!r} is malformed: (x_min, y_min, x_max, y_max) is allowed")
+            tx0, ty0, tx1, ty1 = self.target_region
+            if self.layout != "plan" and not (0 <= tx0 < tx1 and 0 <= ty0 < ty1 and tx1 - tx0 >= zw
+                                              and ty1 - ty0 >= zl):
+                raise ValueError(f"target_region={self.target_region!r} is out of range: a rectangle at least "
+                                 f"target_zone_size_m={self.target_zone_size_m!r} in size is allowed")
+        if self.layout == "osm" and not self.target_region:
+            raise ValueError("layout='osm' needs target_region: where in each district the target zone may lie")
+        for name in ("plan_extent_m", "plan_block_m", "plan_road_m"):
+            lo, hi = _pair(name, getattr(self, name))
+            if not (0 < lo <= hi and math.isfinite(hi)):
+                raise ValueError(f"{name}={getattr(self, name)!r} is out of range: 0 < low <= high is allowed")
+        for name in ("plan_offset_rows", "plan_dead_ends", "plan_merged"):
+            _check_range(name, getattr(self, name), 0.0, 1.0)
+        if self.layout == "plan":
+            self._check_plan(sx, sy)
         x0, y0, x1, y1 = self.target_zone
         if not (0 <= x0 < x1 <= sx and 0 <= y0 < y1 <= sy):
             raise ValueError(
                 f"target_zone={self.target_zone!r} is out of range: a non-empty rectangle inside the city is allowed"
             )
+
+    def _check_plan(self, sx: float, sy: float) -> None:
+        """With ``layout = "plan"``: the ranges fit ``city_size_m``, and the strip, a column and a row of blocks and
+        the target region fit the smallest city they can draw."""
+        low, high = self.plan_extent_m
+        block, road = self.plan_block_m[1], self.plan_road_m[1]
+        if high > min(sx, sy):
+            raise ValueError(f"plan_extent_m={self.plan_extent_m!r} is out of range: at most city_size_m="
+                             f"{self.city_size_m!r} on both axes is allowed")
+        if not self.start_region:
+            raise ValueError("layout='plan' needs start_region: the take-off strip along each city's west edge")
+        if not self.target_region:
+            raise ValueError("layout='plan' needs target_region: where in each city the target zone may lie")
+        rx0, ry0, rx1, ry1 = plan_strip(self.start_region, self.city_size_m, (low, low))
+        if ry1 <= ry0:
+            raise ValueError(f"start_region={self.start_region!r} is out of range: its margin from the north edge "
+                             f"leaves no strip in a city of {low:g} m (plan_extent_m)")
+        zw, zl = self.target_zone_size_m
+        for extent in ((low, low), (high, high)):
+            tx0, ty0, tx1, ty1 = plan_region(self.target_region, extent)
+            if not (0 <= tx0 < tx1 <= extent[0] and 0 <= ty0 < ty1 <= extent[1] and tx1 - tx0 >= zw
+                    and ty1 - ty0 >= zl):
+                raise ValueError(f"target_region={self.target_region!r} is out of range: in a city of {extent[0]:g} m "
+                                 f"(plan_extent_m) it must be a rectangle inside the city at least target_zone_size_m="
+                                 f"{self.target_zone_size_m!r} in size")
+            if tx0 - road < rx1 + road + block:
+                raise ValueError(f"target_region={self.target_region!r} is out of range: in a city of "
+                                 f"{extent[0]:g} m (plan_extent_m) it leaves no room for a column of blocks west of it")
+        if low - 2.0 * road < block:
+            raise ValueError(f"plan_extent_m={self.plan_extent_m!r} is out of range: a city of {low:g} m holds no "
+                             f"row of blocks of plan_block_m={self.plan_block_m!r} between roads of "
+                             f"plan_road_m={self.plan_road_m!r}")
 
     @property
     def n_uavs(self) -> int:
@@ -184,6 +279,24 @@ class WorldConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def plan_region(region: tuple[float, ...], extent: tuple[float, float]) -> tuple[float, float, float, float]:
+    """A ``layout = "plan"`` target region in the coordinates of a city of ``extent``: values below 0 are measured
+    back from the east edge (x) or the north edge (y)."""
+    out = []
+    for k, value in enumerate(region):
+        size = float(extent[k % 2])
+        out.append(size + float(value) if value < 0 else float(value))
+    return out[0], out[1], out[2], out[3]
+
+
+def plan_strip(region: tuple[float, ...], city_size_m: tuple[float, float],
+               extent: tuple[float, float]) -> tuple[float, float, float, float]:
+    """A ``layout = "plan"`` city's take-off strip: ``start_region`` with its north side kept as far from the north
+    edge of the drawn ``extent`` as it is from that of ``city_size_m``."""
+    x0, y0, x1, y1 = (float(v) for v in region)
+    return x0, y0, x1, float(extent[1]) - (float(city_size_m[1]) - y1)
 
 
 def _check_positive(name: str, value: float) -> None:

@@ -26,6 +26,9 @@ from world.pools import START_CLEARANCE_M, parse_city_seeds, sample_starts
 from world.scene import Scene
 from world.target import MovingTarget
 
+REACH_CELL_M = 1.0
+"""Cell of a city's ``plan["reach"]`` grid (the cells from which its target can be reached; ``world.osm``)."""
+
 OUTCOMES = ("arrived", "collision", "out_of_bounds", "time_limit")
 CITY_CACHE = 64
 """Cities of a pool kept built (their boxes; the scene is rebuilt from them at a change of city)."""
@@ -62,7 +65,7 @@ class UavCityEnv(ParallelEnv):
         self._deltas = action_deltas(config)
         self._check_starts()
         self._scene = Scene(config, self.city)
-        self._target = MovingTarget(config.target_zone, config.target_speed_mps, config.step_duration_s)
+        self._target = MovingTarget(self.city.target_zone, config.target_speed_mps, config.step_duration_s)
         self._rng: np.random.Generator | None = None
         self.positions = np.array(config.starts, dtype=np.float64)
         self.distances = np.zeros(config.n_uavs)
@@ -93,7 +96,7 @@ class UavCityEnv(ParallelEnv):
             self._use_city(self._pool.draw(self._rng))
         if self.config.start_region:
             self.positions = sample_starts(
-                self.config.start_region,
+                self.city.start_region or self.config.start_region,
                 [float(s[2]) for s in self.config.starts],
                 self.config.start_separation_m,
                 self._clear_of_buildings,
@@ -288,6 +291,8 @@ class UavCityEnv(ParallelEnv):
             if len(self._cities) >= CITY_CACHE:
                 self._cities.pop(next(iter(self._cities)))
             self._cities[seed] = city
+        if city.target_zone != self.city.target_zone:
+            self._target = MovingTarget(city.target_zone, self.config.target_speed_mps, self.config.step_duration_s)
         self.city, self.city_seed = city, seed
         self._city_changes += 1
         if self._city_changes % SCENE_RENEW_EVERY == 0:
@@ -298,7 +303,17 @@ class UavCityEnv(ParallelEnv):
 
     def _clear_of_buildings(self, point: np.ndarray) -> bool:
         radius = self.config.uav_radius_m + START_CLEARANCE_M
-        return first_static_contact(point, np.zeros(3), self.city, radius) is None
+        if first_static_contact(point, np.zeros(3), self.city, radius) is not None:
+            return False
+        reach = self.city.plan.get("reach") if isinstance(self.city.plan, dict) else None
+        if reach is None:
+            return True
+        i, j = int(point[0] // REACH_CELL_M), int(point[1] // REACH_CELL_M)
+        if not (0 <= i < reach.shape[0] and 0 <= j < reach.shape[1] and reach[i, j]):
+            return False
+        from world.osm import lattice_reaches
+
+        return lattice_reaches(self.config, self.city, point)
 
     def _check_starts(self) -> None:
         if self.config.start_region:
@@ -312,7 +327,8 @@ class UavCityEnv(ParallelEnv):
                 if first_static_contact(p, np.zeros(3), self.city, r) is not None or not (
                     0 < p[0] < self.city.size_m[0] and 0 < p[1] < self.city.size_m[1]
                 ):
-                    raise ValueError(f"starts[{i}]={tuple(start)} touches a building or the city's edge")
+                    raise ValueError(f"starts[{i}]={tuple(float(v) for v in start)} touches a building or the city's "
+                                     f"edge in city {self.config.city_seed}: move it or draw starts in a start_region")
         for i, j in itertools.combinations(range(len(starts)), 2):
             if np.linalg.norm(starts[i] - starts[j]) - 2.0 * slack < 2.0 * r:
                 raise ValueError(

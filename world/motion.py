@@ -19,6 +19,7 @@ from swarm.fabric import actions
 from swarm.fabric.actions import ACTION_NAMES, HOVER, N_ACTIONS
 from world.city import City
 from world.config import WorldConfig
+from world.prisms import first_sphere_prism_contact
 
 __all__ = ["ACTION_NAMES", "HOVER", "N_ACTIONS", "action_deltas"]
 
@@ -44,7 +45,11 @@ class Contact:
 def first_static_contact(p0: np.ndarray, d: np.ndarray, city: City, radius: float) -> Contact | None:
     """Earliest contact of the sphere moving from p0 by d with buildings, ground, ceiling or the city's edge."""
     best: Contact | None = None
-    t_building, index = first_sphere_box_contact(p0, d, city.box_min, city.box_max, radius)
+    prisms = city.prisms
+    if prisms is not None:
+        t_building, index = first_sphere_prism_contact(p0, d, prisms, radius)
+    else:
+        t_building, index = first_sphere_box_contact(p0, d, city.box_min, city.box_max, radius)
     if t_building is not None:
         best = Contact(t_building, "building", f"{index}:{city.kinds[index]}")
     candidates = []

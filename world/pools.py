@@ -9,6 +9,7 @@ at an episode gets that episode's city.
 City seeds are split in two families that never meet:
 
 - ``HELD_OUT_CITY_SEEDS`` (0-999): for evaluation only; ``s1``'s and ``s2``'s city 7 is one of them;
+- ``VALIDATION_CITY_SEEDS`` (500000-500999): for choosing recipes and checkpoints, never for training;
 - training pools: seeds from ``TRAINING_FIRST_SEED`` (1000) up; ``fresh`` draws from 1,000,000 up.
 
 A start region (``start_region = [x_min, y_min, x_max, y_max]``) replaces the fixed starts: each UAV's start
@@ -24,6 +25,9 @@ import numpy as np
 
 HELD_OUT_CITY_SEEDS = "0-999"
 """City seeds kept for evaluation: no shipped training scenario draws from them."""
+VALIDATION_CITY_SEEDS = "500000-500999"
+"""City seeds kept for choosing recipes and checkpoints: no shipped training scenario draws from them, and
+held-out figures are not used to choose."""
 TRAINING_FIRST_SEED = 1000
 """Lowest city seed a training pool may hold."""
 FRESH_FIRST_SEED = 1_000_000
@@ -101,11 +105,12 @@ def parse_city_seeds(spec: str) -> CityPool:
 
 
 HELD_OUT = parse_city_seeds(HELD_OUT_CITY_SEEDS)
+VALIDATION = parse_city_seeds(VALIDATION_CITY_SEEDS)
 
 
 def is_training_pool(pool: CityPool) -> bool:
-    """Whether a pool keeps off the held-out seeds (every seed >= TRAINING_FIRST_SEED)."""
-    return not pool.overlaps(HELD_OUT)
+    """Whether a pool keeps off the held-out seeds (every seed >= TRAINING_FIRST_SEED) and the validation ones."""
+    return not pool.overlaps(HELD_OUT) and not pool.overlaps(VALIDATION)
 
 
 def sample_starts(
@@ -146,6 +151,8 @@ __all__ = [
     "HELD_OUT_CITY_SEEDS",
     "START_CLEARANCE_M",
     "TRAINING_FIRST_SEED",
+    "VALIDATION",
+    "VALIDATION_CITY_SEEDS",
     "CityPool",
     "is_training_pool",
     "parse_city_seeds",

@@ -27,6 +27,32 @@ LIGHT_DIRECTION = (-1.0, 0.4, 1.2)
 kept between calls and drifts, so that the same scene rendered twice could differ by a grey level."""
 
 
+def prism_bodies(city: City, client: int) -> list[int]:
+    """The city's prisms as one merged mesh body: walls and roofs (the footprints triangulated, concave ones
+    included), each building coloured by its own texel of a one-row texture."""
+    import os
+    import tempfile
+
+    import cv2
+
+    from world.meshes import prism_mesh
+
+    vertices, normals, uvs, indices = prism_mesh(city.footprints, city.box_max[:, 2])
+    texels = np.clip(np.round(np.asarray(city.colours) * 255), 0, 255).astype(np.uint8)[None, :, ::-1]
+    handle, path = tempfile.mkstemp(suffix=".png")
+    os.close(handle)
+    try:
+        cv2.imwrite(path, texels)
+        texture = pb.loadTexture(path, physicsClientId=client)
+    finally:
+        os.unlink(path)
+    shape = pb.createVisualShape(pb.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist(),
+                                 normals=normals.tolist(), uvs=uvs.tolist(), physicsClientId=client)
+    body = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=shape, physicsClientId=client)
+    pb.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=client)
+    return [body]
+
+
 class Scene:
     """PyBullet bodies for the ground, target zone, buildings, beacon and UAVs, and their cameras."""
 
@@ -68,18 +94,29 @@ class Scene:
     def _build_static(self, city: City) -> None:
         sx, sy = city.size_m
         margin = 60.0  # ground beyond the city's edge, so the horizon is not the void
-        self._box(np.array([-margin, -margin, -0.2]), np.array([sx + margin, sy + margin, 0.0]), GROUND_RGBA)
         x0, y0, x1, y1 = city.target_zone
-        self._box(np.array([x0, y0, 0.0]), np.array([x1, y1, 0.05]), ZONE_RGBA)
-        self._buildings = [self._box(lo, hi, (*rgb, 1.0)) for lo, hi, rgb in
-                           zip(city.box_min, city.box_max, city.colours, strict=True)]
+        self._ground = (tuple(city.size_m), tuple(city.target_zone))
+        self._static = [self._box(np.array([-margin, -margin, -0.2]), np.array([sx + margin, sy + margin, 0.0]),
+                                  GROUND_RGBA),
+                        self._box(np.array([x0, y0, 0.0]), np.array([x1, y1, 0.05]), ZONE_RGBA)]
+        self._buildings = self._building_bodies(city)
+
+    def _building_bodies(self, city: City) -> list[int]:
+        if city.footprints:
+            return prism_bodies(city, self.client)
+        return [self._box(lo, hi, (*rgb, 1.0)) for lo, hi, rgb in
+                zip(city.box_min, city.box_max, city.colours, strict=True)]
 
     def set_city(self, city: City) -> None:
-        """Replace the buildings by another city's (same size and target zone: the ground and zone stay)."""
+        """Replace the buildings by another city's (and the ground and zone, where its size or zone differ)."""
         for body in self._buildings:
             pb.removeBody(body, physicsClientId=self.client)
-        self._buildings = [self._box(lo, hi, (*rgb, 1.0)) for lo, hi, rgb in
-                           zip(city.box_min, city.box_max, city.colours, strict=True)]
+        if (tuple(city.size_m), tuple(city.target_zone)) != self._ground:
+            for body in self._static:
+                pb.removeBody(body, physicsClientId=self.client)
+            self._build_static(city)
+            return
+        self._buildings = self._building_bodies(city)
 
     def _beacon_body(self) -> int:
         height = self.config.target_height_m

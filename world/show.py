@@ -25,7 +25,7 @@ def draw_map(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Polygon, Rectangle
 
     fig, ax = plt.subplots(figsize=(7.5, 8.0), dpi=110)
     sx, sy = city.size_m
@@ -35,20 +35,13 @@ def draw_map(
     heights = city.box_max[:, 2]
     norm = matplotlib.colors.Normalize(vmin=0.0, vmax=float(max(heights.max(initial=1.0), city.ceiling_m)))
     cmap = matplotlib.colormaps["viridis"]
-    for lo, hi, kind in zip(city.box_min, city.box_max, city.kinds, strict=True):
+    for k, (lo, hi, kind) in enumerate(zip(city.box_min, city.box_max, city.kinds, strict=True)):
         hatch = "//" if kind == "villa" else None
-        ax.add_patch(
-            Rectangle(
-                (lo[0], lo[1]),
-                hi[0] - lo[0],
-                hi[1] - lo[1],
-                facecolor=cmap(norm(hi[2])),
-                edgecolor="white" if kind != "villa" else "black",
-                linewidth=0.6,
-                hatch=hatch,
-                zorder=2,
-            )
-        )
+        shape = (Polygon(city.footprints[k], closed=True) if city.footprints else
+                 Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1]))
+        shape.set(facecolor=cmap(norm(hi[2])), edgecolor="white" if kind != "villa" else "black", linewidth=0.6,
+                  hatch=hatch, zorder=2)
+        ax.add_patch(shape)
     sm = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
     bar = fig.colorbar(sm, ax=ax, fraction=0.046, pad=0.04)
     bar.set_label(f"building height (m); red line: the ceiling, {city.ceiling_m:g} m")
@@ -87,7 +80,7 @@ def draw_map(
     ax.set_aspect("equal")
     ax.set_xlabel("x (m) - cameras look this way")
     ax.set_ylabel("y (m)")
-    ax.set_title(title or "city, top down")
+    ax.set_title(title or "city, top down", fontsize=9)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=7)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -70,11 +70,13 @@ def test_step_after_the_episode_is_over():
 
 
 def test_unknown_scenario():
-    with pytest.raises(ValueError, match="unknown scenario .s9.: one of s1, s1-cam150, s1-held-out, "
-                       "s1-held-out-cam150, s1-wide, s1-wide-1, s1-wide-1-cam150, s1-wide-cam150, s1-wide-fresh, "
-                       "s1-wide-fresh-cam150, "
-                       "s2, tiny, tiny-wall or a .toml path"):
+    from world import list_scenarios
+
+    names = list_scenarios()
+    assert {"s1", "s2", "tiny", "helsinki", "helsinki-held-out", "plans", "plans-held-out"} <= set(names)
+    with pytest.raises(ValueError) as caught:
         load_scenario("s9")
+    assert str(caught.value) == f"unknown scenario 's9': one of {', '.join(names)} or a .toml path is allowed"
 
 
 @pytest.mark.parametrize(
