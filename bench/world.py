@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resets", type=int, default=40,
                         help="resets timed with a new episode seed each (with a city pool, a change of city)")
+    parser.add_argument("--compare", default=None, metavar="SCENARIO",
+                        help="also step this scenario in the same run (e.g. s1), the two alternated within every "
+                        "repeat, and report the median of the paired ratios of camera frames/s")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -34,9 +37,15 @@ def run(args: argparse.Namespace) -> dict:
     env = make_env(args.scenario)
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
-    frames_per_s, steps_per_s, baseline, render_only = [], [], [], []
+    other = make_env(args.compare) if args.compare else None
+    other_rng = np.random.default_rng(args.seed)
+    if other is not None:
+        other.reset(seed=args.seed)
+    frames_per_s, steps_per_s, baseline, render_only, other_fps = [], [], [], [], []
     try:
-        for _ in range(args.repeats):
+        for repeat in range(args.repeats):
+            if other is not None and repeat % 2 == 0:
+                other_fps.append(_frames_per_s(other, other_rng, args.steps))
             poses = []
             frames = 0
             start = time.perf_counter()
@@ -69,9 +78,12 @@ def run(args: argparse.Namespace) -> dict:
             for view in views:
                 scene.render(view)
             render_only.append(len(views) / (time.perf_counter() - start))
+            if other is not None and repeat % 2 == 1:
+                other_fps.append(_frames_per_s(other, other_rng, args.steps))
             print(
                 f"repeat: {frames_per_s[-1]:.0f} frames/s, {steps_per_s[-1]:.0f} steps/s, "
-                f"baseline {baseline[-1]:.0f} frames/s",
+                f"baseline {baseline[-1]:.0f} frames/s"
+                + (f", {args.compare} {other_fps[-1]:.0f} frames/s" if other is not None else ""),
                 flush=True,
             )
         reset_ms = []
@@ -81,7 +93,16 @@ def run(args: argparse.Namespace) -> dict:
             reset_ms.append((time.perf_counter() - start) * 1000.0)
     finally:
         env.close()
+        if other is not None:
+            other.close()
     fps = statistics.median(frames_per_s)
+    compared = None
+    if other is not None:
+        ratios = [a / b for a, b in zip(frames_per_s, other_fps, strict=True)]
+        compared = {"scenario": args.compare, "buildings": other.city.n_buildings,
+                    "frames_per_s": round(statistics.median(other_fps), 1),
+                    "ratio_median_of_pairs": round(statistics.median(ratios), 3),
+                    "ratios": [round(r, 3) for r in ratios]}
     base = statistics.median(baseline)
     return {
         "scenario": args.scenario,
@@ -97,4 +118,18 @@ def run(args: argparse.Namespace) -> dict:
         "city_pool": env.config.city_seeds or None,
         "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
         "goal_frames_per_s": 250,
+        "compare": compared,
     }
+
+
+def _frames_per_s(env, rng, steps: int) -> float:
+    """Camera frames per second of whole world steps under random actions (a repeat of the other scenario)."""
+    frames = 0
+    start = time.perf_counter()
+    for _ in range(steps):
+        if not env.agents:
+            observations, _ = env.reset()
+            frames += len(observations)
+        observations, *_ = env.step({a: int(rng.integers(7)) for a in env.agents})
+        frames += len(observations)
+    return frames / (time.perf_counter() - start)

@@ -297,6 +297,11 @@ def summarise(flown: list[tuple[EpisodeTally, int]]) -> dict:
         arrival_steps.extend(tally.end_steps[a] for a, o in tally.outcomes.items() if o == "arrived")
     episodes = len(flown)
     low, high = wilson_interval(successes, episodes)
+    failures = [{"episode": k, "city": city, "uav": agent, "outcome": outcome,
+                 "kind": tally.collided_with.get(agent, outcome), "step": tally.end_steps.get(agent),
+                 "position": list(tally.end_positions.get(agent, ()))}
+                for k, (tally, city) in enumerate(flown) for agent, outcome in sorted(tally.outcomes.items())
+                if outcome != "arrived"]
     return {
         "episodes": episodes,
         "success_rate": successes / episodes if episodes else float("nan"),
@@ -306,6 +311,7 @@ def summarise(flown: list[tuple[EpisodeTally, int]]) -> dict:
         "collisions_by_kind": dict(sorted(kinds.items())),
         "mean_path_length_m": float(np.mean(paths)) if paths else float("nan"),
         "mean_steps_to_arrival": float(np.mean(arrival_steps)) if arrival_steps else float("nan"),
+        "failures": failures,
     }
 
 

@@ -31,6 +31,8 @@ class EpisodeTally:
     collided_with: dict[str, str] = field(default_factory=dict)
     end_steps: dict[str, int] = field(default_factory=dict)
     path_lengths: dict[str, float] = field(default_factory=dict)
+    end_positions: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    """Where each UAV was when it ended (the point of contact, for a collision)."""
 
     def add_step(self, rewards: dict, terminations: dict, truncations: dict, infos: dict, step: int) -> None:
         """Account for one environment step (``step`` counts steps since the episode began)."""
@@ -43,6 +45,8 @@ class EpisodeTally:
                     self.collided_with[agent] = info["collided_with"]
                 self.end_steps[agent] = step
                 self.path_lengths[agent] = float(info.get("path_length_m", math.nan))
+                if "position" in info:
+                    self.end_positions[agent] = tuple(float(v) for v in info["position"])
 
     @property
     def success(self) -> bool:

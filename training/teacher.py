@@ -21,6 +21,7 @@ import numpy as np
 
 from swarm.fabric.actions import ACTION_NAMES, HOVER
 from world.city import block_origins
+from world.osm import footprint_tests
 from world.scene import CAMERA_AHEAD_M
 
 UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "back", "left", "right"))
@@ -51,11 +52,20 @@ class RouteTeacher:
         self.ys = self.ys[(self.ys > radius) & (self.ys < sy - radius)]
         self.step = step
         tall = city.box_max[:, 2] + radius > self.altitude - 0.8  # what is in the way at the band's bottom
-        lo = city.box_min[tall, :2] - radius
-        hi = city.box_max[tall, :2] + radius
+        if city.footprints:
+            inside_any, segments_hit = footprint_tests([city.footprints[k] for k in np.flatnonzero(tall)], radius)
+        else:
+            lo = city.box_min[tall, :2] - radius
+            hi = city.box_max[tall, :2] + radius
+
+            def inside_any(points: np.ndarray) -> np.ndarray:
+                return _inside_any(points, lo, hi)
+
+            def segments_hit(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+                return _segments_hit(a, b, lo, hi)
         gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
         points = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        free = ~_inside_any(points, lo, hi)
+        free = ~inside_any(points)
         self.free = free.reshape(gx.shape)
         nx, ny = self.free.shape
         # edges[k][i, j]: the move MOVES[k] from cell (i, j) stays clear along its whole segment
@@ -69,7 +79,7 @@ class RouteTeacher:
             both = self.free[src_i, src_j] & self.free[dst_i, dst_j]
             a = np.stack([gx[src_i, src_j].ravel(), gy[src_i, src_j].ravel()], axis=1)
             b = np.stack([gx[dst_i, dst_j].ravel(), gy[dst_i, dst_j].ravel()], axis=1)
-            clear = ~_segments_hit(a, b, lo, hi)
+            clear = ~segments_hit(a, b)
             ok[src_i, src_j] = both & clear.reshape(both.shape)
             self.edges.append(ok)
 
@@ -193,8 +203,10 @@ class StreetTeacher:
 
     def __init__(self, config, city, start: np.ndarray, close_in_deg: float = 0.0, turn_margin_m: float = 0.0,
                  layer_steps: int = 0, index: int = 0) -> None:
-        if config.layout != "blocks":
-            raise ValueError(f"StreetTeacher needs layout 'blocks', not {config.layout!r}")
+        plan = city.plan if isinstance(city.plan, dict) and {"rows", "columns"} <= set(city.plan) else None
+        if config.layout not in ("blocks", "plan") or (config.layout == "plan" and plan is None):
+            raise ValueError(f"StreetTeacher needs layout 'blocks' or 'plan' (a city with its street plan), "
+                             f"not {config.layout!r}")
         check_teacher("street", close_in_deg, turn_margin_m, layer_steps)
         if isinstance(index, bool) or not isinstance(index, int) or index < 0:
             raise ValueError(f"index = {index!r} is out of range: an integer >= 0 is allowed")
@@ -220,19 +232,28 @@ class StreetTeacher:
         self.routes = RouteTeacher(config, city, start)
         self.altitude = self.routes.altitude
         clearance = float(config.uav_radius_m) + MARGIN_M
-        columns, rows = block_origins(config)
-        edges = [0.0] + [v for y0 in rows for v in (y0, y0 + config.block_m)] + [float(city.size_m[1])]
-        self.bands = [(lo + clearance, hi - clearance) for lo, hi in zip(edges[::2], edges[1::2], strict=True)
-                      if hi - lo > 2 * clearance]
+        if plan is None:
+            columns, rows = block_origins(config)
+            edges = [0.0] + [v for y0 in rows for v in (y0, y0 + config.block_m)] + [float(city.size_m[1])]
+            streets = list(zip(edges[::2], edges[1::2], strict=True))
+            west, east = columns[0], columns[-1] + config.block_m
+        else:  # the plan layout (world.plans): the streets that run through every column, dead ends and all, and
+            # wide enough for a step north or south in the strip to land in (shifted rows leave slivers)
+            streets = [(lo, hi) for lo, hi in plan["streets"]
+                       if hi - lo - 2 * clearance >= float(config.step_horizontal_m)]
+            west, east = plan["strip_x"], plan["east_x"]
+        self.bands = [(lo + clearance, hi - clearance) for lo, hi in streets if hi - lo > 2 * clearance]
         """(y_min, y_max) of each east-west street that a UAV's centre may fly along."""
         step = float(config.step_horizontal_m)
         self.turn_bands = [(lo + m, hi - m) for lo, hi in self.bands
                            for m in [min(self.turn_margin, max(0.0, (hi - lo - step) / 2))]]
         """The bands less the turn margin (never narrower than a step, so every street still has a lattice
         point to turn at): where a UAV in the strip turns east."""
-        self.strip_x = columns[0] - clearance
-        """A UAV west of this is in the take-off strip, clear of every block."""
-        self.east_x = columns[-1] + config.block_m + clearance
+        self.strip_x = west - clearance if self.bands or plan is None else -math.inf
+        """A UAV west of this is in the take-off strip, clear of every block. Where no street runs through the
+        blocks (a plan whose rows are shifted), there is no street to turn into: ``-inf``, and the UAV takes
+        ``RouteTeacher``'s route until the blocks are behind it."""
+        self.east_x = east + clearance
         """A UAV east of this has the blocks behind it."""
 
     def in_band(self, y: float) -> bool:

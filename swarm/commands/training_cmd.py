@@ -182,6 +182,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     curve.add_argument("--title", default=None, help="figure title")
     curve.set_defaults(handler=_generalization)
 
+    from training import baseline
+
+    table = subparsers.add_parser(
+        "baseline",
+        help="fly the shipped policies and the teachers on the held-out family, plans and real districts (table)",
+        description="Fly each flier (the s1 policies, the generalist, the street and route teachers) on each "
+        "held-out set (today's family, held-out plans, held-out real districts) with swarm eval's greedy "
+        "episodes, keep each result as OUT/<flier>__<set>.json (a pair already there is not flown again), and "
+        "write OUT/table.md (success with its 95% Wilson interval, outcomes, where failing UAVs ended) and a "
+        "figure of where they ended (docs/cities.md).",
+    )
+    baseline.add_arguments(table)
+    table.set_defaults(handler=baseline.run)
+
 
 def _train(args: argparse.Namespace) -> int:
     from training.config import load_config, make_config

@@ -15,7 +15,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     verbs = parser.add_subparsers(dest="world_verb", metavar="VERB", required=True)
 
-    listing = verbs.add_parser("list", help="list the scenarios", description="List the shipped scenarios.")
+    listing = verbs.add_parser(
+        "list",
+        help="list the scenarios, or the cities of one scenario's pool",
+        description=(
+            "List the shipped scenarios. With --scenario, list the cities that scenario flies instead: for a pool "
+            "(city_seeds) its first --cities seeds, each with its size, buildings, target zone and where it comes "
+            "from (for real districts: the map file, the split and the window's corner in the map's metres)."
+        ),
+    )
+    listing.add_argument("--scenario", default=None, help="list this scenario's cities (name or .toml path)")
+    listing.add_argument("--cities", type=int, default=10, help="with --scenario: how many of its pool (default 10)")
+    listing.add_argument("--osm", default=None, metavar="FILE",
+                         help="with --scenario: the districts of this .osm.pbf file instead of the scenario's")
     listing.set_defaults(handler=_list)
 
     show = verbs.add_parser(
@@ -30,6 +42,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     show.add_argument("--out", type=Path, default=Path("out/world"), help="folder for the PNG files")
     show.add_argument("--seed", type=int, default=0, help="episode seed: start jitter and target phase")
     show.add_argument("--renderer", choices=("tiny", "egl"), default="tiny", help="camera renderer")
+    show.add_argument("--city-seed", type=int, default=None, metavar="N",
+                      help="draw city N (a plan or a real district, by its seed) instead of the scenario's own")
+    show.add_argument("--osm", default=None, metavar="FILE",
+                      help="a real district of this .osm.pbf file (a scenario with layout 'osm'; default: its own)")
     show.set_defaults(handler=_show)
 
     serve = verbs.add_parser(
@@ -88,13 +104,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.set_defaults(handler=_serve)
 
 
+def _overrides(args: argparse.Namespace) -> dict:
+    out: dict = {}
+    if getattr(args, "city_seed", None) is not None:
+        out.update(city_seed=args.city_seed, city_seeds="")
+    if getattr(args, "osm", None):
+        out["osm_file"] = args.osm
+    return out
+
+
 def _list(args: argparse.Namespace) -> int:
     from world import list_scenarios, load_scenario
 
-    for name in list_scenarios():
+    if args.scenario is not None:
+        return _list_cities(args)
+    names = list_scenarios()
+    width = max(len(name) for name in names)
+    for name in names:
         cfg = load_scenario(name)
         sx, sy = cfg.city_size_m
-        print(f"{name:<6} {cfg.n_uavs} UAV(s)  {sx:g} m x {sy:g} m  {cfg.max_steps} steps  {cfg.description}")
+        print(f"{name:<{width}} {cfg.n_uavs} UAV(s)  {sx:g} m x {sy:g} m  {cfg.max_steps} steps  {cfg.description}")
+    return 0
+
+
+def _list_cities(args: argparse.Namespace) -> int:
+    from world import generate_city, load_scenario
+    from world.pools import parse_city_seeds
+
+    config = load_scenario(args.scenario, **_overrides(args))
+    if args.cities < 1:
+        raise ValueError(f"--cities {args.cities} is out of range: at least 1")
+    seeds = [config.city_seed]
+    if config.city_seeds:
+        pool = parse_city_seeds(config.city_seeds)
+        seeds = [seed for lo, hi in pool.ranges for seed in range(lo, min(hi, lo + args.cities - 1) + 1)]
+        seeds = seeds[: args.cities]
+    for seed in seeds:
+        city = generate_city(config.replace(city_seed=seed, city_seeds=""))
+        sx, sy = city.size_m
+        zone = ", ".join(f"{v:g}" for v in city.target_zone)
+        tall = sum(k == "tall" for k in city.kinds)
+        print(f"city {seed:<7} {sx:g} m x {sy:g} m  {city.n_buildings} buildings ({tall} not to be overflown)  "
+              f"target zone [{zone}]  {city.source or config.layout}", flush=True)
     return 0
 
 
@@ -102,7 +153,7 @@ def _show(args: argparse.Namespace) -> int:
     from world import make_env
     from world.show import show
 
-    env = make_env(args.scenario, renderer=args.renderer)
+    env = make_env(args.scenario, renderer=args.renderer, **_overrides(args))
     try:
         paths = show(env, args.out, seed=args.seed)
     finally:

@@ -199,7 +199,7 @@ SCENE_UPDATE_SCHEMA = {
                         },
                     ),
                     "lines": _any_array("Line primitives (unused)"),
-                    "triangles": _any_array("Triangle list primitives (unused)"),
+                    "triangles": _any_array("Triangle list primitives: the buildings of real districts"),
                     "texts": _any_array("Text primitives (unused)"),
                     "models": _any_array("Model primitives (unused)"),
                 },
@@ -503,22 +503,39 @@ def _entity(entity_id: str, frame_id: str, time_ns: int, *, locked: bool = False
     return entity
 
 
+def _prism_triangles(ring: Any, height: float, colour: Sequence[float]) -> dict[str, Any]:
+    """A foxglove.TriangleListPrimitive of one extruded footprint (walls and roof), three points a triangle."""
+    from world.meshes import prism_mesh
+
+    vertices, _, _, indices = prism_mesh([ring], [float(height)])
+    points = [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in np.round(vertices[indices], 3)]
+    return {
+        "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+        "points": points,
+        "color": _rgba(colour),
+        "colors": [],
+        "indices": [],
+    }
+
+
 def city_scene(city: Any, n_uavs: int, beacon_height_m: float, time_ns: int) -> dict[str, Any]:
     """A foxglove.SceneUpdate of a `world.City`: ground, one cube per building, the green zone, the target's
     beacon (on the target frame) and a marker per UAV (on its frame), so the 3D panel shows them move."""
     from world.scene import BEACON_RGBA, GROUND_RGBA, UAV_RGBA, ZONE_RGBA
 
     sx, sy = city.size_m
-    buildings = [
-        _box((lo + hi) / 2.0, hi - lo, _rgba(colour))
-        for lo, hi, colour in zip(city.box_min, city.box_max, city.colours, strict=True)
-    ]
+    if city.footprints:
+        shapes = {"triangles": [_prism_triangles(ring, hi[2], colour) for ring, hi, colour in
+                                zip(city.footprints, city.box_max, city.colours, strict=True)]}
+    else:
+        shapes = {"cubes": [_box((lo + hi) / 2.0, hi - lo, _rgba(colour))
+                            for lo, hi, colour in zip(city.box_min, city.box_max, city.colours, strict=True)]}
     x0, y0, x1, y1 = city.target_zone
     entities = [
         _entity(
             "ground", WORLD_FRAME, time_ns, cubes=[_box((sx / 2, sy / 2, -0.05), (sx, sy, 0.1), _rgba(GROUND_RGBA))]
         ),
-        _entity("buildings", WORLD_FRAME, time_ns, cubes=buildings),
+        _entity("buildings", WORLD_FRAME, time_ns, **shapes),
         _entity(
             "target_zone",
             WORLD_FRAME,

@@ -60,8 +60,15 @@ class MapCanvas:
         cv2.rectangle(image, self.pixel((0, 0)), self.pixel((sx, sy)), (99, 94, 92), thickness=-1)
         x0, y0, x1, y1 = city.target_zone
         cv2.rectangle(image, self.pixel((x0, y0)), self.pixel((x1, y1)), (51, 191, 26), thickness=-1)
-        for lo, hi, colour, kind in zip(city.box_min, city.box_max, city.colours, city.kinds, strict=True):
+        for k, (lo, hi, colour, kind) in enumerate(zip(city.box_min, city.box_max, city.colours, city.kinds,
+                                                        strict=True)):
             bgr = tuple(int(255 * c) for c in reversed(colour[:3]))
+            if city.footprints:  # a real district's footprint polygon
+                outline = np.array([self.pixel(p) for p in city.footprints[k]], dtype=np.int32)
+                cv2.fillPoly(image, [outline], bgr)
+                if kind == "villa":
+                    cv2.polylines(image, [outline], True, (0, 0, 0), thickness=1)
+                continue
             cv2.rectangle(image, self.pixel(lo[:2]), self.pixel(hi[:2]), bgr, thickness=-1)
             if kind == "villa":
                 # Villas can be overflown: outlined in black so they read differently from tall buildings.
