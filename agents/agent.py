@@ -128,6 +128,10 @@ class Policy:
             self.learner = Learner(tcfg, seed, num_streams=n)
             self.streams = list(self.learner.streams)
             self.resumed = self._resume()
+            if not self.resumed:
+                from training.finetune import start_learners
+
+                start_learners([self.learner], tcfg, 0 if cfg.central else cfg.uav)
         else:
             configure_torch(1)
             self._greedy = load_greedy_policy(cfg.policy)

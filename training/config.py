@@ -117,6 +117,31 @@ class TrainConfig:
     than they would inline (the update due after the action of step t acts from step t + 1 + update_lag on).
     The lag counts world steps, not time, so a run stays deterministic whatever the timing. 0: every update
     runs inline before the next action (the paper's schedule)."""
+    init_from: str = ""
+    """Where every learner's networks start (a fine-tuning run): a run folder (its latest checkpoint), a run's
+    snapshot folder (``RUN/snapshots/<step>``) or a policy folder of single networks (``swarm export --all``),
+    with as many networks as this run has learners, of the same algorithm and camera; learner i takes network
+    i, online and target alike. Empty: random weights. A path is read once, when the run begins: the
+    checkpoints hold everything after."""
+    prior_weight: float = 0.0
+    """With ``init_from``: weight of a large-margin loss that keeps each learner's greedy move where its starting
+    network's was (DQfD's supervised loss, with the starting network, frozen, as the demonstrator: for each
+    replayed frame, max_a [Q(s, a) + margin (a != a_E)] - Q(s, a_E), a_E the prior's greedy move), added to the
+    TD loss; it falls linearly to 0 over ``prior_decay_steps``. 0: plain TD."""
+    prior_margin: float = 0.8
+    """The margin of ``prior_weight``'s loss, in Q's units (the C51 support's)."""
+    prior_decay_steps: int = 0
+    """Environment steps over which ``prior_weight`` falls to 0 (0: it stays as it is)."""
+    guide_steps: int = 0
+    """With ``init_from``: jump-start RL. The first ``guide_steps`` steps of every episode are flown by the
+    starting network's greedy move (frozen), the learner's own epsilon-greedy moves the rest; the guided span
+    falls linearly to 0 over ``guide_decay_steps``. Every transition is learnt from. 0: the learner flies all."""
+    guide_decay_steps: int = 1
+    """Environment steps over which the guided span of ``guide_steps`` falls to 0."""
+    refit_steps: int = 0
+    """With ``init_from``: for this many environment steps the TD target's next move is the starting network's
+    greedy move rather than the target network's, so the values are first fitted to the returns of the policy
+    the run starts from (a distilled network's scores are logits, not returns); then plain TD. 0: none."""
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
@@ -142,6 +167,12 @@ class TrainConfig:
             raise ValueError(
                 f"epsilon_final = {self.epsilon_final} must not exceed epsilon_start = {self.epsilon_start}"
             )
+        if not isinstance(self.init_from, str):
+            raise ValueError(f"init_from = {self.init_from!r} is not allowed: give a folder's path, or nothing")
+        uses_prior = [name for name in ("prior_weight", "guide_steps", "refit_steps") if getattr(self, name)]
+        if uses_prior and not self.init_from:
+            raise ValueError(f"{uses_prior[0]} = {getattr(self, uses_prior[0])!r} needs init_from: it follows the "
+                             "network a run starts from")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size = {self.batch_size} must not exceed buffer_size = {self.buffer_size}")
 
@@ -206,6 +237,10 @@ _INT_RANGES = (
     ("torch_threads", 1, 256),
     ("augment_pad", 0, 16),
     ("update_lag", 0, 1000),
+    ("prior_decay_steps", 0, 10**9),
+    ("guide_steps", 0, 10**6),
+    ("guide_decay_steps", 1, 10**9),
+    ("refit_steps", 0, 10**9),
 )
 
 # (field, low, high, low bound excluded)
@@ -219,6 +254,8 @@ _FLOAT_RANGES = (
     ("v_max", -1e6, 1e6, False),
     ("reward_scale", 0.0, 1e6, True),
     ("step_cost", 0.0, 1e6, False),
+    ("prior_weight", 0.0, 1e6, False),
+    ("prior_margin", 0.0, 1e6, False),
 )
 
 

@@ -81,8 +81,43 @@ class Learner:
         self.last_loss = float("nan")
         self._replay_ready = False
         self.streams = [UavStream(self, index) for index in range(num_streams)]
+        self.prior: QNetwork | None = None
+        """The network the run started from, frozen (``start_from``), where an option follows it
+        (``prior_weight``, ``guide_steps``, ``refit_steps``); None otherwise."""
         self.worker = UpdateWorker(self) if config.update_lag else None
         """Runs the updates of a pipelined learner (``update_lag`` >= 1); None: updates run inline."""
+
+    @property
+    def follows_prior(self) -> bool:
+        """Whether an option of the config follows the starting network (so it is kept, frozen)."""
+        c = self.config
+        return bool(c.prior_weight or c.guide_steps or c.refit_steps)
+
+    def start_from(self, network: QNetwork) -> None:
+        """Begin from ``network``'s weights (online and target alike, and the frozen prior where one is kept).
+        Called on a new run only: a resumed one has them all in its checkpoint."""
+        if self.worker is not None:
+            self.worker.drain()
+        self.online.load_state_dict(network.state_dict())
+        self.target.load_state_dict(network.state_dict())
+        if self.follows_prior:
+            self.prior = self._network()
+            self.prior.load_state_dict(network.state_dict())
+            self.prior.requires_grad_(False)
+        if self.worker is not None:
+            self.worker.restore(None, self.clock)
+
+    def prior_weight_at(self, env_step: int) -> float:
+        """``prior_weight`` at ``env_step``, falling linearly to 0 over ``prior_decay_steps``."""
+        c = self.config
+        if not c.prior_decay_steps:
+            return c.prior_weight
+        return c.prior_weight * max(0.0, 1.0 - env_step / c.prior_decay_steps)
+
+    def guided_span(self, env_step: int) -> float:
+        """Steps at the start of an episode that the prior flies at ``env_step`` (``guide_steps``, falling)."""
+        c = self.config
+        return c.guide_steps * max(0.0, 1.0 - env_step / c.guide_decay_steps)
 
     def _network(self) -> QNetwork:
         c = self.config
@@ -111,9 +146,14 @@ class Learner:
             self.last_loss = loss
         return network
 
-    def explore_or_exploit(self, frame: np.ndarray, env_step: int) -> int:
-        """An epsilon-greedy action at ``env_step``; one uniform draw always, a second only when exploring."""
-        if self.rng.random() < self.epsilon_at(max(env_step, self.clock)):
+    def explore_or_exploit(self, frame: np.ndarray, env_step: int, episode_step: int = 0) -> int:
+        """An epsilon-greedy action at ``env_step``; one uniform draw always, a second only when exploring.
+        Within the guided span (``guide_steps``) of the episode, ``episode_step`` steps in, the prior's greedy
+        move instead (after the same draw)."""
+        explore = self.rng.random() < self.epsilon_at(max(env_step, self.clock))
+        if self.prior is not None and episode_step < self.guided_span(env_step):
+            return self.greedy_action(frame, self.prior)
+        if explore:
             return int(self.rng.integers(N_ACTIONS))
         return self.greedy_action(frame, self.acting_network(env_step))
 
@@ -131,7 +171,7 @@ class Learner:
                     self.updates += batch is not None
             else:
                 if batch is not None:
-                    self.last_loss = self.update(batch)
+                    self.last_loss = self.update(batch, tick)
                 if copy_target:
                     self.target.load_state_dict(self.online.state_dict())
         self.clock = max(self.clock, env_steps_done)
@@ -143,9 +183,9 @@ class Learner:
         self._replay_ready = self._replay_ready or self.replay.can_sample()
         return self._replay_ready
 
-    def update(self, batch: Batch) -> float:
-        """One gradient step on ``batch``, counted; returns the loss."""
-        loss = self.gradient_step(batch)
+    def update(self, batch: Batch, tick: int = 0) -> float:
+        """One gradient step on ``batch`` (due at environment step ``tick``), counted; returns the loss."""
+        loss = self.gradient_step(batch, tick)
         self.updates += 1
         return loss
 
@@ -156,24 +196,40 @@ class Learner:
         return torch.from_numpy(random_shift(packed, self.config.augment_pad, self.augment_rng,
                                              vertical=self.config.augment == "vshift"))
 
-    def gradient_step(self, batch: Batch) -> float:
-        """One gradient step of the online network on ``batch`` (random shifts drawn here); returns the loss."""
+    def gradient_step(self, batch: Batch, tick: int = 0) -> float:
+        """One gradient step of the online network on ``batch`` (random shifts drawn here), due at environment
+        step ``tick`` (the time of the ``prior_weight`` and ``refit_steps`` schedules); returns the loss."""
         frames, next_frames = self.augmented(batch.frames), self.augmented(batch.next_frames)
         actions = torch.from_numpy(batch.actions)
         returns = torch.from_numpy(batch.returns)
         discounts = torch.from_numpy(batch.discounts)
         rows = torch.arange(actions.shape[0])
+        refit = self.prior is not None and tick < self.config.refit_steps
+        out = self.online(frames)
         if self.online.distributional:
             with torch.no_grad():
                 next_probs = self.target(next_frames).exp()
-                best = (next_probs * self.target.support).sum(dim=-1).argmax(dim=1)
+                if refit:  # the starting policy's next move: its own returns are fitted first
+                    best = self.prior.q_values(next_frames).argmax(dim=1)
+                else:
+                    best = (next_probs * self.target.support).sum(dim=-1).argmax(dim=1)
                 target = project_distribution(next_probs[rows, best], returns, discounts, self.target.support)
-            log_probs = self.online(frames)[rows, actions]
-            loss = -(target * log_probs).sum(dim=-1).mean()
+            loss = -(target * out[rows, actions]).sum(dim=-1).mean()
+            q = self.online.expected_q(out)
         else:
             with torch.no_grad():
-                target = returns + discounts * self.target(next_frames).max(dim=1).values
-            loss = F.smooth_l1_loss(self.online(frames)[rows, actions], target)
+                next_q = self.target(next_frames)
+                if refit:
+                    best = self.prior.q_values(next_frames).argmax(dim=1)
+                    following = next_q[rows, best]
+                else:
+                    following = next_q.max(dim=1).values
+                target = returns + discounts * following
+            loss = F.smooth_l1_loss(out[rows, actions], target)
+            q = out
+        weight = self.prior_weight_at(tick) if self.prior is not None else 0.0
+        if weight > 0:
+            loss = loss + weight * margin_loss(q, self.prior.q_values(frames).argmax(dim=1), self.config.prior_margin)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -201,6 +257,7 @@ class Learner:
             "updates": self.updates,
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),
+            **({"prior": self.prior.state_dict()} if self.prior is not None else {}),
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": json.dumps(self.rng.bit_generator.state),
             "torch_rng": self.torch_generator.get_state(),
@@ -215,6 +272,12 @@ class Learner:
             self.worker.drain()
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
+        if self.follows_prior:
+            if "prior" not in state:
+                raise KeyError("prior: the checkpoint keeps no starting network, which this config follows")
+            self.prior = self._network()
+            self.prior.load_state_dict(state["prior"])
+            self.prior.requires_grad_(False)
         self.optimizer.load_state_dict(state["optimizer"])
         self.rng.bit_generator.state = json.loads(state["numpy_rng"])
         self.torch_generator.set_state(state["torch_rng"])
@@ -357,7 +420,7 @@ class UpdateWorker:
             try:
                 loss = None
                 if batch is not None:
-                    loss = learner.gradient_step(batch)
+                    loss = learner.gradient_step(batch, tick)
                     if network is None:
                         network = self._copy_of_online()
                     else:
@@ -379,6 +442,15 @@ class UpdateWorker:
                     self._spare.append(network)
                 self._busy = False
                 self._lock.notify_all()
+
+
+def margin_loss(q: torch.Tensor, expert: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's large-margin loss: mean over rows of max_a [Q(s, a) + margin (a != a_E)] - Q(s, a_E); 0 where
+    the expert's move ``a_E`` already leads every other by ``margin``."""
+    rows = torch.arange(q.shape[0])
+    margins = torch.full_like(q, float(margin))
+    margins[rows, expert] = 0.0
+    return ((q + margins).max(dim=1).values - q[rows, expert]).mean()
 
 
 def random_shift(packed: np.ndarray, pad: int, rng: np.random.Generator, *, vertical: bool = False) -> np.ndarray:
@@ -416,6 +488,8 @@ class UavStream:
         self.learner = learner
         self.index = index
         self.in_episode = False
+        self.episode_step = 0
+        """Actions this stream has taken since its episode's first frame (the time of ``guide_steps``)."""
 
     def step(
         self,
@@ -445,6 +519,7 @@ class UavStream:
         if first:
             replay.begin_episode(stream)
             self.in_episode = True
+            self.episode_step = 0
         else:
             if not self.in_episode:
                 raise ValueError(f"stream {stream}: an outcome arrived outside an episode (first frame missing)")
@@ -455,7 +530,8 @@ class UavStream:
             if terminated or truncated:
                 self.in_episode = False
                 return None
-        action = learner.explore_or_exploit(frame, env_step)
+        action = learner.explore_or_exploit(frame, env_step, self.episode_step)
+        self.episode_step += 1
         replay.add(stream, pack_frames(frame), action, origin=origin)
         learner.transitions += 1
         learner.advance_clock(env_step + 1)
@@ -470,7 +546,8 @@ class UavStream:
         self.in_episode = False
 
     def state_dict(self) -> dict:
-        return {"in_episode": self.in_episode}
+        return {"in_episode": self.in_episode, "episode_step": self.episode_step}
 
     def load_state_dict(self, state: dict) -> None:
         self.in_episode = bool(state["in_episode"])
+        self.episode_step = int(state.get("episode_step", 0))

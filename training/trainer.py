@@ -121,10 +121,14 @@ class Trainer:
         self.segments: list[list[list]] = [[] for _ in self.learners]
         self.feed: Feed = {}
         self._checkpointed_step = -1
-        if resume:
-            self._resume()
-        else:
-            self._start()
+        try:
+            if resume:
+                self._resume()
+            else:
+                self._start()
+        except BaseException:
+            self.close()
+            raise
         self._window_clock = (time.perf_counter(), self.step)
 
     # --- the loop ------------------------------------------------------------------------------------
@@ -213,6 +217,9 @@ class Trainer:
         for name in (CONFIG_FILE, CHECKPOINT_FILE):
             if (self.run_dir / name).exists():
                 raise ValueError(f"{self.run_dir} already holds a run: resume it or choose another folder")
+        from training.finetune import start_learners
+
+        start_learners(self.learners, self.config)  # checked before the folder is made
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.config.write_toml(self.run_dir / CONFIG_FILE)
         write_header(self.run_dir / METRICS_FILE)

@@ -35,6 +35,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "process, an update's weights acting K steps later than inline (deterministic); "
                        "default 0: updates inline, the paper's schedule")
     train.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in this folder")
+    tune = train.add_argument_group(
+        "fine-tuning", "start from trained or distilled networks and learn on from the scenario's reward (the "
+        "options after --init-from follow the starting network, kept frozen beside the learner)")
+    tune.add_argument("--init-from", type=Path, metavar="SOURCE",
+                      help="start every learner from SOURCE's networks: a run folder (its latest checkpoint, e.g. a "
+                      "swarm distill run), a snapshot folder (RUN/snapshots/<step>) or a policy folder of single "
+                      "networks (swarm export --all); same algorithm, camera and number of learners; the scenario "
+                      "defaults to the source's")
+    tune.add_argument("--epsilon-start", type=float, metavar="P",
+                      help="exploration at the first step, falling to 0.01 over 50,000 steps (default 1.0; a "
+                      "fine-tune starts low, e.g. 0.1, or its first episodes are random)")
+    tune.add_argument("--prior-weight", type=float, metavar="W",
+                      help="DQfD's large-margin loss toward the starting network's greedy move on every replayed "
+                      "frame, weight W beside the TD loss (default 0: plain TD)")
+    tune.add_argument("--prior-margin", type=float, metavar="M", help="its margin, in Q's units (default 0.8)")
+    tune.add_argument("--prior-decay-steps", type=int, metavar="N",
+                      help="steps over which --prior-weight falls linearly to 0 (default 0: it stays)")
+    tune.add_argument("--guide-steps", type=int, metavar="H",
+                      help="jump-start RL: the starting network flies the first H steps of every episode, the "
+                      "learner the rest (default 0)")
+    tune.add_argument("--guide-decay-steps", type=int, metavar="N",
+                      help="steps over which the guided span falls linearly from H to 0 (default 1)")
+    tune.add_argument("--refit-steps", type=int, metavar="N",
+                      help="for the first N steps, the TD target's next move is the starting network's, so the "
+                      "values are first fitted to its returns (a distilled network's scores are logits, not "
+                      "returns) (default 0)")
     train.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                        help="keep the learners every N steps under RUN/snapshots/<step>/ (a multiple of "
                        "--log-every; default 0: only the latest checkpoint is kept)")
@@ -209,8 +235,20 @@ def _train(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "log_every": args.log_every,
         "update_lag": args.update_lag,
+        "init_from": None if args.init_from is None else str(args.init_from),
+        "epsilon_start": args.epsilon_start,
+        "prior_weight": args.prior_weight,
+        "prior_margin": args.prior_margin,
+        "prior_decay_steps": args.prior_decay_steps,
+        "guide_steps": args.guide_steps,
+        "guide_decay_steps": args.guide_decay_steps,
+        "refit_steps": args.refit_steps,
     }
     given = {key: value for key, value in chosen.items() if value is not None}
+    if args.resume is None and args.init_from is not None and args.scenario is None and args.config is None:
+        from training.finetune import source_scenario
+
+        given["scenario"] = source_scenario(args.init_from)
     if args.resume is not None:
         if args.out is not None and args.out != args.resume:
             raise ValueError("give either --out (a new run) or --resume (an existing one), not both")

@@ -8,7 +8,7 @@ import pytest
 
 from swarm.launcher import LaunchConfig, Launcher
 from training.config import make_config
-from training.trainer import Trainer
+from training.trainer import Trainer, train
 from world import make_env
 
 STEPS = 300
@@ -50,11 +50,21 @@ def normalise(record: dict) -> dict:
     return json.loads(json.dumps(record, sort_keys=True))
 
 
-@pytest.mark.parametrize(("policy", "steps", "lag"), [("ip", STEPS, 0), ("sp", STEPS // 2, 0), ("ip", STEPS, 2)])
-def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps, lag):
+@pytest.mark.parametrize(("policy", "steps", "lag", "tuned"),
+                         [("ip", STEPS, 0, False), ("sp", STEPS // 2, 0, False), ("ip", STEPS, 2, False),
+                          ("ip", STEPS // 2, 0, True)])
+def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps, lag, tuned):
     """IP: three agent processes, one learner each. SP: one central agent process acting for all three.
-    With ``lag``, the learners are pipelined (their updates on threads, acting ``lag`` steps later) in both."""
+    With ``lag``, the learners are pipelined (their updates on threads, acting ``lag`` steps later) in both.
+    ``tuned``: a fine-tune, every learner started from another run's networks, with a guided span, a margin
+    loss toward them and a refit of the values (each agent process loads its own UAV's network)."""
     learner = LEARNER | ({"update_lag": lag} if lag else {})
+    if tuned:
+        source = tmp_path / "source"
+        start = make_config("c51-duel", "cpu", scenario="s1", seed=8, steps=60, **LEARNER)
+        train(start, source, progress=False)
+        learner |= {"init_from": str(source), "guide_steps": 20, "guide_decay_steps": steps, "prior_weight": 0.5,
+                    "refit_steps": steps // 2, "epsilon_start": 0.3}
     env = RecordingEnv(make_env("s1"))
     config = make_config("c51-duel", "cpu", scenario="s1", seed=3, steps=steps, policy=policy, **learner)
     trainer = Trainer(config, tmp_path / "in_process", env=env)

@@ -68,7 +68,7 @@ def test_a_pipelined_learner_acts_otherwise_than_an_inline_one_once_it_learns():
 def test_a_failed_update_is_raised_where_the_learner_acts(monkeypatch):
     config = small_config(train_every=1, learning_starts=5, update_lag=1)
     learner = Learner(config, 0)
-    monkeypatch.setattr(learner, "gradient_step", lambda batch: 1 / 0)
+    monkeypatch.setattr(learner, "gradient_step", lambda batch, tick: 1 / 0)
     try:
         with pytest.raises(RuntimeError, match="update thread failed: ZeroDivisionError"):
             for k, item in enumerate(synthetic_episode_feed(0, 40)):
