@@ -240,7 +240,7 @@ def load_greedy_policy(path: Path) -> Callable[..., int]:
     to it, and needs the episode's ``step``."""
     import torch
 
-    from agents.levels import LEVEL_KEY, check_climb, level_action, vertical_moves
+    from agents.levels import level_action, policy_climb, vertical_moves
 
     path = Path(path)
     if not path.exists():
@@ -253,7 +253,7 @@ def load_greedy_policy(path: Path) -> Callable[..., int]:
             info = json.loads(extra["policy.json"]) if extra["policy.json"] else {}
         except json.JSONDecodeError:
             info = {}
-        climb = check_climb(info.get(LEVEL_KEY) if isinstance(info, dict) else None, str(path))
+        climb = policy_climb(info, str(path))
         if climb is None:
             def act_scripted(frame: np.ndarray, step: int | None = None) -> int:
                 with torch.no_grad():

@@ -25,6 +25,31 @@ def check_climb(value: object, where: str) -> int | None:
     return value
 
 
+RULE_KEY = "rule"
+"""The key of a policy file's metadata that names the rule its flier keeps around the network: ``none`` (the
+network's move as it is) or ``flight-level`` (climb ``climb_steps`` at take-off, then level). A file written
+before the key existed has a flight level where it holds ``climb_steps``, and no rule otherwise."""
+RULES = ("none", "flight-level")
+
+
+def policy_climb(info: object, where: str) -> int | None:
+    """The climb of the flight level that a policy file's metadata ``info`` says its flier keeps (None: no rule),
+    or a one-line error naming ``where`` for a rule this flier does not know or one the file does not carry."""
+    info = info if isinstance(info, dict) else {}
+    rule = info.get(RULE_KEY, "flight-level" if LEVEL_KEY in info else "none")
+    if rule not in RULES:
+        raise ValueError(f"{where} needs the rule {rule!r}, which this flier does not know (it keeps "
+                         f"{' or '.join(repr(r) for r in RULES)})")
+    if rule == "none":
+        if LEVEL_KEY in info:
+            raise ValueError(f"{where}: rule 'none' with {LEVEL_KEY} = {info[LEVEL_KEY]!r}: a file carries a "
+                             "climb only for the rule 'flight-level'")
+        return None
+    if LEVEL_KEY not in info:
+        raise ValueError(f"{where} needs the rule 'flight-level' but does not carry its climb ({LEVEL_KEY})")
+    return check_climb(info[LEVEL_KEY], where)
+
+
 def vertical_moves(action_names: Sequence[str]) -> tuple[int, int]:
     """The indices of ``up`` and ``down`` among a policy's action names."""
     names = list(action_names)
@@ -52,4 +77,4 @@ def level_action(q: torch.Tensor | np.ndarray, step: int | None, climb: int | No
     return int(torch.where(level, scores, torch.full_like(scores, -torch.inf)).argmax().item())
 
 
-__all__ = ["LEVEL_KEY", "check_climb", "level_action", "vertical_moves"]
+__all__ = ["LEVEL_KEY", "RULE_KEY", "RULES", "check_climb", "level_action", "policy_climb", "vertical_moves"]

@@ -26,6 +26,7 @@ from torch import nn
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
+from agents.levels import RULE_KEY
 from training.levels import LEVEL_KEY, check_flight_levels, climb_steps, run_flight_levels
 from training.networks import CHANNELS, FRAME_SHAPE, QNetwork
 
@@ -151,6 +152,7 @@ def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names:
             raise ValueError(f"{checkpoint}: a policy with flight levels flies one UAV's level, and this one "
                              "names no UAV")
         info[LEVEL_KEY] = climb_steps(flight_levels, info["uav"])
+    info[RULE_KEY] = "flight-level" if flight_levels else "none"
     with _quiet_jit():
         scripted = torch.jit.script(GreedyPolicy(network))
         # Saved to memory first: saved to atomic_write's temporary file, the archive would be named after it.
@@ -311,6 +313,7 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
         }
         if first["flight_levels"]:
             info[LEVEL_KEY] = climb_steps(first["flight_levels"], uav)
+        info[RULE_KEY] = "flight-level" if first["flight_levels"] else "none"
         with _quiet_jit():
             scripted = torch.jit.script(EnsemblePolicy([modules[uav] for _, modules in members]))
             archive = io.BytesIO()

@@ -18,7 +18,8 @@ import torch
 
 from training.checkpoint import load_policy_network
 from training.config import TrainConfig
-from training.levels import LEVEL_KEY, check_climb, climb_steps, level_action, run_flight_levels
+from agents.levels import policy_climb
+from training.levels import climb_steps, level_action, run_flight_levels
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork
 from training.runtime import configure_torch
@@ -95,7 +96,7 @@ def _policy_folder_actors(folder: Path) -> tuple[list[Callable[..., int]], str, 
             info = json.loads(extra["policy.json"]) if extra["policy.json"] else {}
         except json.JSONDecodeError:
             info = {}
-        climb = check_climb(info.get(LEVEL_KEY) if isinstance(info, dict) else None, str(folder / name))
+        climb = policy_climb(info, str(folder / name))
         actors.append(functools.partial(_scripted_action, scripted, climb=climb))
     return actors, scenario, "policies"
 

@@ -140,8 +140,38 @@ def test_metadata_is_stored_in_the_file_and_shown_by_info(ip_run, tmp_path, caps
         "frame_shape": [84, 84, 3],
         "action_names": list(ACTION_NAMES),
         "software_version": __version__,
+        "rule": "none",
     }
     assert {key: info[key] for key in expected} == expected
+
+
+def test_a_policy_file_says_which_rule_it_needs_and_a_rule_it_lacks_is_a_one_line_error(ip_run, frames, tmp_path):
+    from agents.agent import load_greedy_policy
+
+    out = tmp_path / "policy.pt"
+    assert main(["export", str(ip_run), "--uav", "0", "--out", str(out)]) == 0
+    extra = {"policy.json": ""}
+    scripted = torch.jit.load(str(out), _extra_files=extra)
+    info = json.loads(extra["policy.json"])
+    assert info["rule"] == "none" and "climb_steps" not in info
+    expected = network_of(learner_file(ip_run, 0)).q_values(torch.from_numpy(frames)).argmax(dim=1).tolist()
+    assert [load_greedy_policy(out)(frame) for frame in frames] == expected  # no rule: the network's move
+    for changes, message in (
+        ({"rule": "formation"}, "needs the rule 'formation', which this flier does not know"),
+        ({"rule": "flight-level"}, "needs the rule 'flight-level' but does not carry its climb"),
+        ({"rule": "none", "climb_steps": 2}, "rule 'none' with climb_steps = 2"),
+        ({"rule": "flight-level", "climb_steps": -1}, "climb_steps = -1 is not a number of steps"),
+    ):
+        bad = tmp_path / "bad.pt"
+        torch.jit.save(scripted, str(bad), _extra_files={"policy.json": json.dumps(info | changes)})
+        with pytest.raises(ValueError, match="") as caught:
+            load_greedy_policy(bad)
+        assert message in str(caught.value) and "\n" not in str(caught.value), caught.value
+    levelled = tmp_path / "levelled.pt"
+    torch.jit.save(scripted, str(levelled), _extra_files={"policy.json": json.dumps(
+        info | {"rule": "flight-level", "climb_steps": 2})})
+    act = load_greedy_policy(levelled)
+    assert [act(frames[0], step=k) for k in (0, 1)] == [ACTION_NAMES.index("up")] * 2
 
 
 def test_the_export_loads_and_flies_without_the_training_code(ip_run, frames, tmp_path):
