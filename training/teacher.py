@@ -288,6 +288,106 @@ class StreetTeacher:
         return self.routes.actions(position, target_xy)
 
 
+class CorridorTeacher:
+    """A teacher for a city of any plan, real districts included: east along open corridors, moves a camera can
+    tell, with no street plan to read.
+
+    A corridor is a row of the lattice (``RouteTeacher``'s, at the take-off altitude) that runs clear east from
+    a cell to the target's column, and from whose end the target can be reached. Every move follows from what is
+    in view: on a corridor the way ahead is open as far as the frame shows, so the move is east; off one, the
+    move is north or south to the nearest cell of a corridor (in the take-off strip, always north to the next
+    one where there is one, as ``StreetTeacher`` turns: "is the way ahead open?" is what a camera tells, not
+    which of two corridors is nearer); near the target (within ``approach_m`` along x, where its beacon is in
+    view), and where no corridor runs at all, the shortest route. Like the other teachers it sees the map, its own
+    pose and the target, never another UAV. Every move of a tie is given (``actions``), as ``RouteTeacher`` does.
+    """
+
+    def __init__(self, config, city, start: np.ndarray, approach_m: float = 24.0) -> None:
+        self.routes = RouteTeacher(config, city, start)
+        self.config = config
+        self.altitude = self.routes.altitude
+        self.approach_m = float(approach_m)
+        r = self.routes
+        clearance = float(config.uav_radius_m) + MARGIN_M
+        tall = city.box_max[:, 2] + clearance > self.altitude - 0.8
+        self.strip_x = float(city.box_min[tall, 0].min()) - clearance if tall.any() else math.inf
+        """West of this no building stands in the way: the take-off strip."""
+        self.approaching = False
+        """Set once the UAV first comes within ``approach_m`` of the target along x: from then on it takes the
+        shortest route whatever its position (a route around a building near the target may lead west again,
+        and turning back to a corridor there would go to and fro)."""
+        self._target_column: int | None = None
+        self._corridor = np.zeros_like(r.free)
+        self._to_corridor = np.full(r.free.shape, np.inf)
+        self._dist = np.full(r.free.shape, np.inf)
+
+    def _plan(self, target_xy: np.ndarray) -> None:
+        """Corridors towards the target's column (replanned when the moving target changes column)."""
+        r = self.routes
+        column = int(np.argmin(np.abs(r.xs - (target_xy[0] - self.approach_m))))
+        self._dist = r.distances(target_xy)
+        if column == self._target_column:
+            return
+        self._target_column = column
+        nx, ny = r.free.shape
+        east = r.edges[0]  # MOVES[0] is FRONT
+        corridor = np.zeros_like(r.free)
+        for j in range(ny):
+            reaches = r.free[column, j] and self._dist[column, j] < np.inf
+            for i in range(column, -1, -1):
+                if i < column:
+                    reaches = reaches and bool(east[i, j])
+                corridor[i, j] = reaches
+        corridor[column + 1:, :] = False
+        self._corridor = corridor
+        to_corridor = np.full(r.free.shape, np.inf)
+        queue = deque(zip(*np.nonzero(corridor), strict=True))
+        for i, j in queue:
+            to_corridor[i, j] = 0.0
+        while queue:
+            i, j = queue.popleft()
+            for k, (_, di, dj) in enumerate(MOVES):
+                pi, pj = i - di, j - dj
+                if 0 <= pi < nx and 0 <= pj < ny and to_corridor[pi, pj] == np.inf and r.edges[k][pi, pj]:
+                    to_corridor[pi, pj] = to_corridor[i, j] + 1.0
+                    queue.append((pi, pj))
+        self._to_corridor = to_corridor
+
+    def action(self, position: np.ndarray, target_xy: np.ndarray, others: Sequence[np.ndarray] = ()) -> int:
+        return self.actions(position, target_xy, others)[0]
+
+    def actions(self, position: np.ndarray, target_xy: np.ndarray,
+                others: Sequence[np.ndarray] = ()) -> tuple[int, ...]:
+        """The corridor route's moves; ``others`` goes unused (see ``RouteTeacher.actions``)."""
+        position = np.asarray(position, dtype=np.float64)
+        target_xy = np.asarray(target_xy, dtype=np.float64)
+        if position[2] < self.altitude - 0.8:
+            return (UP,)
+        here = self.routes.cell(position)
+        self.approaching = self.approaching or position[0] >= target_xy[0] - self.approach_m
+        if here is None or self.approaching:
+            return self.routes.actions(position, target_xy)
+        self._plan(target_xy)
+        i, j = here
+        if self._corridor[i, j]:
+            return (FRONT,)
+        if self._to_corridor[i, j] == np.inf:
+            return self.routes.actions(position, target_xy)
+        r = self.routes
+        nx, ny = r.free.shape
+        if position[0] < self.strip_x:  # in the strip: north to the next corridor where one lies north
+            north = [jj for jj in range(j + 1, ny) if self._corridor[i, jj] and r.free[i, j:jj + 1].all()]
+            south = [jj for jj in range(j - 1, -1, -1) if self._corridor[i, jj] and r.free[i, jj:j + 1].all()]
+            if north or south:
+                return (LEFT,) if north else (RIGHT,)
+        options = []
+        for k, (action, di, dj) in enumerate(MOVES):
+            ni, nj = i + di, j + dj
+            if 0 <= ni < nx and 0 <= nj < ny and r.edges[k][i, j] and self._to_corridor[ni, nj] < self._to_corridor[i, j]:
+                options.append(action)
+        return tuple(options) or self.routes.actions(position, target_xy)
+
+
 class GiveWay:
     """A teacher that waits (hovers) while another UAV stands close ahead in its own camera's view.
 
@@ -300,7 +400,7 @@ class GiveWay:
     behind it (the cameras all look east), so no two UAVs wait for each other.
     """
 
-    def __init__(self, inner: RouteTeacher | StreetTeacher, config, city, give_way_m: float) -> None:
+    def __init__(self, inner: RouteTeacher | StreetTeacher | CorridorTeacher, config, city, give_way_m: float) -> None:
         self.inner = inner
         self.range = float(give_way_m)
         self.tan_half = math.tan(math.radians(float(config.fov_deg) / 2.0))
@@ -334,7 +434,7 @@ class GiveWay:
         return ((HOVER,) if waits and moves[0] != HOVER else moves), waits
 
 
-TEACHERS = {"route": RouteTeacher, "street": StreetTeacher}
+TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher}
 """The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
 MAX_LAYER_STEPS = 8
 """Most vertical steps between two UAVs' layers that ``layer_steps`` takes."""

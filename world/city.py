@@ -7,6 +7,7 @@ The city is data (axis-aligned boxes with colours); `world.scene` turns it into 
 from __future__ import annotations
 
 import colorsys
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from typing import Any
@@ -96,6 +97,8 @@ def generate_city(config: WorldConfig) -> City:
     if config.layout == "plan":
         from world.plans import generate_plan
         return generate_plan(config)
+    if config.layout == "mix":
+        return _mixed(config)
     boxes: list[tuple[list[float], list[float], str]] = []
     columns, rows = block_origins(config)
     for x0 in columns:
@@ -111,6 +114,41 @@ def generate_city(config: WorldConfig) -> City:
         ceiling_m=float(config.ceiling_m),
         target_zone=tuple(float(v) for v in config.target_zone),
     )
+
+
+def mixed_scenario(config: WorldConfig) -> WorldConfig:
+    """The config of the scenario whose city seed ``config.city_seed`` of a ``mix`` is (``WorldConfig.mix``)."""
+    from world.config import MIX_SHARED, load_scenario
+
+    name = config.mix[config.city_seed % len(config.mix)]
+    sub = load_scenario(name)
+    if sub.layout == "mix":
+        raise ValueError(f"scenario {config.scenario!r} mixes {name!r}, itself a mix: name the scenarios it mixes")
+    differ = [f"{field} {getattr(sub, field)!r} there, {getattr(config, field)!r} here" for field in MIX_SHARED
+              if _normal(getattr(sub, field)) != _normal(getattr(config, field))]
+    if differ:
+        raise ValueError(f"scenario {config.scenario!r} mixes {name!r}, which differs from it: {'; '.join(differ)}")
+    sx, sy = sub.city_size_m
+    if sx > config.city_size_m[0] or sy > config.city_size_m[1]:
+        raise ValueError(f"scenario {config.scenario!r} mixes {name!r}, whose cities ({sx:g} m x {sy:g} m) are larger "
+                         f"than its city_size_m {tuple(config.city_size_m)!r}")
+    return dataclasses.replace(sub, city_seed=config.city_seed, city_seeds="")
+
+
+def _normal(value):
+    return tuple(_normal(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def _mixed(config: WorldConfig) -> City:
+    """The city of seed ``config.city_seed`` in a ``mix``: its own scenario's city, with that scenario's start
+    region where the city draws none."""
+    sub = mixed_scenario(config)
+    city = generate_city(sub)
+    region = city.start_region or (tuple(float(v) for v in sub.start_region) if sub.start_region else None)
+    if region is None:
+        raise ValueError(f"scenario {config.scenario!r} mixes {sub.scenario!r}, which has no start_region: its UAVs "
+                         "would take off at fixed starts in every city")
+    return dataclasses.replace(city, start_region=region, source=f"{sub.scenario}: {city.source or sub.layout}")
 
 
 def _district(config: WorldConfig) -> City:

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 RENDERERS = ("tiny", "egl")
-LAYOUTS = ("blocks", "wall", "osm", "plan")
+LAYOUTS = ("blocks", "wall", "osm", "plan", "mix")
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,11 @@ class WorldConfig:
     district (``world.osm``); ``plan``: a city of its own plan (``world.plans``): extent, block size, road width and
     an irregular grid drawn by the city seed in the ``plan_*`` ranges; it needs ``start_region`` and
     ``target_region``."""
+    mix: tuple[str, ...] = ()
+    """With ``layout = "mix"``: the scenarios whose cities take turns, city seed ``k`` giving the city of seed
+    ``k`` of scenario ``mix[k % len(mix)]`` (its plan, extent, target zone and start region; a district's or a
+    plan's split is the seed's own: seeds 0-999 are held out in every scenario). They share this scenario's
+    camera, UAVs and moves (``MIX_SHARED``); ``city_size_m`` here is the largest extent a city may have."""
     osm_file: str = ""
     """With ``layout = "osm"``: the ``.osm.pbf`` file whose buildings make the districts (empty: the bundled
     central Helsinki extract, ``world/data/helsinki.osm.pbf``); see ``world.osm``."""
@@ -217,6 +222,15 @@ class WorldConfig:
                                               and ty1 - ty0 >= zl):
                 raise ValueError(f"target_region={self.target_region!r} is out of range: a rectangle at least "
                                  f"target_zone_size_m={self.target_zone_size_m!r} in size is allowed")
+        if self.layout == "mix":
+            if not self.mix or not all(isinstance(name, str) and name for name in self.mix):
+                raise ValueError(f"mix={self.mix!r} is not allowed: layout='mix' needs the names of the scenarios "
+                                 "whose cities take turns")
+            if not self.start_region:
+                raise ValueError("layout='mix' needs start_region: where UAVs take off in a city whose scenario "
+                                 "draws no starts of its own")
+        elif self.mix:
+            raise ValueError(f"mix={self.mix!r} needs layout='mix', not {self.layout!r}")
         if self.layout == "osm" and not self.target_region:
             raise ValueError("layout='osm' needs target_region: where in each district the target zone may lie")
         for name in ("plan_extent_m", "plan_block_m", "plan_road_m"):
@@ -354,6 +368,9 @@ def load_scenario(name_or_path: str, **overrides: Any) -> WorldConfig:
     return WorldConfig(**_normalise(data)).replace(**overrides) if overrides else WorldConfig(**_normalise(data))
 
 
+MIX_SHARED = ("fov_deg", "image_size", "starts", "uav_radius_m", "step_horizontal_m", "step_vertical_m",
+              "arrival_radius_m", "step_duration_s", "target_speed_mps")
+"""What the scenarios of a ``mix`` share with it: the camera, the UAVs and how they move, the target's speed."""
 CAMERA_FIELDS = ("fov_deg", "image_size")
 """The world config fields that make a UAV's camera: a policy sees frames only as the camera it was trained
 with draws them."""
@@ -374,4 +391,5 @@ def camera_mismatch(trained_scenario: str, config: Any) -> str | None:
             f"trained on ({', '.join(differ)}): they will see frames unlike any they learnt from")
 
 
-__all__ = ["WorldConfig", "list_scenarios", "load_scenario", "RENDERERS", "CAMERA_FIELDS", "camera_mismatch"]
+__all__ = ["WorldConfig", "list_scenarios", "load_scenario", "RENDERERS", "CAMERA_FIELDS", "MIX_SHARED",
+           "camera_mismatch"]

@@ -82,7 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("run", type=Path, metavar="SOURCE", nargs="?", default=None,
                           help="run folder, policy folder or snapshot folder (or none, with --teacher)")
-    evaluate.add_argument("--teacher", choices=("route", "street"), default=None,
+    evaluate.add_argument("--teacher", choices=("route", "street", "corridor"), default=None,
                           help="fly the privileged teacher that swarm distill learns from instead of a SOURCE "
                           "(it sees the city map, its own pose and the target): what a distilled policy can "
                           "reach at best; needs --scenario")
@@ -146,10 +146,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     teach.add_argument("--max-steps", type=int, default=300, help="time limit of a collection episode (default 300)")
     teach.add_argument("--max-frames", type=int, default=60_000,
                        help="frames kept per UAV, the oldest dropped first; 21 KB each (default 60000)")
-    teach.add_argument("--teacher", choices=("route", "street"), default="route",
+    teach.add_argument("--teacher", choices=("route", "street", "corridor"), default="route",
                        help="route: every move that starts a shortest route; street: along the east-west streets, "
-                       "then sideways to the target once the blocks are behind, moves a wide camera can tell "
-                       "(default route)")
+                       "then sideways to the target once the blocks are behind, moves a wide camera can tell; "
+                       "corridor: east along rows that run clear to the target, north or south to the nearest "
+                       "one, for cities of any plan and real districts (default route)")
     teach.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
                        help="street teacher: past the blocks, fly on east until the beacon is DEG off the nose, "
                        "then sideways to it (default 0: sideways at once, onto the beacon's line, where UAVs "

@@ -164,7 +164,7 @@ def test_a_policy_file_says_which_rule_it_needs_and_a_rule_it_lacks_is_a_one_lin
     ):
         bad = tmp_path / "bad.pt"
         torch.jit.save(scripted, str(bad), _extra_files={"policy.json": json.dumps(info | changes)})
-        with pytest.raises(ValueError, match="") as caught:
+        with pytest.raises(ValueError) as caught:
             load_greedy_policy(bad)
         assert message in str(caught.value) and "\n" not in str(caught.value), caught.value
     levelled = tmp_path / "levelled.pt"

@@ -1,0 +1,75 @@
+"""The corridor teacher: east along rows that run clear to the target, for cities of any plan and real districts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarm.fabric.actions import ACTION_NAMES
+from training.metrics import EpisodeTally
+from training.teacher import CorridorTeacher, RouteTeacher, StreetTeacher
+from world import episode_seed, make_env
+from world.motion import first_static_contact
+
+FRONT, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("front", "left", "right"))
+DELTAS = {0: (0, 0, 1.6), 1: (0, 0, -1.6), 2: (4.0, 0, 0), 3: (-4.0, 0, 0), 4: (0, 4.0, 0), 5: (0, -4.0, 0),
+          6: (0, 0, 0)}
+
+
+def fly(scenario: str, episodes: int) -> tuple[float, int]:
+    """Missions completed by the corridor teacher alone, and its moves into a building (none expected)."""
+    env = make_env(scenario, max_steps=300)
+    successes, into_buildings = 0, 0
+    try:
+        for k in range(episodes):
+            env.reset(seed=episode_seed(21, k))
+            teachers = {a: CorridorTeacher(env.config, env.city, env.positions[i])
+                        for i, a in enumerate(env.possible_agents)}
+            tally, step = EpisodeTally(), 0
+            while env.agents:
+                actions = {a: teachers[a].action(env.positions[int(a[4:])], env.target_xy) for a in env.agents}
+                for agent, action in actions.items():
+                    contact = first_static_contact(env.positions[int(agent[4:])], np.array(DELTAS[action]),
+                                                   env.city, env.config.uav_radius_m)
+                    into_buildings += contact is not None and contact.what == "building"
+                _, rewards, terms, truncs, infos = env.step(actions)
+                step += 1
+                tally.add_step(rewards, terms, truncs, infos, step)
+            successes += tally.success
+    finally:
+        env.close()
+    return successes / episodes, into_buildings
+
+
+def test_the_corridor_teacher_flies_real_districts_and_plans_without_a_street_plan():
+    for scenario in ("helsinki-held-out", "plans-held-out"):
+        success, into_buildings = fly(scenario, 6)
+        assert success >= 0.75, (scenario, success)  # its failures are UAVs meeting: it never sees the others
+        assert into_buildings == 0, scenario
+
+
+def test_on_a_corridor_it_flies_east_and_in_the_strip_it_turns_north_to_the_next_one():
+    env = make_env("s1-held-out")
+    try:
+        env.reset(seed=episode_seed(4, 0))
+        start = env.positions[0].copy()
+        corridor = CorridorTeacher(env.config, env.city, start)
+        street = StreetTeacher(env.config, env.city, start)
+        routes = RouteTeacher(env.config, env.city, start)
+        target = np.asarray(env.target_xy)
+        corridor.actions(start, target)  # plans the corridors
+        seen = set()
+        for j, y in enumerate(routes.ys):
+            position = np.array([routes.xs[1], y, start[2]])
+            if not routes.free[1, j] or position[0] >= corridor.strip_x:
+                continue
+            moves = corridor.actions(position, target)
+            if corridor._corridor[1, j]:
+                assert moves == (FRONT,)
+            else:
+                assert moves in ((LEFT,), (RIGHT,))
+            seen.add(moves)
+            if street.in_band(y):  # in s1's family a street through the blocks is a corridor
+                assert corridor._corridor[1, j] or not np.isfinite(corridor._dist[corridor._target_column, j])
+        assert seen >= {(FRONT,), (LEFT,)}
+    finally:
+        env.close()
