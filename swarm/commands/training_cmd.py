@@ -209,6 +209,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     curve.add_argument("--title", default=None, help="figure title")
     curve.set_defaults(handler=_generalization)
 
+    seeds = subparsers.add_parser(
+        "seeds",
+        help="one recipe over seeds: each seed's mission success and their interquartile mean with its interval",
+        description="Read the swarm eval --json results of one recipe run with several seeds (the same scenario "
+        "and evaluation episodes for each), and print each seed's mission success with its 95%% Wilson interval, "
+        "and the interquartile mean over seeds (the mean of the middle half; the mean for 1-3 seeds) with a 95%% "
+        "two-level bootstrap interval (seeds drawn with replacement, then each drawn seed's episodes).",
+        epilog="example: swarm eval runs/a-s0 --scenario plans-held-out-cam150 --episodes 200 --json > s0.json; "
+        "(the same for s1, s2); swarm seeds s0.json s1.json s2.json",
+    )
+    seeds.add_argument("results", type=Path, nargs="+", help="swarm eval --json output files, one per seed")
+    seeds.add_argument("--label", action="append", default=None, metavar="TEXT",
+                       help="each result's label, in order (default: the file's name)")
+    seeds.add_argument("--json", action="store_true", help="print one JSON object")
+    seeds.set_defaults(handler=_seeds)
+
     from training import baseline
 
     table = subparsers.add_parser(
@@ -281,6 +297,26 @@ def _train(args: argparse.Namespace) -> int:
             config = make_config(overrides.pop("algo", "c51-duel"), overrides.pop("preset", "cpu"), **overrides)
         summary = train(config, args.out, progress=not args.no_progress, snapshot_every=args.snapshot_every)
     print(json.dumps(summary, sort_keys=True))
+    return 0
+
+
+def _seeds(args: argparse.Namespace) -> int:
+    from training.stats import read_results, seed_table
+
+    labels = args.label or [path.stem for path in args.results]
+    if len(labels) != len(args.results):
+        raise ValueError(f"{len(labels)} --label for {len(args.results)} results: give one per result, or none")
+    table = seed_table(read_results(args.results), labels)
+    if args.json:
+        print(json.dumps(table, sort_keys=True))
+        return 0
+    print(f"scenario: {table['scenario']}")
+    for seed in table["seeds"]:
+        low, high = seed["success_ci95"]
+        print(f"  {seed['label']:24} {seed['success_rate']:.3f}  ({low:.3f} .. {high:.3f}, "
+              f"{seed['successes']} of {seed['episodes']} missions)")
+    low, high = table["iqm_ci95"]
+    print(f"IQM over {len(table['seeds'])} seeds: {table['iqm']:.3f}  (95% bootstrap interval {low:.3f} .. {high:.3f})")
     return 0
 
 
