@@ -26,8 +26,7 @@ from torch import nn
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
-from agents.levels import RULE_KEY
-from training.levels import LEVEL_KEY, check_flight_levels, climb_steps, run_flight_levels
+from training.levels import LEVEL_KEY, RULE_KEY, check_flight_levels, climb_steps, run_flight_levels
 from training.networks import CHANNELS, FRAME_SHAPE, QNetwork
 
 POLICY_FORMAT = "uav-swarm-policy"

@@ -18,8 +18,7 @@ import torch
 
 from training.checkpoint import load_policy_network
 from training.config import TrainConfig
-from agents.levels import policy_climb
-from training.levels import climb_steps, level_action, run_flight_levels
+from training.levels import climb_steps, level_action, policy_climb, run_flight_levels
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork
 from training.runtime import configure_torch

@@ -57,6 +57,31 @@ def check_climb(value: object, where: str) -> int | None:
     return value
 
 
+RULE_KEY = "rule"
+"""The key of a policy file's metadata that names its flier's rule (``agents.levels.RULE_KEY``, the onboard
+copy: ``none`` or ``flight-level``)."""
+RULES = ("none", "flight-level")
+
+
+def policy_climb(info: object, where: str) -> int | None:
+    """The climb of the flight level a policy file's metadata ``info`` says its flier keeps (None: no rule), or
+    a one-line error for a rule that is not known or not carried: the onboard ``agents.levels.policy_climb``,
+    kept apart as ``level_action`` is (``tests/training/test_flight_levels.py`` holds the two to each other)."""
+    info = info if isinstance(info, dict) else {}
+    rule = info.get(RULE_KEY, "flight-level" if LEVEL_KEY in info else "none")
+    if rule not in RULES:
+        raise ValueError(f"{where} needs the rule {rule!r}, which this flier does not know (it keeps "
+                         f"{' or '.join(repr(r) for r in RULES)})")
+    if rule == "none":
+        if LEVEL_KEY in info:
+            raise ValueError(f"{where}: rule 'none' with {LEVEL_KEY} = {info[LEVEL_KEY]!r}: a file carries a "
+                             "climb only for the rule 'flight-level'")
+        return None
+    if LEVEL_KEY not in info:
+        raise ValueError(f"{where} needs the rule 'flight-level' but does not carry its climb ({LEVEL_KEY})")
+    return check_climb(info[LEVEL_KEY], where)
+
+
 _LEVEL_MOVES = torch.tensor([a not in VERTICAL for a in range(len(ACTION_NAMES))])
 
 
@@ -94,5 +119,5 @@ def run_flight_levels(source: Path) -> int:
     return 0
 
 
-__all__ = ["MAX_FLIGHT_LEVELS", "LEVEL_KEY", "VERTICAL", "check_climb", "check_flight_levels", "climb_steps",
-           "level_action", "run_flight_levels"]
+__all__ = ["MAX_FLIGHT_LEVELS", "LEVEL_KEY", "RULE_KEY", "RULES", "VERTICAL", "check_climb", "check_flight_levels",
+           "climb_steps", "level_action", "policy_climb", "run_flight_levels"]

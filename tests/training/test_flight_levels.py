@@ -155,3 +155,20 @@ def test_flight_levels_are_checked_before_anything_runs():
         DistillConfig(teacher="route", flight_levels=1)
     with pytest.raises(ValueError, match="flight_levels = -1 is out of range"):
         DistillConfig(teacher="street", flight_levels=-1)
+
+
+def test_the_onboard_rule_reader_reads_every_file_as_the_training_copy_does():
+    from training.levels import policy_climb
+
+    cases = [{}, {"rule": "none"}, {"climb_steps": 2}, {"rule": "flight-level", "climb_steps": 0},
+             {"rule": "flight-level"}, {"rule": "none", "climb_steps": 1}, {"rule": "formation"},
+             {"rule": "flight-level", "climb_steps": "2"}, "not a dict"]
+    for info in cases:
+        outcomes = []
+        for read in (policy_climb, onboard.policy_climb):
+            try:
+                outcomes.append(read(info, "policy.pt"))
+            except ValueError as exc:
+                outcomes.append(str(exc))
+        assert outcomes[0] == outcomes[1], info
+    assert policy_climb({"climb_steps": 2}, "p") == 2 and policy_climb({}, "p") is None
