@@ -111,7 +111,7 @@ class DistillConfig:
     the teacher would do were it there. Flights bring two UAVs close only a few times in a thousand frames;
     these frames teach both when to wait and when a UAV is far enough to fly on."""
     flight_levels: int = 0
-    """``street`` only: each UAV flies a level of its own (``training.levels``): UAV i climbs ``i *
+    """``street`` or ``corridor``: each UAV flies a level of its own (``training.levels``): UAV i climbs ``i *
     flight_levels`` vertical steps at take-off (its teacher is layered so, ``layer_steps``), then its network
     chooses among the level moves only, while collecting as when flown. Frames of the climb are not stored: the
     rule flies it. 0: no levels."""
@@ -135,8 +135,9 @@ class DistillConfig:
         if self.flight_levels and self.layer_steps:
             raise ValueError(f"flight_levels = {self.flight_levels!r} layers the teacher itself: it takes no "
                              f"layer_steps (got {self.layer_steps!r})")
-        if self.flight_levels and self.teacher != "street":
-            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = 'street', not {self.teacher!r}")
+        if self.flight_levels and self.teacher not in ("street", "corridor"):
+            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = 'street' or 'corridor', not "
+                             f"{self.teacher!r}")
         if isinstance(self.encounters, bool) or not isinstance(self.encounters, (int, float)) or not (
                 0.0 <= self.encounters <= 1.0):
             raise ValueError(f"encounters = {self.encounters!r} is out of range: 0 .. 1")

@@ -435,6 +435,20 @@ class GiveWay:
 
 
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher}
+LAYERED = ("street", "corridor")
+"""The teachers that fly a layer per UAV (``layer_steps``)."""
+
+
+def layer_start(config, start: np.ndarray, layer_steps: int, index: int) -> np.ndarray:
+    """Where the corridor teacher of UAV ``index`` plans from with ``layer_steps``: its take-off position raised by
+    ``index * layer_steps`` vertical steps (it climbs there first, then plans around what stands that high), or a
+    one-line error where that reaches the ceiling."""
+    start = np.array(start, dtype=np.float64)
+    start[2] += index * layer_steps * float(config.step_vertical_m)
+    if layer_steps and start[2] + float(config.uav_radius_m) >= float(config.ceiling_m):
+        raise ValueError(f"layer_steps = {layer_steps} puts UAV {index} at {start[2]:g} m, at or above the ceiling "
+                         f"({config.ceiling_m:g} m less the UAV's radius): fewer steps are allowed")
+    return start
 """The teachers by name, as ``swarm distill --teacher`` and ``swarm eval --teacher`` take them."""
 MAX_LAYER_STEPS = 8
 """Most vertical steps between two UAVs' layers that ``layer_steps`` takes."""
@@ -449,8 +463,8 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
         raise ValueError(f"teacher = {name!r} is unknown: one of {', '.join(TEACHERS)} is allowed")
     if isinstance(layer_steps, bool) or not isinstance(layer_steps, int) or not 0 <= layer_steps <= MAX_LAYER_STEPS:
         raise ValueError(f"layer_steps = {layer_steps!r} is out of range: an integer 0 .. {MAX_LAYER_STEPS}")
-    if layer_steps and name != "street":
-        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street', not {name!r}")
+    if layer_steps and name not in LAYERED:
+        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street' or 'corridor', not {name!r}")
     if isinstance(give_way_m, bool) or not isinstance(give_way_m, (int, float)) or not (
             0.0 <= give_way_m <= MAX_GIVE_WAY_M):
         raise ValueError(f"give_way_m = {give_way_m!r} is out of range: 0 .. {MAX_GIVE_WAY_M:g} (0: never)")
@@ -472,6 +486,8 @@ def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float
     if name == "street":
         teacher = StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
                                 layer_steps=layer_steps, index=index)
+    elif name == "corridor":
+        teacher = CorridorTeacher(config, city, layer_start(config, start, layer_steps, index))
     else:
         teacher = TEACHERS[name](config, city, start)
     return GiveWay(teacher, config, city, give_way_m) if give_way_m else teacher

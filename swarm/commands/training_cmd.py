@@ -91,7 +91,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                          help="with --teacher street: as swarm distill --layer-steps (default 0)")
+                          help="with --teacher street or corridor: as swarm distill --layer-steps (default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
@@ -160,11 +160,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
     teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                       help="street teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
+                       help="street or corridor teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
                        "(K - 1 steps of slack above it), so that the UAVs' paths never cross at one height and they "
                        "cannot meet (0 .. 8, default 0: all at the take-off altitude)")
     teach.add_argument("--flight-levels", type=int, default=0, metavar="K",
-                       help="street teacher: each UAV flies a level of its own, by a rule around its network: UAV i "
+                       help="street or corridor teacher: each UAV flies a level of its own, by a rule around its network: UAV i "
                        "climbs i*K vertical steps at take-off, then its network chooses among the level moves only "
                        "(as swarm eval, export and launch then fly it), so that no two UAVs meet; each network is "
                        "taught at its own level (0 .. 8, default 0: no levels)")
@@ -334,8 +334,10 @@ def _eval(args: argparse.Namespace) -> int:
         overrides["max_steps"] = args.max_steps
     if (args.run is None) == (args.teacher is None):
         raise ValueError("give a SOURCE (run, policy or snapshot folder) or --teacher NAME, one of them")
-    if (args.close_in_deg or args.turn_margin_m or args.layer_steps) and args.teacher != "street":
-        raise ValueError("--close-in-deg, --turn-margin-m and --layer-steps go with --teacher street")
+    if (args.close_in_deg or args.turn_margin_m) and args.teacher != "street":
+        raise ValueError("--close-in-deg and --turn-margin-m go with --teacher street")
+    if args.layer_steps and args.teacher not in ("street", "corridor"):
+        raise ValueError("--layer-steps goes with --teacher street or corridor")
     if args.teacher is not None and not args.scenario:
         raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
     if args.give_way and args.teacher is None:
