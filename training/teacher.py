@@ -63,6 +63,8 @@ class RouteTeacher:
 
             def segments_hit(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                 return _segments_hit(a, b, lo, hi)
+        self._cached: tuple[bytes, np.ndarray] | None = None
+        """The goal cells of the last ``distances`` call and its result."""
         gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
         points = np.stack([gx.ravel(), gy.ravel()], axis=1)
         free = ~inside_any(points)
@@ -96,19 +98,31 @@ class RouteTeacher:
         gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
         away = np.where(self.free, np.hypot(gx - target_xy[0], gy - target_xy[1]), np.inf)
         goal = away <= max(reach, float(away.min()) + 1e-9)
+        key = goal.tobytes()
+        if self._cached is not None and self._cached[0] == key:  # the moving target still has the same goal cells
+            return self._cached[1]
+        dist = self._search(goal)
+        dist.flags.writeable = False  # shared by the calls until the goal cells change
+        self._cached = (key, dist)
+        return dist
+
+    def _search(self, goal: np.ndarray) -> np.ndarray:
+        """Breadth-first lattice distances to the ``goal`` cells, one wavefront of whole arrays at a time."""
         dist = np.full(self.free.shape, np.inf)
-        queue = deque(zip(*np.nonzero(goal), strict=True))
-        for i, j in queue:
-            dist[i, j] = 0.0
+        dist[goal] = 0.0
+        front = goal.copy()
         nx, ny = self.free.shape
-        while queue:
-            i, j = queue.popleft()
+        step = 0.0
+        while front.any():
+            step += 1.0
+            reached = np.zeros_like(front)
             for k, (_, di, dj) in enumerate(MOVES):
-                # a cell (pi, pj) that moves by (di, dj) into (i, j)
-                pi, pj = i - di, j - dj
-                if 0 <= pi < nx and 0 <= pj < ny and dist[pi, pj] == np.inf and self.edges[k][pi, pj]:
-                    dist[pi, pj] = dist[i, j] + 1.0
-                    queue.append((pi, pj))
+                # cells (pi, pj) whose move (di, dj) lands on the front at (pi + di, pj + dj)
+                src_i, dst_i = slice(max(0, -di), nx - max(0, di)), slice(max(0, di), nx - max(0, -di))
+                src_j, dst_j = slice(max(0, -dj), ny - max(0, dj)), slice(max(0, dj), ny - max(0, -dj))
+                reached[src_i, src_j] |= front[dst_i, dst_j] & self.edges[k][src_i, src_j]
+            front = reached & (dist == np.inf)
+            dist[front] = step
         return dist
 
     def action(self, position: np.ndarray, target_xy: np.ndarray, others: Sequence[np.ndarray] = ()) -> int:

@@ -73,3 +73,32 @@ def test_on_a_corridor_it_flies_east_and_in_the_strip_it_turns_north_to_the_next
         assert seen >= {(FRONT,), (LEFT,)}
     finally:
         env.close()
+
+
+def test_the_lattice_distances_are_those_of_a_plain_breadth_first_search():
+    from collections import deque
+
+    from training.teacher import MOVES
+
+    env = make_env("helsinki-held-out")
+    try:
+        for k in range(3):
+            env.reset(seed=episode_seed(5, k))
+            teacher = RouteTeacher(env.config, env.city, env.positions[0])
+            dist = teacher.distances(np.asarray(env.target_xy))
+            expected = np.full(dist.shape, np.inf)
+            queue = deque(zip(*np.nonzero(dist == 0), strict=True))
+            for i, j in queue:
+                expected[i, j] = 0
+            nx, ny = dist.shape
+            while queue:
+                i, j = queue.popleft()
+                for move, (_, di, dj) in enumerate(MOVES):
+                    pi, pj = i - di, j - dj
+                    if 0 <= pi < nx and 0 <= pj < ny and expected[pi, pj] == np.inf and teacher.edges[move][pi, pj]:
+                        expected[pi, pj] = expected[i, j] + 1
+                        queue.append((pi, pj))
+            assert np.array_equal(dist, expected) and np.isfinite(dist).sum() > 500
+            assert teacher.distances(np.asarray(env.target_xy)) is dist  # the same goal cells: computed once
+    finally:
+        env.close()
