@@ -262,10 +262,12 @@ def _train(args: argparse.Namespace) -> int:
         "refit_steps": args.refit_steps,
     }
     given = {key: value for key, value in chosen.items() if value is not None}
-    if args.resume is None and args.init_from is not None and args.scenario is None and args.config is None:
+    if args.resume is None and args.init_from is not None and args.scenario is None:
+        from training.config import read_toml_values
         from training.finetune import source_scenario
 
-        given["scenario"] = source_scenario(args.init_from)
+        if args.config is None or "scenario" not in read_toml_values(args.config):
+            given["scenario"] = source_scenario(args.init_from)  # a fine-tune flies its source's scenario
     if args.resume is not None:
         if args.out is not None and args.out != args.resume:
             raise ValueError("give either --out (a new run) or --resume (an existing one), not both")

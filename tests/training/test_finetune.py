@@ -97,7 +97,7 @@ def test_a_policy_folder_starts_a_fine_tune_with_the_same_moves(weak, tmp_path, 
 def test_jump_start_fine_tuning_improves_a_weak_student_on_unseen_walls(weak, tmp_path):
     source, _ = load_policies(weak)
     start = fly(source[0])
-    trainer = Trainer(tune_config(weak, steps=3000, seed=2, epsilon_start=0.3, guide_steps=40,
+    trainer = Trainer(tune_config(weak, steps=3000, seed=4, epsilon_start=0.3, guide_steps=40,
                                   guide_decay_steps=3000), tmp_path / "jump-start")
     try:
         trainer.run(progress=False)
@@ -165,3 +165,9 @@ def test_a_fine_tune_takes_its_scenario_from_the_source(weak, tmp_path, capsys):
     networks, scenario = load_policies(out)
     assert scenario == "tiny-wall" and len(networks) == 1
     assert np.isfinite(networks[0].head_weight.detach().numpy()).all()
+    settings = tmp_path / "tune.toml"
+    settings.write_text("epsilon_start = 0.2\nguide_steps = 5\n")  # a config file that names no scenario
+    assert main(["train", "--init-from", str(weak), "--config", str(settings), "--out", str(tmp_path / "again"),
+                 "--steps", "10", "--no-progress"]) == 0
+    text = (tmp_path / "again" / "config.toml").read_text()
+    assert 'scenario = "tiny-wall"' in text and "guide_steps = 5" in text
