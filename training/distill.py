@@ -116,7 +116,9 @@ class DistillConfig:
     chooses among the level moves only, while collecting as when flown. Frames of the climb are not stored: the
     rule flies it. 0: no levels."""
     init_from: str = ""
-    """A run folder whose latest checkpoint starts each UAV's network (a fine-tuning run); empty: at random."""
+    """What starts each UAV's network (a fine-tuning run): a run folder's latest checkpoint (a distillation's
+    stored frames too), a snapshot folder or a policy folder (``FOLDER#K``: member K of each ensemble, as
+    ``training.finetune.init_networks`` reads it); empty: at random."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes_per_iteration", "updates_per_iteration", "batch_size", "max_steps",
@@ -240,6 +242,14 @@ class Distiller:
         """Each UAV's networks from the latest checkpoint of the run in ``source``; where that run is a
         distillation, its stored frames and labels too (linked into this run's folder, so that it resumes on
         its own)."""
+        if not (source / CHECKPOINT_FILE).is_file():  # a snapshot or a policy folder: networks only
+            from training.finetune import init_networks
+
+            start = dataclasses.replace(self.train_config, init_from=str(source))
+            for learner, network in zip(self.learners, init_networks(start, len(self.learners)), strict=True):
+                learner.online.load_state_dict(network.state_dict())
+                learner.target.load_state_dict(network.state_dict())
+            return
         config, record = read_run(source)
         if config.algo != self.train_config.algo or config.policy != "ip":
             raise ValueError(f"init_from = {str(source)!r} is a {config.algo}-{config.policy} run: a c51-duel-ip "

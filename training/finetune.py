@@ -2,8 +2,9 @@
 
 A source is a run folder (its latest checkpoint: a ``swarm train`` or a ``swarm distill`` run), a run's
 snapshot folder (``RUN/snapshots/<step>/learner_<i>.pt``) or a policy folder of single networks (what ``swarm
-export --all`` writes, without ``--ensemble``: the TorchScript files hold the weights in the layout the
-network computes them in, turned back here). Each is checked before any weight is used: the algorithm and the
+export --all`` writes: the TorchScript files hold the weights in the layout the network computes them in,
+turned back here). A policy folder of ensembles starts from one member of each: ``FOLDER#K`` takes member K
+of every UAV's ensemble (``agents/policies/generalist#0``). Each is checked before any weight is used: the algorithm and the
 C51 support, the number of networks against the run's learners, and the camera of the scenario the networks
 learnt with against the run's (a network taught on a 150-degree camera sees unlike frames through a 90-degree
 one); every refusal is one line.
@@ -29,12 +30,15 @@ SUPPORT_FIELDS = ("algo", "num_atoms", "v_min", "v_max")
 
 def init_networks(config: TrainConfig, num_learners: int) -> list[QNetwork]:
     """The starting network of each of the run's ``num_learners`` learners, from ``config.init_from``."""
-    source = Path(config.init_from)
+    source, member = split_member(config.init_from)
+    if member is not None and not (source / "manifest.json").is_file():
+        raise ValueError(f"init_from = {config.init_from!r}: '#K' picks an ensemble member of a policy folder, "
+                         f"and {source} holds no manifest.json")
     if not source.is_dir():
         raise FileNotFoundError(f"init_from = {config.init_from!r} does not exist: give a run folder, a snapshot "
                                 "folder or a policy folder")
     if (source / "manifest.json").is_file():
-        networks, scenario = _policy_folder(source, config)
+        networks, scenario = _policy_folder(source, config, member)
     else:
         if (source / "checkpoint.json").is_file():
             from training.trainer import read_run
@@ -59,6 +63,14 @@ def init_networks(config: TrainConfig, num_learners: int) -> list[QNetwork]:
     return networks
 
 
+def split_member(init_from: str) -> tuple[Path, int | None]:
+    """``FOLDER#K`` as (FOLDER, K); any other source as (it, None)."""
+    head, sep, tail = str(init_from).rpartition("#")
+    if sep and tail.isdigit() and head:
+        return Path(head), int(tail)
+    return Path(init_from), None
+
+
 def _check_camera(config: TrainConfig, scenario: str) -> None:
     from world import load_scenario
     from world.config import camera_mismatch
@@ -81,7 +93,7 @@ def _learner_files(files: list[Path], config: TrainConfig) -> list[QNetwork]:
     return networks
 
 
-def _policy_folder(folder: Path, config: TrainConfig) -> tuple[list[QNetwork], str]:
+def _policy_folder(folder: Path, config: TrainConfig, member: int | None) -> tuple[list[QNetwork], str]:
     try:
         manifest = json.loads((folder / "manifest.json").read_text())
         names, scenario = list(manifest["policies"]), str(manifest["scenario"])
@@ -95,13 +107,24 @@ def _policy_folder(folder: Path, config: TrainConfig) -> tuple[list[QNetwork], s
         extra = {"policy.json": ""}
         scripted = torch.jit.load(str(path), _extra_files=extra)
         info = json.loads(extra["policy.json"] or "{}")
-        if info.get("ensemble"):
-            raise ValueError(f"init_from: {path} is an ensemble of {len(info['ensemble'])} networks, one network "
-                             "cannot start from it: give one of its runs ({})".format(", ".join(info["ensemble"])))
+        members = info.get("ensemble") or []
+        buffers = scripted.state_dict()
+        if members and member is None:
+            raise ValueError(f"init_from: {path} is an ensemble of {len(members)} networks, one network cannot "
+                             f"start from it: give one of its members, {folder}#0 .. {folder}#{len(members) - 1}")
+        if member is not None:
+            if not members:
+                raise ValueError(f"init_from = {config.init_from!r}: {path} is one network, not an ensemble: "
+                                 f"give {folder} without '#{member}'")
+            if member >= len(members):
+                raise ValueError(f"init_from = {config.init_from!r}: {path} has {len(members)} members, "
+                                 f"0 .. {len(members) - 1}")
+            prefix = f"members.{member}."
+            buffers = {k[len(prefix):]: v for k, v in buffers.items() if k.startswith(prefix)}
         if info.get("algo") != config.algo:
             raise ValueError(f"init_from = {config.init_from!r} has algo = {info.get('algo')!r}, this run "
                              f"{config.algo!r}: its networks do not fit this run's learners")
-        networks.append(_from_exported(scripted.state_dict(), config, path))
+        networks.append(_from_exported(buffers, config, path))
     return networks, scenario
 
 
@@ -149,7 +172,7 @@ def start_learners(learners: list, config: TrainConfig, first_uav: int = 0) -> N
 
 def source_scenario(source: Path) -> str:
     """The scenario a starting network's source learnt on (the default scenario of a run started from it)."""
-    source = Path(source)
+    source, _ = split_member(str(source))
     if not source.is_dir():
         raise FileNotFoundError(f"init_from = {str(source)!r} does not exist: give a run folder, a snapshot "
                                 "folder or a policy folder")

@@ -40,8 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "options after --init-from follow the starting network, kept frozen beside the learner)")
     tune.add_argument("--init-from", type=Path, metavar="SOURCE",
                       help="start every learner from SOURCE's networks: a run folder (its latest checkpoint, e.g. a "
-                      "swarm distill run), a snapshot folder (RUN/snapshots/<step>) or a policy folder of single "
-                      "networks (swarm export --all); same algorithm, camera and number of learners; the scenario "
+                      "swarm distill run), a snapshot folder (RUN/snapshots/<step>) or a policy folder (swarm export "
+                      "--all; FOLDER#K: member K of each UAV's ensemble); same algorithm, camera and number of learners; the scenario "
                       "defaults to the source's")
     tune.add_argument("--epsilon-start", type=float, metavar="P",
                       help="exploration at the first step, falling to 0.01 over 50,000 steps (default 1.0; a "
@@ -177,9 +177,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "another UAV at a random place ahead (up to 1.75 x the range), labelled with what the "
                        "teacher would do were it there: flights bring UAVs close only a few times in a thousand "
                        "frames (0 .. 1, default 0)")
-    teach.add_argument("--init-from", type=Path, default=None, metavar="RUN",
-                       help="start each UAV's network from RUN's latest checkpoint (a swarm distill or swarm train "
-                       "run of the same scenario's UAVs) instead of at random: a fine-tuning run, e.g. with "
+    teach.add_argument("--init-from", type=Path, default=None, metavar="SOURCE",
+                       help="start each UAV's network from SOURCE instead of at random: a run's latest checkpoint "
+                       "(a swarm distill or swarm train run of the same scenario's UAVs), a snapshot folder or a "
+                       "policy folder (FOLDER#K: member K of each UAV's ensemble, e.g. "
+                       "agents/policies/generalist#0), of the same camera: a fine-tuning run, e.g. with "
                        "--give-way; from a swarm distill run, its stored frames and labels come too (linked into "
                        "the new folder)")
     teach.add_argument("--augment", choices=AUGMENTS, default="shift",

@@ -171,3 +171,45 @@ def test_a_fine_tune_takes_its_scenario_from_the_source(weak, tmp_path, capsys):
                  "--steps", "10", "--no-progress"]) == 0
     text = (tmp_path / "again" / "config.toml").read_text()
     assert 'scenario = "tiny-wall"' in text and "guide_steps = 5" in text
+
+
+def test_a_member_of_a_shipped_ensemble_starts_a_fine_tune_with_its_own_moves():
+    folder = "agents/policies/generalist"
+    files = [torch.jit.load(f"{folder}/uav{i}.pt") for i in range(3)]
+    env = make_env("plans-cam150")
+    try:
+        for member in (0, 2):
+            networks = init_networks(make_config("c51-duel", "cpu", scenario="plans-cam150",
+                                                 init_from=f"{folder}#{member}"), 3)
+            moves, theirs = [], []
+            for k in range(3):
+                observations, _ = env.reset(seed=episode_seed(5, k))
+                for uav, name in enumerate(env.agents):
+                    frame = observations[name]
+                    moves.append(greedy_action(networks[uav], frame))
+                    theirs.append(int(files[uav].members._modules[str(member)](torch.from_numpy(frame)[None])[0]))
+            assert moves == theirs
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match=r"ensemble of 3 networks.*generalist#0 \.\. .*generalist#2"):
+        init_networks(make_config("c51-duel", "cpu", scenario="plans-cam150", init_from=folder), 3)
+    with pytest.raises(ValueError, match="has 3 members, 0 .. 2"):
+        init_networks(make_config("c51-duel", "cpu", scenario="plans-cam150", init_from=f"{folder}#3"), 3)
+    with pytest.raises(ValueError, match="camera"):
+        init_networks(make_config("c51-duel", "cpu", scenario="plans", init_from=f"{folder}#0"), 3)
+
+
+def test_a_distillation_starts_from_a_policy_folders_member(tmp_path):
+    from training.distill import Distiller
+
+    source = init_networks(make_config("c51-duel", "cpu", scenario="plans-cam150",
+                                       init_from="agents/policies/generalist#1"), 3)
+    distiller = Distiller(DistillConfig(scenario="plans-cam150", teacher="street", flight_levels=1,
+                                        init_from="agents/policies/generalist#1"), tmp_path / "d",
+                          announce=lambda line: None)
+    try:
+        for learner, network in zip(distiller.learners, source, strict=True):
+            for name, value in network.state_dict().items():
+                assert torch.equal(learner.online.state_dict()[name], value), name
+    finally:
+        distiller.env.close()
