@@ -122,7 +122,12 @@ def _register_inspect(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Read a recording made by `swarm record` and print its duration, channels with message counts, "
             "episodes with their outcome, the success rate, dropped sequence numbers and whether the recorder "
-            "finished the file. A file whose recorder was killed is read up to its last complete chunk."
+            "finished the file. It checks every CRC in the file (each chunk's, the data section's, the summary's) "
+            "and says what it found ('crc: 42 chunks ok, data section ok, summary ok', or which record is damaged, "
+            "at which byte). A file cut short (a killed recorder, an interrupted copy) is read up to its last "
+            "complete chunk: it says where the file ends (inside which record, at which byte) and how many "
+            "messages and whole episodes are readable. Exit status 1 for a damaged file (a CRC that does not "
+            "match), 0 otherwise, cut short included."
         ),
     )
     parser.add_argument("file", type=Path, help="the MCAP file")
@@ -135,7 +140,7 @@ def _inspect(args: argparse.Namespace) -> int:
 
     found = inspect_recording(args.file)
     print(json.dumps(found.to_dict(), sort_keys=True) if args.json else found.text())
-    return 0
+    return 1 if found.integrity.damaged else 0
 
 
 def _register_replay(subparsers: argparse._SubParsersAction) -> None:
@@ -191,6 +196,7 @@ def _replay(args: argparse.Namespace) -> int:
         raise ValueError("--view and --republish each run until stopped: give one of them")
     if args.republish and args.creds_dir is None:
         raise ValueError("--republish needs --creds-dir")
+    _note_cut_short(args.file)
     if args.video:
         done = write_video(args.file, args.video, fps=args.fps, scale=args.scale)
         if done["undecodable"]:
@@ -210,6 +216,22 @@ def _replay(args: argparse.Namespace) -> int:
     if args.view:
         return _serve(args)
     return 0
+
+
+def _note_cut_short(path: Path) -> None:
+    """One line on stderr for a recording cut short, or whose summary is damaged: what is played is what reads."""
+    from swarm.recording.inspection import require_recording
+    from swarm.recording.mcap_io import MISMATCH, scan_file
+
+    require_recording(path)
+    status = scan_file(path)
+    check = status.integrity
+    if check.cut is not None:
+        print(f"swarm replay: note: {path} is cut short: {check.cut.text()}; playing what is readable before it",
+              file=sys.stderr, flush=True)
+    elif check.summary == MISMATCH:
+        print(f"swarm replay: note: {path} has a damaged summary ({check.summary_detail}; see swarm inspect)",
+              file=sys.stderr, flush=True)
 
 
 def _serve(args: argparse.Namespace) -> int:

@@ -1,8 +1,11 @@
-"""`swarm inspect`: what a recording holds: duration, channels, episodes and their outcome, drops, finished or not.
+"""`swarm inspect`: what a recording holds: duration, channels, episodes and their outcome, drops, finished or not,
+and whether its bytes are those that were written.
 
-It reads the file in one pass that stops at the first cut-short record, so a recording whose recorder was
-killed is read up to its last complete chunk and reported as not finished. Drops are counted again from
-the sequence numbers in the file, the same way the recorder counts them.
+It reads the file in one pass that checks every CRC the file has (each chunk's, the data section's, the
+summary's) and stops counting at the first damaged or cut-short record, so a recording whose recorder was killed
+is read up to its last complete chunk and reported as not finished, with where the file ends and how many
+messages and whole episodes are readable. Drops are counted again from the sequence numbers in the file, the
+same way the recorder counts them.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm.fabric import codec
-from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_header, read_messages
+from swarm.recording.mcap_io import Integrity, ReadStatus, RecordedMessage, read_header, read_messages
 from swarm.recording.recorder import SequenceTracker
 from swarm.recording.schemas import CODEC_ENCODING, MALFORMED_TOPIC, READ_VERSIONS, RECORDING_FORMAT, parse_key
 
@@ -67,6 +70,17 @@ class Inspection:
     undecodable: int = 0
     """Observations and actions on the lossless channels that this software's codec cannot decode."""
     world_config: bool = False
+    stopped_at: int | None = None
+    """Byte offset where the count stopped early (a damaged record, or the one the file ends inside)."""
+    integrity: Integrity = field(default_factory=Integrity)
+    """The CRCs found and checked, and where a file cut short ends."""
+    started: set[int] = field(default_factory=set)
+    """Episodes whose first step is in the recording (a reset observation, or the world's step 1)."""
+
+    @property
+    def whole_episodes(self) -> list[int]:
+        """Episodes read from their first step to their end."""
+        return [e["episode"] for e in self.episodes if e.get("ended") and e["episode"] in self.started]
 
     @property
     def duration_s(self) -> float:
@@ -104,14 +118,31 @@ class Inspection:
             "undrawn": self.undrawn,
             "undecodable": self.undecodable,
             "world_config": self.world_config,
+            "whole_episodes": len(self.whole_episodes),
+            "whole_episode_ids": self.whole_episodes,
+            "integrity": self.integrity.to_dict(),
         }
 
     def text(self) -> str:
-        state = (
-            "finished" if self.finished else f"NOT finished (read up to the last complete chunk: {self.stopped_reason})"
-        )
+        check = self.integrity
+        if self.finished and not check.damaged:
+            state = "finished"
+        elif self.finished:
+            state = "finished, but DAMAGED (see crc below)"
+        elif check.cut is not None and not check.faults:
+            state = f"NOT finished: cut short at byte {check.cut.size}, read up to the last complete chunk"
+        else:
+            state = f"NOT finished (read up to the last complete chunk: {self.stopped_reason})"
         lines = [
             f"{self.path}: swarm recording of run {self.run!r} (software {self.version}), {state}",
+            check.text(),
+            *(f"  damaged: {fault.text()}" for fault in check.faults),
+        ]
+        if check.cut is not None:
+            lines.append(f"cut short: {check.cut.text()}")
+        if not check.intact:
+            lines.append(self._readable_text())
+        lines += [
             f"duration {self.duration_s:.3f} s, {sum(c['messages'] for c in self.channels.values())} messages",
             "channels:",
         ]
@@ -139,6 +170,25 @@ class Inspection:
             )
         return "\n".join(lines)
 
+    def _readable_text(self) -> str:
+        """What can be read of a file cut short or damaged: its messages and whole episodes, up to where."""
+        check = self.integrity
+        messages = sum(c["messages"] for c in self.channels.values())
+        first_fault = check.faults[0] if check.faults and check.faults[0].offset == self.stopped_at else None
+        if first_fault is not None:
+            where = f"before {first_fault.record} at byte {first_fault.offset}"
+        elif check.cut is not None:
+            chunks = check.cut.chunks
+            where = f"in the {chunks} whole chunk{'s' if chunks != 1 else ''} before the end"
+        else:
+            where = "in the file"
+        whole = self.whole_episodes
+        ids = f" ({', '.join(map(str, whole))})" if whole else ""
+        ended = {e["episode"] for e in self.episodes if e.get("ended")}
+        cut_episodes = sorted(({e["episode"] for e in self.episodes} | self.started) - ended)
+        unfinished = f"; episode {cut_episodes[-1]} is cut short" if cut_episodes else ""
+        plural = "" if len(whole) == 1 else "s"
+        return f"readable: {messages} messages {where}, {len(whole)} whole episode{plural}{ids}{unfinished}"
 
 def inspect_recording(path: Path) -> Inspection:
     """Read a recording; FileNotFoundError or ValueError if it is missing, not MCAP, or not a swarm recording."""
@@ -153,9 +203,10 @@ def inspect_recording(path: Path) -> Inspection:
         finished=False,
         stopped_reason="",
     )
+    found.integrity = status.integrity
     sequences = SequenceTracker()
     episodes: dict[int, dict[str, Any]] = {}
-    for item in read_messages(path, status):
+    for item in read_messages(path, status, check_all=True):
         if not isinstance(item, RecordedMessage):
             found.world_config = found.world_config or item[0].startswith("world_config.")
             continue
@@ -168,11 +219,12 @@ def inspect_recording(path: Path) -> Inspection:
             continue
         area, _, name = parsed
         if item.message_encoding == CODEC_ENCODING:
-            found.undecodable += not _track_binary(sequences, item, name)
+            found.undecodable += not _track_binary(sequences, item, name, found.started)
         elif area == "world":
-            _track_world(sequences, episodes, item, name)
+            _track_world(sequences, episodes, item, name, found.started)
     found.finished = status.finished
     found.stopped_reason = status.reason
+    found.stopped_at = status.stopped_at
     found.episodes = [episodes[k] for k in sorted(episodes)]
     found.dropped = sequences.dropped
     found.before_start = sequences.before_start
@@ -202,19 +254,22 @@ def _count(found: Inspection, item: RecordedMessage) -> None:
         found.end_unix_ns = item.log_time_ns
 
 
-def _track_binary(sequences: SequenceTracker, item: RecordedMessage, name: str) -> bool:
-    """Count the message's sequence number; False if it does not decode."""
+def _track_binary(sequences: SequenceTracker, item: RecordedMessage, name: str, started: set[int]) -> bool:
+    """Count the message's sequence number (and an episode's reset observation); False if it does not decode."""
     decode = codec.decode_observation if name == "obs" else codec.decode_action
     try:
         msg = decode(item.data)
     except codec.DecodeError:
         return False
     sequences.see(item.topic, msg.stream, msg.seq)
+    if msg.step == 0:
+        started.add(msg.episode)
     return True
 
 
 def _track_world(
-    sequences: SequenceTracker, episodes: dict[int, dict[str, Any]], item: RecordedMessage, topic: str
+    sequences: SequenceTracker, episodes: dict[int, dict[str, Any]], item: RecordedMessage, topic: str,
+    started: set[int],
 ) -> None:
     try:
         body = json.loads(item.data)["body"]
@@ -229,6 +284,8 @@ def _track_world(
     entry = episodes.setdefault(episode, {"episode": episode, "ended": False, "steps": 0})
     if topic in ("poses", "target") and isinstance(body.get("step"), int):
         entry["steps"] = max(entry["steps"], body["step"])
+        if body["step"] <= 1:
+            started.add(episode)
     elif topic == "events" and body.get("event") == "uav_done":
         entry.setdefault("uavs", {})[f"uav_{body.get('uav')}"] = body.get("outcome")
     elif topic == "events" and body.get("event") == "episode_end":
