@@ -10,8 +10,9 @@ are left out. Reported: the median ``record_ratio`` over repeats (goal >= 0.95) 
 figure that a busy machine does not blur as it blurs rates), on Linux split by thread into
 ``recorder_python_cpu_ms_per_step`` (the thread that records) and ``recorder_zenoh_cpu_ms_per_step`` (Zenoh's
 own threads, which receive), the same two parts measured without the session (``_offline``: the samples of the
-first recording through SessionRecorder and the MCAP writer in this process), and ``dropped`` (sequence numbers
-the recorder never saw, worst repeat; goal 0).
+first recording through SessionRecorder and the MCAP writer in this process, the writer also without its CRCs:
+``offline_writer_no_crc_ms_per_step``), and ``dropped`` (sequence numbers the recorder never saw, worst repeat;
+goal 0).
 The policies are untrained
 learner checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy
 learnt.
@@ -199,7 +200,9 @@ def _offline(path: Path, repeats: int) -> dict[str, float]:
     world messages, with their times): ``offline_recorder_ms_per_step`` is SessionRecorder (decoding, the
     derived channels, the camera messages) writing nowhere, ``offline_writer_ms_per_step`` the MCAP writer
     (records, chunks, compression) given what SessionRecorder wrote. CPU time per world step, the least of
-    ``repeats`` passes: what a session's other processes do not blur."""
+    ``repeats`` passes: what a session's other processes do not blur. ``offline_writer_no_crc_ms_per_step`` is the
+    same writer without its chunk and data-section CRCs (0 in the file): what computing them costs is the
+    difference."""
     from swarm.recording.inspection import require_recording
     from swarm.recording.mcap_io import McapFileWriter, ReadStatus, RecordedMessage, read_messages
     from swarm.recording.recorder import SessionRecorder
@@ -212,7 +215,7 @@ def _offline(path: Path, repeats: int) -> dict[str, float]:
         if isinstance(item, RecordedMessage) and parse_key(item.topic, run) is not None
     ]
     steps = max(1, sum(1 for topic, _, _ in samples if topic.endswith("/world/target")))
-    recorder_s, writer_s = [], []
+    recorder_s, writer_s, no_crc_s = [], [], []
     with tempfile.TemporaryDirectory(prefix="bench-record-offline-") as scratch:
         for attempt in range(max(repeats, 3)):
             discard = _Discard()
@@ -221,20 +224,23 @@ def _offline(path: Path, repeats: int) -> dict[str, float]:
             for key, payload, log_time_ns in samples:
                 recorder.on_sample(key, payload, log_time_ns)
             recorder_s.append(time.process_time() - start)
-            writer = McapFileWriter(Path(scratch) / f"{attempt}.mcap", library=LIBRARY)
-            start = time.process_time()
-            for call in discard.calls:
-                if call[0] == "write":
-                    writer.write(call[1], call[2], call[3], sequence=call[4])
-                elif call[0] == "channel":
-                    writer.channel(*call[1:])
-                else:
-                    writer.metadata(*call[1:])
-            writer.finish()
-            writer_s.append(time.process_time() - start)
+            # With and without CRCs by turns, so that a drift of the machine's speed favours neither.
+            for crcs in (True, False) if attempt % 2 == 0 else (False, True):
+                writer = McapFileWriter(Path(scratch) / f"{attempt}-{crcs}.mcap", library=LIBRARY, crcs=crcs)
+                start = time.process_time()
+                for call in discard.calls:
+                    if call[0] == "write":
+                        writer.write(call[1], call[2], call[3], sequence=call[4])
+                    elif call[0] == "channel":
+                        writer.channel(*call[1:])
+                    else:
+                        writer.metadata(*call[1:])
+                writer.finish()
+                (writer_s if crcs else no_crc_s).append(time.process_time() - start)
     return {
         "offline_recorder_ms_per_step": round(min(recorder_s) * 1000.0 / steps, 3),
         "offline_writer_ms_per_step": round(min(writer_s) * 1000.0 / steps, 3),
+        "offline_writer_no_crc_ms_per_step": round(min(no_crc_s) * 1000.0 / steps, 3),
     }
 
 

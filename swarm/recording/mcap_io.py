@@ -76,11 +76,12 @@ class _OsFlushedFile:
     CRC-32 of every byte written so far (from the leading magic on: the data section's CRC when the data end
     record is written)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, *, crc: bool = True) -> None:
         self._file: BinaryIO = open(path, "wb", buffering=0)  # noqa: SIM115 - closed by close()
         self.writes = 0
         self.size = 0
         self.crc = 0
+        self._keep_crc = crc
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
         view = memoryview(data)
@@ -88,7 +89,8 @@ class _OsFlushedFile:
             view = view[self._file.write(view) :]
         self.writes += 1
         self.size += len(data)
-        self.crc = zlib.crc32(data, self.crc)
+        if self._keep_crc:
+            self.crc = zlib.crc32(data, self.crc)
         return len(data)
 
     def close(self) -> None:
@@ -114,6 +116,7 @@ class McapFileWriter:
     specification: each chunk's (of its uncompressed records), the data section's (in the data end record: every
     byte from the leading magic to the data end record) and the summary's (in the footer: from the start of the
     summary through the footer's summary offset field), so that a reader that checks them finds any damage.
+    ``crcs=False`` writes 0 (none) for the chunks' and the data section's, to measure what they cost.
     """
 
     def __init__(
@@ -125,6 +128,7 @@ class McapFileWriter:
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         chunk_interval_s: float = DEFAULT_CHUNK_INTERVAL_S,
         compression_level: int = DEFAULT_COMPRESSION_LEVEL,
+        crcs: bool = True,
     ) -> None:
         if chunk_size < 1024:
             raise ValueError(f"chunk_size={chunk_size!r} is out of range: >= 1024 bytes is allowed")
@@ -133,7 +137,8 @@ class McapFileWriter:
         if isinstance(compression_level, bool) or not -7 <= compression_level <= 22:
             raise ValueError(f"compression_level={compression_level!r} is out of range: -7 to 22 is allowed")
         self.path = Path(path)
-        self._stream = _OsFlushedFile(self.path)
+        self._stream = _OsFlushedFile(self.path, crc=crcs)
+        self._crcs = crcs
         # The chunk's CRC-32 covers its records; the zstd frame's own checksum would check the same bytes again.
         self._compressor = zstandard.ZstdCompressor(level=compression_level, write_checksum=False)
         self._chunk_size = chunk_size
@@ -260,7 +265,7 @@ class McapFileWriter:
             data=compressed,
             message_start_time=self._chunk_start_ns,
             message_end_time=self._chunk_end_ns,
-            uncompressed_crc=zlib.crc32(records),
+            uncompressed_crc=zlib.crc32(records) if self._crcs else 0,
             uncompressed_size=len(records),
         )
         chunk_bytes = _record_bytes(chunk)
@@ -308,7 +313,7 @@ class McapFileWriter:
         try:
             self._close_chunk()
             # The CRC of every byte written so far: the magic, the header and every record of the data section.
-            self._write_records(DataEnd(data_section_crc=self._stream.crc))
+            self._write_records(DataEnd(data_section_crc=self._stream.crc if self._crcs else 0))
             self._stream.write(self._summary())
         finally:
             self._stream.close()

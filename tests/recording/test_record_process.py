@@ -1,10 +1,14 @@
-"""The `swarm record` process on a real router: complete and exact under lockstep, finished on SIGTERM,
-readable but unfinished after SIGKILL."""
+"""The `swarm record` process on a real router: complete and exact under lockstep, finished on SIGTERM with every
+CRC that the `mcap` package's validating readers check, readable but unfinished after SIGKILL."""
 
 from __future__ import annotations
 
 import json
 import signal
+
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader
 
 from swarm import __version__
 from swarm.cli import main
@@ -82,6 +86,16 @@ def test_lockstep_session_is_recorded_completely_and_exactly(start_router, tmp_p
     assert [(e["episode"], e["ended"], e["success"]) for e in found.episodes] == [(0, True, False)]
     assert found.channels["/city"]["messages"] == 1
 
+    # Every chunk has its CRC, and the mcap package's readers that check the CRCs read every message.
+    assert found.integrity.intact and found.integrity.chunks_ok == found.integrity.chunks > 0
+    with open(out, "rb") as stream:
+        chunks = [r for r in StreamReader(stream, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and all(chunk.uncompressed_crc != 0 for chunk in chunks)
+    with open(out, "rb") as stream:
+        assert sum(1 for _ in make_reader(stream, validate_crcs=True).iter_messages()) == len(messages)
+    with open(out, "rb") as stream:
+        assert sum(1 for _ in NonSeekingReader(stream, validate_crcs=True).iter_messages()) == len(messages)
+
 
 def test_sigkill_leaves_a_file_readable_up_to_its_last_chunk(start_router, tmp_path, capsys):
     router = start_router(1)
@@ -113,6 +127,7 @@ def test_sigkill_leaves_a_file_readable_up_to_its_last_chunk(start_router, tmp_p
     assert main(["inspect", str(out)]) == 0
     text = capsys.readouterr().out
     assert "NOT finished" in text and f"{keyspace.obs_key(run, 0)}" in text
+    assert f"cut short: the file ends at byte {out.stat().st_size}" in text and "unpack" not in text
     assert main(["inspect", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["finished"] is False and summary["channels"][keyspace.obs_key(run, 0)]["messages"] == 20
