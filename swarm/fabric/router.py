@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from swarm.fabric.acl import access_control, run_grants
 from swarm.fabric.credentials import dictionary_file, ensure_credentials
 from swarm.fabric.session import DEFAULT_ENDPOINT, router_config, zenoh_config
+from swarm.fabric.tls import check_router, ensure_tls, listen_names, uses_tls
 
 if TYPE_CHECKING:
     import zenoh
@@ -45,13 +46,22 @@ class RouterConfig:
 
 
 def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], tuple[str, ...]]:
-    """The router's Zenoh settings and the roles it admits; creates the credentials that are missing."""
+    """The router's Zenoh settings and the roles it admits; creates the credentials that are missing.
+
+    With a ``tls/`` endpoint it also makes the run's CA and each role's certificate where they are missing
+    (`swarm.fabric.tls.ensure_tls`; nothing with a bring-your-own ``tls.toml``), and checks its own (ValueError or
+    FileNotFoundError, one line, before Zenoh is opened).
+    """
     grants = run_grants(cfg.run, cfg.agents, gateways=cfg.gateways, central=cfg.central)
     roles = tuple(grant.role for grant in grants)
     ensure_credentials(cfg.creds_dir, cfg.run, roles)
+    tls = None
+    if uses_tls(cfg.listen):
+        ensure_tls(cfg.creds_dir, cfg.run, roles, listen_names(cfg.listen))
+        tls = check_router(cfg.creds_dir, cfg.run, cfg.listen)
     settings = router_config(
         listen=cfg.listen, dictionary_file=dictionary_file(cfg.creds_dir), access_control=access_control(grants),
-        lowlatency=cfg.lowlatency,
+        lowlatency=cfg.lowlatency, tls=tls,
     )
     return settings, roles
 

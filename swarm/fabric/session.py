@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from swarm.fabric.credentials import Credentials, load_credentials
+from swarm.fabric.tls import TlsFiles, check_client, connect_settings, listen_settings, uses_tls
 
 if TYPE_CHECKING:
     import zenoh
@@ -50,12 +51,15 @@ def lowlatency_fits(frame_shape: Sequence[int]) -> bool:
 
 
 def router_config(
-    *, listen: Sequence[str], dictionary_file: Path, access_control: Mapping[str, Any], lowlatency: bool = False
+    *, listen: Sequence[str], dictionary_file: Path, access_control: Mapping[str, Any], lowlatency: bool = False,
+    tls: TlsFiles | None = None,
 ) -> dict[str, Any]:
     """Settings of the router: listens, authenticates every client by user/password, applies the ACL.
 
     ``lowlatency``: offer the low-latency transport to clients, only where no message of the run is longer than
     LOWLATENCY_MAX_BYTES (the world's router knows its frame size; a separate router does not).
+    ``tls``: the router's certificate for its ``tls/`` endpoints, on which it requires a client certificate of
+    the same CA (mutual TLS); user/password and the access control apply on top.
     """
     settings = {
         "mode": "router",
@@ -69,15 +73,18 @@ def router_config(
     }
     if lowlatency:
         settings["transport"]["unicast"] = json.loads(json.dumps(_LOWLATENCY))
+    if tls is not None:
+        settings["transport"]["link"] = {"tls": listen_settings(tls)}
     return settings
 
 
-def client_config(*, connect: Sequence[str], credentials: Credentials) -> dict[str, Any]:
+def client_config(*, connect: Sequence[str], credentials: Credentials, tls: TlsFiles | None = None) -> dict[str, Any]:
     """Settings of a process that joins the router as ``credentials.role``.
 
-    It asks for the low-latency transport, which the link uses only where the router offers it too.
+    It asks for the low-latency transport, which the link uses only where the router offers it too. ``tls``: its
+    role's certificate, for ``tls/`` endpoints (the router's certificate must be of the same CA).
     """
-    return {
+    settings = {
         "mode": "client",
         "connect": {"endpoints": _endpoints(connect)},
         "scouting": {"multicast": {"enabled": False}},
@@ -86,6 +93,9 @@ def client_config(*, connect: Sequence[str], credentials: Credentials) -> dict[s
             "unicast": json.loads(json.dumps(_LOWLATENCY)),
         },
     }
+    if tls is not None:
+        settings["transport"]["link"] = {"tls": connect_settings(tls)}
+    return settings
 
 
 def zenoh_config(settings: Mapping[str, Any]) -> zenoh.Config:
@@ -105,18 +115,25 @@ def open_client(settings: Mapping[str, Any]) -> zenoh.Session:
     try:
         return zenoh.open(zenoh_config(settings))
     except zenoh.ZError as exc:
-        endpoints = ", ".join(settings["connect"]["endpoints"])
-        raise ConnectionError(f"no router at {endpoints} accepted the session: {exc}") from None
+        endpoints = settings["connect"]["endpoints"]
+        hint = ""
+        if uses_tls(endpoints):
+            hint = (" (TLS: the router refuses a certificate its CA did not sign, e.g. one of another run, and this "
+                    "side refuses a router certificate not of its CA or not naming the host it connects to)")
+        detail = str(exc).split(" at /", 1)[0].strip()
+        raise ConnectionError(f"no router at {', '.join(endpoints)} accepted the session: {detail}{hint}") from None
 
 
 def open_session(role: str, run: str, connect: Sequence[str], creds_dir: Path) -> zenoh.Session:
     """Open a Zenoh client session for ``role`` of ``run`` with its credentials from ``creds_dir``.
 
-    Raises FileNotFoundError or ValueError for missing or bad credentials, ConnectionError when the
+    A ``tls/`` endpoint connects with the role's certificate (`swarm.fabric.tls`), checked first. Raises
+    FileNotFoundError or ValueError for missing or bad credentials or certificates, ConnectionError when the
     router is unreachable or refuses them. Close the session (``with`` or ``close()``) when done.
     """
     credentials = load_credentials(creds_dir, role, run)
-    return open_client(client_config(connect=connect, credentials=credentials))
+    tls = check_client(creds_dir, role, run) if uses_tls(connect) else None
+    return open_client(client_config(connect=connect, credentials=credentials, tls=tls))
 
 
 def wait_matched(publisher: zenoh.Publisher, timeout_s: float, stop: Callable[[], bool] = lambda: False) -> bool:

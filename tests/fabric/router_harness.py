@@ -70,9 +70,10 @@ def _pump(stream, lines: queue.Queue) -> None:
     lines.put(None)
 
 
-def launch_router(run: str, creds_dir: Path, agents: int = 2, *extra: str, port: int | None = None) -> Router:
-    """Start `swarm router` and return once it has printed its ready line."""
-    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+def launch_router(run: str, creds_dir: Path, agents: int = 2, *extra: str, port: int | None = None,
+                  protocol: str = "tcp", host: str = "127.0.0.1") -> Router:
+    """Start `swarm router` and return once it has printed its ready line (``protocol`` tls: a TLS endpoint)."""
+    endpoint = f"{protocol}/{host}:{port or free_port()}"
     command = [sys.executable, "-m", "swarm.cli", "router", "--run", run, "--agents", str(agents)]
     command += ["--listen", endpoint, "--creds-dir", str(creds_dir), *extra]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
@@ -129,13 +130,14 @@ class WorldRouter:
         return 0
 
 
-def open_world_router(run: str, creds_dir: Path, agents: int = 2, *extra: str, port: int | None = None) -> WorldRouter:
+def open_world_router(run: str, creds_dir: Path, agents: int = 2, *extra: str, port: int | None = None,
+                      protocol: str = "tcp", host: str = "127.0.0.1") -> WorldRouter:
     """Open the world's router session in this process, as `swarm world serve --listen` does (flags as for
-    `swarm router`: --gateways, --central)."""
+    `swarm router`: --gateways, --central; ``protocol`` tls: a TLS endpoint)."""
     unknown = set(extra) - {"--gateways", "--central"}
     if unknown:
         raise ValueError(f"unknown router flags {sorted(unknown)}")
-    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    endpoint = f"{protocol}/{host}:{port or free_port()}"
     cfg = RouterConfig(run=run, agents=agents, creds_dir=creds_dir, listen=(endpoint,),
                        gateways="--gateways" in extra, central="--central" in extra)
     session, roles = open_router(cfg)
@@ -237,13 +239,13 @@ def received_keys(probes: dict[str, Probe]) -> dict[str, set[str]]:
 
 
 def router_factory(tmp_path: Path, opener) -> Iterator:
-    """Body of a fixture: yields start(agents=2, *flags, creds_dir=None, run='t1', port=None), which opens a
-    router with ``opener`` (``launch_router`` or ``open_world_router``); afterwards stops every one it started,
+    """Body of a fixture: yields start(agents=2, *flags, creds_dir=None, run='t1', port=None, protocol='tcp',
+    host='127.0.0.1'), which opens a router with ``opener`` (``launch_router`` or ``open_world_router``); afterwards stops every one it started,
     each of which must exit 0."""
     started = []
 
-    def start(agents: int = 2, *extra: str, creds_dir: Path | None = None, run: str = "t1", port=None):
-        router = opener(run, creds_dir or tmp_path / "creds", agents, *extra, port=port)
+    def start(agents: int = 2, *extra: str, creds_dir: Path | None = None, run: str = "t1", port=None, **where):
+        router = opener(run, creds_dir or tmp_path / "creds", agents, *extra, port=port, **where)
         started.append(router)
         return router
 
