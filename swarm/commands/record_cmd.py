@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from swarm.commands.tls_options import add_tls_argument, client_endpoints
 from swarm.fabric import DEFAULT_ENDPOINT
 
 
@@ -72,6 +73,7 @@ def _register_record(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--nice", type=int, default=10, help="lower the recorder's CPU priority by this much (0: as it is)"
     )
+    add_tls_argument(parser)
     parser.set_defaults(handler=_record)
 
 
@@ -81,6 +83,8 @@ def _record(args: argparse.Namespace) -> int:
     from swarm.processes import install_stop_handlers
     from swarm.recording.process import Recorder, RecorderConfig
 
+    connect = client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir, role="recorder",
+                               run=args.run)
     if args.nice:
         # The recorder is not in the control loop: on a busy machine, the world and the agents go first, and
         # reliable delivery queues the messages for it meanwhile.
@@ -95,7 +99,7 @@ def _record(args: argparse.Namespace) -> int:
         run=args.run,
         out=args.out,
         creds_dir=args.creds_dir,
-        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+        connect=connect,
         image_format=args.image,
         scenario=args.scenario,
         agents=args.agents,
