@@ -17,13 +17,23 @@ forgotten and its frame becomes the bootstrap frame of the step before, as at a 
 Each slot also keeps its ``origin``: (world stream, episode, step) of the observation it holds, where the
 caller gives one (-1 otherwise), so a replay can be checked against a recording of the run.
 
-So memory per transition is one frame plus 46 bytes, and one more frame per truncated episode.
+Frames are kept by a frame store (``store``): ``"lz4"`` (the default) keeps each frame compressed on its own
+with LZ4 when it is written, and decompresses only the frames a batch draws, when the batch's frames are
+first read (on a pipelined learner's update thread, off the acting path); ``"raw"`` keeps them as they are in
+one array. Both give the same bytes back, so the same draws give the same batches. A rendered city frame
+takes about 1,100 bytes compressed (``swarm bench learner`` measures it), against 21,168 raw; a frame that
+LZ4 does not make smaller is kept as it is.
+
+So memory per transition is one frame (compressed or not) plus 46 bytes of bookkeeping (and, compressed,
+about 41 bytes of Python object per frame), and one more frame per truncated episode.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections.abc import Callable, Sequence
 
+import lz4.block
 import numpy as np
 
 # Slot flags.
@@ -35,20 +45,151 @@ TRUNCATED = 8  # the step was cut by a time limit: bootstrap from the successor 
 NO_SERIAL = -1
 
 
-@dataclass
 class Batch:
-    """Sampled n-step transitions: target = returns + discounts * value(next_frames)."""
+    """Sampled n-step transitions: target = returns + discounts * value(next_frames).
 
-    frames: np.ndarray
-    """uint8 (B, H, W, C): the frame each action was taken from."""
-    actions: np.ndarray
-    """int64 (B,)."""
-    returns: np.ndarray
-    """float32 (B,): sum of gamma^k r_{t+k+1} over the k steps before bootstrapping or termination."""
-    discounts: np.ndarray
-    """float32 (B,): gamma^k where the target bootstraps after k steps, 0 where the episode terminated."""
-    next_frames: np.ndarray
-    """uint8 (B, H, W, C): the bootstrap frame (any frame where the discount is 0)."""
+    ``frames`` and ``next_frames`` may be given as arrays or as functions that make them; a function is
+    called when the frames are first read (a compressed store's sample is decompressed there), once.
+    """
+
+    def __init__(
+        self,
+        frames: np.ndarray | Callable[[], np.ndarray],
+        actions: np.ndarray,
+        returns: np.ndarray,
+        discounts: np.ndarray,
+        next_frames: np.ndarray | Callable[[], np.ndarray],
+    ) -> None:
+        self._frames = frames
+        self.actions = actions
+        """int64 (B,)."""
+        self.returns = returns
+        """float32 (B,): sum of gamma^k r_{t+k+1} over the k steps before bootstrapping or termination."""
+        self.discounts = discounts
+        """float32 (B,): gamma^k where the target bootstraps after k steps, 0 where the episode terminated."""
+        self._next_frames = next_frames
+
+    @property
+    def frames(self) -> np.ndarray:
+        """uint8 (B, *frame shape): the frame each action was taken from."""
+        if not isinstance(self._frames, np.ndarray):
+            self._frames = self._frames()
+        return self._frames
+
+    @property
+    def next_frames(self) -> np.ndarray:
+        """uint8 (B, *frame shape): the bootstrap frame (any frame where the discount is 0)."""
+        if not isinstance(self._next_frames, np.ndarray):
+            self._next_frames = self._next_frames()
+        return self._next_frames
+
+
+class RawFrames:
+    """A frame store that keeps ``capacity`` frames as they are, in one uint8 array."""
+
+    kind = "raw"
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...]) -> None:
+        self.frame_shape = tuple(frame_shape)
+        self.array = np.zeros((capacity, *frame_shape), dtype=np.uint8)
+
+    def __len__(self) -> int:
+        return self.array.shape[0]
+
+    @property
+    def nbytes(self) -> int:
+        return self.array.nbytes
+
+    def put(self, slot: int, frame: np.ndarray) -> None:
+        self.array[slot] = frame
+
+    def __getitem__(self, slots) -> np.ndarray:
+        """A copy of the frames in ``slots`` (an int or an array of slots; a slot never written is zeros)."""
+        return np.array(self.array[slots])
+
+    def take(self, slots: np.ndarray) -> np.ndarray:
+        """The frames of ``slots`` for a batch: copied now."""
+        return self.array[slots]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """Every slot's frame (a copy), e.g. for ``np.array_equal`` of two stores."""
+        return self.array.astype(dtype or np.uint8, copy=True)
+
+
+class Lz4Frames:
+    """A frame store that keeps each frame LZ4-compressed, as its own bytes object, one per slot.
+
+    A frame is compressed when it is put (about 10 us for 21 KB) and decompressed when it is read (about 5
+    us). Frames LZ4 does not make smaller are kept as they are (a blob of exactly the frame's size is raw).
+    A batch keeps the blobs it drew, which are immutable, so decompressing them later gives the frames as
+    they were when drawn, even if the ring has overwritten the slots since.
+    """
+
+    kind = "lz4"
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...]) -> None:
+        self.frame_shape = tuple(frame_shape)
+        self.frame_bytes = math.prod(self.frame_shape)
+        self.blobs: list[bytes | None] = [None] * capacity
+        self.payload = 0
+        """Bytes of the blobs held now."""
+        self.stored = 0
+        """Slots holding a blob."""
+
+    def __len__(self) -> int:
+        return len(self.blobs)
+
+    @property
+    def nbytes(self) -> int:
+        """The blobs' bytes, their bytes-object headers and the list's slot pointers (not malloc's own overhead)."""
+        return self.payload + self.stored * _BYTES_HEADER + len(self.blobs) * 8
+
+    def put(self, slot: int, frame: np.ndarray) -> None:
+        data = np.ascontiguousarray(frame)
+        blob = lz4.block.compress(data, store_size=False)
+        if len(blob) >= self.frame_bytes:
+            blob = data.tobytes()
+        old = self.blobs[slot]
+        if old is None:
+            self.stored += 1
+        else:
+            self.payload -= len(old)
+        self.payload += len(blob)
+        self.blobs[slot] = blob
+
+    def __getitem__(self, slots) -> np.ndarray:
+        """A copy of the frames in ``slots`` (an int or an array of slots; a slot never written is zeros)."""
+        if np.ndim(slots) == 0:
+            return self.decode([self.blobs[int(slots)]])[0]
+        return self.decode([self.blobs[s] for s in np.asarray(slots).tolist()])
+
+    def take(self, slots: np.ndarray) -> Callable[[], np.ndarray]:
+        """The frames of ``slots`` for a batch: their blobs now, decompressed when called."""
+        blobs = [self.blobs[s] for s in slots.tolist()]
+        return lambda: self.decode(blobs)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """Every slot's frame, decompressed (a copy), e.g. for ``np.array_equal`` of two stores."""
+        return self.decode(self.blobs).astype(dtype or np.uint8, copy=False)
+
+    def decode(self, blobs: Sequence[bytes | None]) -> np.ndarray:
+        """The frames of ``blobs`` (None: a slot never written, zeros), in one new array."""
+        size = self.frame_bytes
+        out = np.empty((len(blobs), size), dtype=np.uint8)
+        for row, blob in enumerate(blobs):
+            if blob is None:
+                out[row] = 0
+                continue
+            if len(blob) != size:
+                blob = lz4.block.decompress(blob, uncompressed_size=size)
+            out[row] = np.frombuffer(blob, dtype=np.uint8)
+        return out.reshape(len(blobs), *self.frame_shape)
+
+
+_BYTES_HEADER = 33
+"""sys.getsizeof(b"") on CPython 64-bit: the header of a bytes object."""
+
+FRAME_STORES = {"raw": RawFrames, "lz4": Lz4Frames}
 
 
 class ReplayBuffer:
@@ -62,15 +203,19 @@ class ReplayBuffer:
         n_step: int,
         num_streams: int = 1,
         frame_shape: tuple[int, ...] = (84, 84, 3),
+        store: str = "lz4",
     ) -> None:
         if capacity < 2 or n_step < 1 or num_streams < 1:
             raise ValueError(f"bad replay shape: capacity {capacity}, n_step {n_step}, streams {num_streams}")
+        if store not in FRAME_STORES:
+            raise ValueError(f"store = {store!r} is not known: allowed {', '.join(FRAME_STORES)}")
         self.capacity = capacity
         self.gamma = float(gamma)
         self.n_step = n_step
         self.num_streams = num_streams
         self.frame_shape = tuple(frame_shape)
-        self.frames = np.zeros((capacity, *frame_shape), dtype=np.uint8)
+        self.frames: RawFrames | Lz4Frames = FRAME_STORES[store](capacity, self.frame_shape)
+        """The frame store: ``frames[slots]`` is a copy of those slots' frames."""
         self.actions = np.zeros(capacity, dtype=np.uint8)
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.flags = np.zeros(capacity, dtype=np.uint8)
@@ -85,9 +230,9 @@ class ReplayBuffer:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the buffer's arrays."""
-        arrays = (self.frames, self.actions, self.rewards, self.flags, self.serials, self.next_serials, self.origins)
-        return sum(a.nbytes for a in arrays)
+        """Bytes held by the buffer's arrays and its frame store."""
+        arrays = (self.actions, self.rewards, self.flags, self.serials, self.next_serials, self.origins)
+        return self.frames.nbytes + sum(a.nbytes for a in arrays)
 
     def __len__(self) -> int:
         """Frames currently stored."""
@@ -165,7 +310,7 @@ class ReplayBuffer:
             raise ValueError(f"expected a uint8 frame of shape {self.frame_shape}, got {frame.dtype} {frame.shape}")
         serial = self.write_count
         slot = serial % self.capacity
-        self.frames[slot] = frame
+        self.frames.put(slot, frame)
         self.flags[slot] = 0
         self.rewards[slot] = 0.0
         self.serials[slot] = serial
@@ -232,11 +377,11 @@ class ReplayBuffer:
         else:
             raise ValueError("replay holds no complete transition to sample")
         return Batch(
-            frames=self.frames[slots],
+            frames=self.frames.take(slots),
             actions=self.actions[slots].astype(np.int64),
             returns=returns,
             discounts=discounts,
-            next_frames=self.frames[bootstrap],
+            next_frames=self.frames.take(bootstrap),
         )
 
     def can_sample(self) -> bool:
@@ -287,5 +432,5 @@ class ReplayBuffer:
         """Restore frames with serials from ``first``, skipping those the ring no longer holds."""
         low, high = self.live_serials()
         serials = np.arange(first, first + frames.shape[0])
-        keep = (serials >= low) & (serials < high)
-        self.frames[serials[keep] % self.capacity] = frames[keep]
+        for row in np.flatnonzero((serials >= low) & (serials < high)):
+            self.frames.put(int(serials[row] % self.capacity), frames[row])
