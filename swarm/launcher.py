@@ -68,6 +68,10 @@ class LaunchConfig:
     """Router port on 127.0.0.1 (the world's, or the separate router's); None picks a free one."""
     listen: str | None = None
     """Router listen endpoint (e.g. tcp/0.0.0.0:7447 for other hosts); overrides port."""
+    tls: bool = False
+    """TLS with client certificates on every link (`swarm.fabric.tls`): the router listens on tls/, makes the
+    run's CA and each role's key and certificate in OUT/creds/tls/ with the credentials, and every process connects
+    with its own; user/password and the access control stay on top. A ``listen`` of tls/ means the same."""
     router: bool = False
     """Run a separate `swarm router` process that the world joins as a client (two hops); False: the world
     process is the router (one hop), with the same credentials and access control."""
@@ -120,6 +124,10 @@ class LaunchConfig:
         _check_float("lockstep_timeout_s", self.lockstep_timeout_s)
         _check_float("world_timeout_s", self.world_timeout_s)
         _check_float("rate_hz", self.rate_hz, optional=True)
+        if self.tls and self.listen is not None:
+            from swarm.fabric.tls import require_tls
+
+            require_tls([self.listen], "--listen")
         if self.policy not in POLICIES:
             raise ValueError(f"policy={self.policy!r} is unknown: one of {', '.join(POLICIES)} is allowed")
         if self.mode not in MODES:
@@ -212,8 +220,13 @@ class Launcher:
         self.out = Path(cfg.out)
         self.creds = self.out / "creds"
         self.logs = self.out / "logs"
-        self.endpoint = cfg.listen or f"tcp/127.0.0.1:{cfg.port or free_port()}"
+        protocol = "tls" if cfg.tls else "tcp"
+        self.endpoint = cfg.listen or f"{protocol}/127.0.0.1:{cfg.port or free_port()}"
         self.connect = self.endpoint.replace("0.0.0.0", "127.0.0.1")
+        from swarm.fabric.tls import is_tls
+
+        self.tls_args = ["--tls"] if is_tls(self.endpoint) else []
+        """Given to every process it starts: each refuses a link that is not TLS."""
         self.children: dict[str, Child] = {}
         self.status: dict[str, Any] = {}
         self.episodes: list[dict[str, Any]] = []
@@ -247,6 +260,7 @@ class Launcher:
             self.endpoint,
             "--creds-dir",
             str(self.creds),
+            *self.tls_args,
         ]
         if self.cfg.policy == "sp":
             args.append("--central")
@@ -257,13 +271,13 @@ class Launcher:
     def _viewer(self) -> Child:
         cfg = self.cfg
         args = ["view", "--run", cfg.run, "--creds-dir", str(self.creds), "--connect", self.connect, "--listen",
-                str(cfg.view), "--agents", str(cfg.agents), "--scenario", str(cfg.scenario)]
+                str(cfg.view), "--agents", str(cfg.agents), "--scenario", str(cfg.scenario), *self.tls_args]
         return Child("viewer", args, self.logs / "viewer.log")
 
     def _recorder(self) -> Child:
         cfg = self.cfg
         args = ["record", "--run", cfg.run, "--out", str(cfg.record), "--creds-dir", str(self.creds), "--connect",
-                self.connect, "--agents", str(cfg.agents), "--scenario", cfg.scenario, "--overwrite"]
+                self.connect, "--agents", str(cfg.agents), "--scenario", cfg.scenario, "--overwrite", *self.tls_args]
         return Child("recorder", args, self.logs / "recorder.log")
 
     def _vehicles(self) -> list[Child]:
@@ -298,7 +312,7 @@ class Launcher:
                 "gateway", "--uav", str(i), "--mavlink", url, "--target-sysid", str(sysid),
                 "--scenario", str(self.cfg.scenario),
                 "--return-step", f"{step_s:g}", "--land-timeout", f"{GATEWAY_LAND_TIMEOUT_S:g}",
-                "--run", self.cfg.run, "--connect", self.connect, "--creds-dir", str(self.creds),
+                "--run", self.cfg.run, "--connect", self.connect, "--creds-dir", str(self.creds), *self.tls_args,
             ], self.logs / f"gateway{i}.log"))
         return children
 
@@ -320,6 +334,7 @@ class Launcher:
             str(self._agent_world_timeout_s()),
             "--checkpoint-every",
             str(cfg.checkpoint_every),
+            *self.tls_args,
         ]
         if uav is None:
             args += ["--central", "--num-uavs", str(cfg.agents)]
@@ -383,6 +398,7 @@ class Launcher:
             str(self.creds),
             "--lockstep-timeout-s",
             str(cfg.lockstep_timeout_s),
+            *self.tls_args,
         ]
         if cfg.router:
             args += ["--connect", self.connect]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from swarm.commands.tls_options import add_tls_argument, client_endpoints
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -40,14 +42,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="router endpoint (repeatable), default tcp/127.0.0.1:7447",
     )
     parser.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
+    add_tls_argument(parser)
     parser.set_defaults(handler=_agent)
 
 
 def _agent(args: argparse.Namespace) -> int:
     import sys
 
-    from agents.agent import EXIT_WORLD_SILENT, Agent, AgentConfig, WorldSilent
     from swarm.fabric import DEFAULT_ENDPOINT
+
+    role = "central" if args.central else f"uav{args.uav}"
+    connect = client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir, role=role,
+                               run=args.run)
+    from agents.agent import EXIT_WORLD_SILENT, Agent, AgentConfig, WorldSilent
     from swarm.processes import install_stop_handlers
 
     cfg = AgentConfig(
@@ -61,7 +68,7 @@ def _agent(args: argparse.Namespace) -> int:
         world_timeout_s=args.world_timeout_s,
         central=args.central,
         num_uavs=args.num_uavs,
-        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+        connect=connect,
         creds_dir=args.creds_dir,
     )
     agent = Agent(cfg, announce=lambda line: print(line, flush=True))

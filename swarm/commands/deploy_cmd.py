@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from swarm.commands.tls_options import add_tls_argument, client_endpoints
 from swarm.fabric import DEFAULT_ENDPOINT
 
 if TYPE_CHECKING:
@@ -73,6 +74,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--connect", action="append", metavar="ENDPOINT", help=f"router endpoint, repeatable ({DEFAULT_ENDPOINT})"
     )
     gateway.add_argument("--creds-dir", type=Path, help="credentials folder of the run (default runs/RUN/creds)")
+    add_tls_argument(gateway)
     gateway.set_defaults(handler=_gateway)
 
     emulator = subparsers.add_parser(
@@ -112,8 +114,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _gateway(args: argparse.Namespace) -> int:
     from deploy.gateway import GatewayConfig, GatewayError
 
-    if args.run is None and (args.connect or args.creds_dir):
-        raise ValueError("--connect and --creds-dir need --run")
+    if args.run is None and (args.connect or args.creds_dir or args.tls):
+        raise ValueError("--connect, --creds-dir and --tls need --run")
+    if args.run is not None:
+        args.creds_dir = args.creds_dir or Path("runs") / args.run / "creds"
+        args.connect = list(client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir,
+                                             role=f"gateway{args.uav}", run=args.run))
     overrides = _given(
         uav=args.uav,
         mavlink_url=args.mavlink,

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from swarm.commands.tls_options import add_tls_argument
+
 # Episodes a fly session runs when neither --steps nor --episodes is given.
 FLY_EPISODES = 20
 # Where the run folders of launches without --out go (runs/latest points at the newest).
@@ -59,7 +61,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--policy-dir", type=Path, default=None,
                         help="fly mode: folder with uav<i>.pt (default: the policies shipped for the scenario)")
     parser.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
-    parser.add_argument("--listen", default=None, help="router endpoint for other hosts, e.g. tcp/0.0.0.0:7447")
+    parser.add_argument("--listen", default=None,
+                        help="router endpoint for other hosts, e.g. tcp/0.0.0.0:7447 (tls/0.0.0.0:7447 with --tls)")
+    add_tls_argument(parser)
     parser.add_argument("--router", action="store_true",
                         help="run a separate swarm router process that the world joins as a client (two hops); "
                         "default: the world process is the router (one hop), with the same access control")
@@ -146,6 +150,7 @@ def _launch(args: argparse.Namespace) -> int:
         policy_dir=args.policy_dir,
         port=args.port,
         listen=args.listen,
+        tls=args.tls,
         router=args.router,
         render_workers=args.render_workers,
         lockstep_timeout_s=args.lockstep_timeout_s,

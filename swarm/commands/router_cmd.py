@@ -7,6 +7,7 @@ import signal
 import sys
 from pathlib import Path
 
+from swarm.commands.tls_options import add_tls_argument, listen_endpoints
 from swarm.fabric import DEFAULT_ENDPOINT
 
 
@@ -36,6 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--gateways", action="store_true", help="add a gateway<i> role for every UAV")
     parser.add_argument("--central", action="store_true", help="add the central role (shared-policy baseline)")
     parser.add_argument("--print-acl", action="store_true", help="print the matrix of who may do what, and exit")
+    add_tls_argument(parser)
     parser.set_defaults(handler=_handle)
 
 
@@ -44,6 +46,7 @@ def _handle(args: argparse.Namespace) -> int:
         return _print_acl(args)
     if not args.run:
         raise ValueError("--run is required")
+    listen = listen_endpoints(args.listen, args.tls, DEFAULT_ENDPOINT)
     stop_signals = {signal.SIGINT, signal.SIGTERM}
     # Blocked before Zenoh starts its threads, which inherit the mask: the signal then waits for sigwait
     # here, whereas a Python handler may never run if a Zenoh thread takes the signal while this one sleeps.
@@ -54,7 +57,7 @@ def _handle(args: argparse.Namespace) -> int:
         run=args.run,
         agents=args.agents,
         creds_dir=args.creds_dir or Path("runs") / args.run / "creds",
-        listen=tuple(args.listen or (DEFAULT_ENDPOINT,)),
+        listen=listen,
         gateways=args.gateways,
         central=args.central,
     )

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from swarm.commands.tls_options import add_tls_argument, client_endpoints
 from swarm.fabric import DEFAULT_ENDPOINT
 
 
@@ -44,11 +45,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--nice", type=int, default=10, help="lower the viewer's CPU priority by this much (0: as it is)"
     )
+    add_tls_argument(parser)
     parser.set_defaults(handler=_view)
 
 
 def _view(args: argparse.Namespace) -> int:
     import os
+
+    connect = client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir, role="recorder",
+                               run=args.run)
 
     from swarm.processes import install_stop_handlers
     from swarm.view.live import Viewer, ViewerConfig
@@ -58,7 +63,7 @@ def _view(args: argparse.Namespace) -> int:
     cfg = ViewerConfig(
         run=args.run,
         creds_dir=args.creds_dir,
-        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
+        connect=connect,
         listen=args.listen,
         scenario=args.scenario,
         agents=args.agents,

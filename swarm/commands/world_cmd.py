@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from swarm.commands.tls_options import add_tls_argument, client_endpoints, listen_endpoints
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -101,6 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
     serve.add_argument("--pose-source", choices=("world", "telemetry"), default="world",
                        help="telemetry: each UAV is where its MAVLink gateway reports it (HITL; needs --rate)")
+    add_tls_argument(serve)
     serve.set_defaults(handler=_serve)
 
 
@@ -172,6 +175,12 @@ def _serve(args: argparse.Namespace) -> int:
         raise ValueError("--listen and --connect exclude each other: the world is the router, or a client of one")
     if (args.gateways or args.central) and not args.listen:
         raise ValueError("--gateways and --central are roles of the world's own router: they need --listen")
+    if args.listen:
+        listen, connect = listen_endpoints(args.listen, args.tls, DEFAULT_ENDPOINT), (DEFAULT_ENDPOINT,)
+    else:
+        listen = ()
+        connect = client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir,
+                                   role="world", run=args.run)
 
     cfg = ServerConfig(
         run=args.run,
@@ -182,8 +191,8 @@ def _serve(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=args.rate,
         wait_agents_s=args.wait_agents_s,
-        connect=tuple(args.connect or [DEFAULT_ENDPOINT]),
-        listen=tuple(args.listen or ()),
+        connect=connect,
+        listen=listen,
         gateways=args.gateways,
         central=args.central,
         linger_s=args.linger_s,
