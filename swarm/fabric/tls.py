@@ -161,8 +161,7 @@ def _listed_files(path: Path, role: str) -> TlsFiles:
     def where(value: Any, what: str) -> Path:
         if not isinstance(value, str) or not value:
             raise ValueError(f"{path}: {what} must be a path (a non-empty string), got {value!r}")
-        found = Path(value).expanduser()
-        return found if found.is_absolute() else base / found
+        return Path(os.path.normpath(base / Path(value).expanduser()))
 
     section = document.get(role)
     if not isinstance(section, dict):

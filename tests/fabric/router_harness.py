@@ -240,8 +240,8 @@ def received_keys(probes: dict[str, Probe]) -> dict[str, set[str]]:
 
 def router_factory(tmp_path: Path, opener) -> Iterator:
     """Body of a fixture: yields start(agents=2, *flags, creds_dir=None, run='t1', port=None, protocol='tcp',
-    host='127.0.0.1'), which opens a router with ``opener`` (``launch_router`` or ``open_world_router``); afterwards stops every one it started,
-    each of which must exit 0."""
+    host='127.0.0.1'), which opens a router with ``opener`` (``launch_router`` or ``open_world_router``);
+    afterwards stops every one it started, each of which must exit 0."""
     started = []
 
     def start(agents: int = 2, *extra: str, creds_dir: Path | None = None, run: str = "t1", port=None, **where):
