@@ -47,6 +47,7 @@ from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
 from training.teacher import TEACHERS, GiveWay, RouteTeacher, StreetTeacher, check_teacher, make_teacher
+from training.tensorboard import RunBoard
 from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot, read_run
 from world import episode_seed, load_scenario
 from world.env import UavCityEnv
@@ -137,9 +138,9 @@ class DistillConfig:
         if self.flight_levels and self.layer_steps:
             raise ValueError(f"flight_levels = {self.flight_levels!r} layers the teacher itself: it takes no "
                              f"layer_steps (got {self.layer_steps!r})")
-        if self.flight_levels and self.teacher not in ("street", "corridor"):
-            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = 'street' or 'corridor', not "
-                             f"{self.teacher!r}")
+        if self.flight_levels and self.teacher not in ("street", "corridor", "slide"):
+            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = 'street', 'corridor' or "
+                             f"'slide', not {self.teacher!r}")
         if isinstance(self.encounters, bool) or not isinstance(self.encounters, (int, float)) or not (
                 0.0 <= self.encounters <= 1.0):
             raise ValueError(f"encounters = {self.encounters!r} is out of range: 0 .. 1")
@@ -154,6 +155,9 @@ class DistillConfig:
 
 class Distiller:
     """Runs a distillation into ``run_dir`` (a new folder)."""
+
+    board: RunBoard | None = None
+    """TensorBoard events of the run, while it runs."""
 
     def __init__(self, config: DistillConfig, run_dir: Path, announce: Any = print, *, new: bool = True) -> None:
         configure_torch(1)
@@ -283,6 +287,7 @@ class Distiller:
             with open(self.run_dir / LOG_FILE, "w", newline="") as handle:
                 csv.writer(handle).writerow(LOG_COLUMNS)
         row: dict[str, Any] = {}
+        self.board = RunBoard(self.run_dir, purge_step=self.env_steps + 1 if self.iteration else None)
         try:
             for iteration in range(self.iteration, self.config.iterations):
                 start = time.perf_counter()
@@ -294,6 +299,7 @@ class Distiller:
                        "seconds": time.perf_counter() - start}
                 with open(self.run_dir / LOG_FILE, "a", newline="") as handle:
                     csv.writer(handle).writerow([_cell(row[c]) for c in LOG_COLUMNS])
+                self.board.distill_row(row)
                 self.iteration = iteration + 1
                 self._save()
                 self.announce(f"iteration {iteration}: {self.env_steps} steps, beta {beta:.3f}, success while "
@@ -301,6 +307,7 @@ class Distiller:
                               f"{flown['teacher_agreement']:.2f}, loss {loss:.3f}")
         finally:
             self.env.close()
+            self.board.close()
         return row
 
     # --- flying ----------------------------------------------------------------------------------------
@@ -338,6 +345,8 @@ class Distiller:
                 self.env_steps += 1
                 tally.add_step(rewards, terms, truncs, infos, step)
             successes += tally.success
+            if self.board is not None:
+                self.board.episode(self.env_steps, tally, self.agents)
         return {"success_rate": successes / self.config.episodes_per_iteration,
                 "teacher_agreement": agree / max(decisions, 1)}
 

@@ -316,6 +316,10 @@ class CorridorTeacher:
     pose and the target, never another UAV. Every move of a tie is given (``actions``), as ``RouteTeacher`` does.
     """
 
+    slides = False
+    """Whether it slides north (or south) along a clear column to the next corridor everywhere, not only in the
+    take-off strip (``SlideTeacher``)."""
+
     def __init__(self, config, city, start: np.ndarray, approach_m: float = 24.0) -> None:
         self.routes = RouteTeacher(config, city, start)
         self.config = config
@@ -389,7 +393,7 @@ class CorridorTeacher:
             return self.routes.actions(position, target_xy)
         r = self.routes
         nx, ny = r.free.shape
-        if position[0] < self.strip_x:  # in the strip: north to the next corridor where one lies north
+        if self.slides or position[0] < self.strip_x:  # north to the next corridor where one lies north
             north = [jj for jj in range(j + 1, ny) if self._corridor[i, jj] and r.free[i, j:jj + 1].all()]
             south = [jj for jj in range(j - 1, -1, -1) if self._corridor[i, jj] and r.free[i, jj:j + 1].all()]
             if north or south:
@@ -400,6 +404,18 @@ class CorridorTeacher:
             if 0 <= ni < nx and 0 <= nj < ny and r.edges[k][i, j] and self._to_corridor[ni, nj] < self._to_corridor[i, j]:
                 options.append(action)
         return tuple(options) or self.routes.actions(position, target_xy)
+
+
+class SlideTeacher(CorridorTeacher):
+    """``CorridorTeacher`` with one rule everywhere: off a corridor, north along a clear column to the next
+    corridor cell where one lies north, else south to one, and only where neither does, to the nearest.
+
+    The corridor teacher goes to the nearest corridor cell once past the strip: a choice between north and south
+    that turns on how far two corridors are, often beyond the frame. Sliding north only asks what a camera shows:
+    is the way east still blocked?
+    """
+
+    slides = True
 
 
 class GiveWay:
@@ -448,8 +464,8 @@ class GiveWay:
         return ((HOVER,) if waits and moves[0] != HOVER else moves), waits
 
 
-TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher}
-LAYERED = ("street", "corridor")
+TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher, "slide": SlideTeacher}
+LAYERED = ("street", "corridor", "slide")
 """The teachers that fly a layer per UAV (``layer_steps``)."""
 
 
@@ -478,7 +494,8 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
     if isinstance(layer_steps, bool) or not isinstance(layer_steps, int) or not 0 <= layer_steps <= MAX_LAYER_STEPS:
         raise ValueError(f"layer_steps = {layer_steps!r} is out of range: an integer 0 .. {MAX_LAYER_STEPS}")
     if layer_steps and name not in LAYERED:
-        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street' or 'corridor', not {name!r}")
+        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street', 'corridor' or 'slide', not "
+                         f"{name!r}")
     if isinstance(give_way_m, bool) or not isinstance(give_way_m, (int, float)) or not (
             0.0 <= give_way_m <= MAX_GIVE_WAY_M):
         raise ValueError(f"give_way_m = {give_way_m!r} is out of range: 0 .. {MAX_GIVE_WAY_M:g} (0: never)")
@@ -500,8 +517,8 @@ def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float
     if name == "street":
         teacher = StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
                                 layer_steps=layer_steps, index=index)
-    elif name == "corridor":
-        teacher = CorridorTeacher(config, city, layer_start(config, start, layer_steps, index))
+    elif name in ("corridor", "slide"):
+        teacher = TEACHERS[name](config, city, layer_start(config, start, layer_steps, index))
     else:
         teacher = TEACHERS[name](config, city, start)
     return GiveWay(teacher, config, city, give_way_m) if give_way_m else teacher

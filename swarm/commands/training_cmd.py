@@ -82,7 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("run", type=Path, metavar="SOURCE", nargs="?", default=None,
                           help="run folder, policy folder or snapshot folder (or none, with --teacher)")
-    evaluate.add_argument("--teacher", choices=("route", "street", "corridor"), default=None,
+    evaluate.add_argument("--teacher", choices=("route", "street", "corridor", "slide"), default=None,
                           help="fly the privileged teacher that swarm distill learns from instead of a SOURCE "
                           "(it sees the city map, its own pose and the target): what a distilled policy can "
                           "reach at best; needs --scenario")
@@ -91,7 +91,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                          help="with --teacher street or corridor: as swarm distill --layer-steps (default 0)")
+                          help="with --teacher street, corridor or slide: as swarm distill --layer-steps (default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
@@ -146,11 +146,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     teach.add_argument("--max-steps", type=int, default=300, help="time limit of a collection episode (default 300)")
     teach.add_argument("--max-frames", type=int, default=60_000,
                        help="frames kept per UAV, the oldest dropped first; 21 KB each (default 60000)")
-    teach.add_argument("--teacher", choices=("route", "street", "corridor"), default="route",
+    teach.add_argument("--teacher", choices=("route", "street", "corridor", "slide"), default="route",
                        help="route: every move that starts a shortest route; street: along the east-west streets, "
                        "then sideways to the target once the blocks are behind, moves a wide camera can tell; "
                        "corridor: east along rows that run clear to the target, north or south to the nearest "
-                       "one, for cities of any plan and real districts (default route)")
+                       "one, for cities of any plan and real districts; slide: the corridor teacher sliding north "
+                       "(else south) along a clear column to the next corridor wherever it is off one, not only "
+                       "in the take-off strip (default route)")
     teach.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
                        help="street teacher: past the blocks, fly on east until the beacon is DEG off the nose, "
                        "then sideways to it (default 0: sideways at once, onto the beacon's line, where UAVs "
@@ -160,11 +162,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
     teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                       help="street or corridor teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
+                       help="street, corridor or slide teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
                        "(K - 1 steps of slack above it), so that the UAVs' paths never cross at one height and they "
                        "cannot meet (0 .. 8, default 0: all at the take-off altitude)")
     teach.add_argument("--flight-levels", type=int, default=0, metavar="K",
-                       help="street or corridor teacher: each UAV flies a level of its own, by a rule around its network: UAV i "
+                       help="street, corridor or slide teacher: each UAV flies a level of its own, by a rule around its network: UAV i "
                        "climbs i*K vertical steps at take-off, then its network chooses among the level moves only "
                        "(as swarm eval, export and launch then fly it), so that no two UAVs meet; each network is "
                        "taught at its own level (0 .. 8, default 0: no levels)")
@@ -340,8 +342,8 @@ def _eval(args: argparse.Namespace) -> int:
         raise ValueError("give a SOURCE (run, policy or snapshot folder) or --teacher NAME, one of them")
     if (args.close_in_deg or args.turn_margin_m) and args.teacher != "street":
         raise ValueError("--close-in-deg and --turn-margin-m go with --teacher street")
-    if args.layer_steps and args.teacher not in ("street", "corridor"):
-        raise ValueError("--layer-steps goes with --teacher street or corridor")
+    if args.layer_steps and args.teacher not in ("street", "corridor", "slide"):
+        raise ValueError("--layer-steps goes with --teacher street, corridor or slide")
     if args.teacher is not None and not args.scenario:
         raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
     if args.give_way and args.teacher is None:
@@ -351,6 +353,11 @@ def _eval(args: argparse.Namespace) -> int:
                       close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
                       layer_steps=args.layer_steps, give_way_m=args.give_way,
                       warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
+    from training.tensorboard import eval_board_of, write_eval
+
+    board = eval_board_of(args.run)  # a run's (or its snapshot's) evaluations go to RUN/eval, for TensorBoard
+    if board is not None:
+        write_eval(*board, result)
     if args.json:
         print(json.dumps(result, sort_keys=True))
         return 0

@@ -102,3 +102,34 @@ def test_the_lattice_distances_are_those_of_a_plain_breadth_first_search():
             assert teacher.distances(np.asarray(env.target_xy)) is dist  # the same goal cells: computed once
     finally:
         env.close()
+
+
+def test_the_slide_teacher_slides_north_to_the_next_corridor_where_the_corridor_teacher_goes_to_the_nearest():
+    from training.teacher import SlideTeacher
+
+    env = make_env("plans-held-out")
+    differ = 0
+    try:
+        for k in range(4):
+            env.reset(seed=episode_seed(6, k))
+            start, target = env.positions[0].copy(), np.asarray(env.target_xy)
+            corridor, slide = CorridorTeacher(env.config, env.city, start), SlideTeacher(env.config, env.city, start)
+            corridor.actions(start, target)
+            slide.actions(start, target)
+            r = slide.routes
+            for i in range(r.free.shape[0]):
+                for j in range(r.free.shape[1]):
+                    position = np.array([r.xs[i], r.ys[j], start[2]])
+                    if (not r.free[i, j] or position[0] < slide.strip_x or slide._corridor[i, j]
+                            or position[0] >= target[0] - slide.approach_m):
+                        continue
+                    north = any(slide._corridor[i, jj] and r.free[i, j:jj + 1].all() for jj in range(j + 1, len(r.ys)))
+                    moves = slide.actions(position, target)
+                    slide.approaching = corridor.approaching = False
+                    if north:
+                        assert moves == (LEFT,), (k, i, j, moves)
+                        differ += LEFT not in corridor.actions(position, target)
+                        corridor.approaching = False
+    finally:
+        env.close()
+    assert differ > 0  # somewhere the nearest corridor lies south, or west around a block, and the slide goes north
