@@ -42,6 +42,8 @@ from training.config import TrainConfig
 from training.learner import Learner, UavStream
 from training.metrics import EpisodeTally, Window, append_row, truncate_after, write_header
 from training.runtime import configure_torch
+from training.stopping import StopOnSignal
+from training.tensorboard import RunBoard
 from world import episode_seed, make_env
 
 CONFIG_FILE = "config.toml"
@@ -121,6 +123,7 @@ class Trainer:
         self.segments: list[list[list]] = [[] for _ in self.learners]
         self.feed: Feed = {}
         self._checkpointed_step = -1
+        self.board: RunBoard | None = None
         try:
             if resume:
                 self._resume()
@@ -129,6 +132,7 @@ class Trainer:
         except BaseException:
             self.close()
             raise
+        self.board = RunBoard(self.run_dir, purge_step=self.step + 1 if resume else None)  # TensorBoard events
         self._window_clock = (time.perf_counter(), self.step)
 
     # --- the loop ------------------------------------------------------------------------------------
@@ -138,8 +142,9 @@ class Trainer:
         from tqdm import tqdm
 
         bar = tqdm(total=self.config.steps, initial=self.step, unit="step", disable=not progress, smoothing=0.05)
+        stop = StopOnSignal()  # the first SIGINT or SIGTERM ends the run at the next step, checkpointed there
         try:
-            while self.step < self.config.steps:
+            while self.step < self.config.steps and not stop.requested:
                 if not self.act_and_step():
                     continue
                 if self.step % self.config.log_every == 0:
@@ -150,8 +155,10 @@ class Trainer:
                     bar.set_postfix(self._bar_figures(), refresh=False)
         finally:
             bar.close()
+            stop.restore()
         if self._checkpointed_step != self.step:
             self.checkpoint()
+        stop.raise_if_requested(f"stopped at step {self.step}, checkpointed: --resume {self.run_dir} continues")
         return {"step": self.step, "episode": self.episode, **self._bar_figures()}
 
     def act_and_step(self) -> bool:
@@ -183,6 +190,7 @@ class Trainer:
         self.tally.add_step(rewards, terminations, truncations, infos, len(self.episode_actions))
         self.feed = StepFeed(observations, rewards, terminations, truncations)
         if count and not self.env.agents:
+            self.board.episode(self.step + 1, self.tally, self.agents)
             self.window.add(self.tally)
             self.recent.append((self.tally.success, sum(self.tally.rewards.values())))
 
@@ -190,6 +198,8 @@ class Trainer:
         """Stop the learners' update threads and close the world this trainer made (not one it was given)."""
         for learner in self.learners:
             learner.close()
+        if self.board is not None:
+            self.board.close()
         if self._owns_env:
             self.env.close()
 
@@ -207,7 +217,9 @@ class Trainer:
         now = time.perf_counter()
         started, first_step = self._window_clock
         rate = (self.step - first_step) / max(now - started, 1e-9)
-        append_row(self.run_dir / METRICS_FILE, self.window.row(self.step, rate, self.learners[0].epsilon))
+        row = self.window.row(self.step, rate, self.learners[0].epsilon)
+        append_row(self.run_dir / METRICS_FILE, row)
+        self.board.row(row, [learner.last_loss for learner in self.learners])
         self.window = Window()
         self._window_clock = (now, self.step)
 

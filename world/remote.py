@@ -153,4 +153,9 @@ def _serve(conn: Any, scenario: str, overrides: dict) -> None:
 
 
 if __name__ == "__main__":
+    import signal
+
+    # Ctrl-C reaches the whole process group: the parent stops (a training run checkpoints first) and closes the
+    # pipe, which ends this child; were the child to end first, the parent's next step would fail.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _serve(Connection(int(sys.argv[1])), sys.argv[2], json.loads(sys.argv[3]))
