@@ -11,6 +11,12 @@ world a client of it (`swarm launch --router`).
 divided by steps/s of the same scenario and the same policies stepped in one process, in the same run
 (untrained networks: the fabric's cost does not depend on the weights); `lockstep_two_hop_ratio` the same
 with the separate router.
+
+With `--tls`: the cost of mutual TLS on every link instead. Each repeat runs the same fly session (one hop, the
+world the router) over plain TCP and over TLS with client certificates (`swarm launch --tls`), which one goes
+first alternating between repeats; `tls_steps_per_s` and `plain_steps_per_s` are the medians, `tls_ratio` the
+median of the repeats' paired ratios (TLS over plain; goal >= 0.9), `tls_ratios` each repeat's. The round trip of
+a frame is measured over both links too (`rtt_tls_p50_us` against `rtt_p50_us`).
 """
 
 from __future__ import annotations
@@ -38,9 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-two-hop", action="store_true", help="measure the one-hop figures only")
     parser.add_argument("--render-workers", type=int, default=None, metavar="N",
                         help="the world's render workers (default: as swarm launch starts it)")
+    parser.add_argument("--tls", action="store_true",
+                        help="measure mutual TLS against plain TCP instead (paired repeats, alternating order)")
 
 
 def run(args: argparse.Namespace) -> dict:
+    if args.tls:
+        return _tls_run(args)
     hops = ("one", "two") if not args.no_two_hop else ("one",)
     with tempfile.TemporaryDirectory(prefix="swarm-bench-transport-") as tmp:
         root = Path(tmp)
@@ -80,21 +90,64 @@ def run(args: argparse.Namespace) -> dict:
     return figures
 
 
+def _tls_run(args: argparse.Namespace) -> dict:
+    """Steps/s and round trips over mutual TLS against plain TCP, in the same run, repeats paired."""
+    if args.repeats < 1:
+        raise ValueError(f"--repeats {args.repeats} is out of range: at least 1")
+    links = ("plain", "tls")
+    with tempfile.TemporaryDirectory(prefix="swarm-bench-tls-") as tmp:
+        root = Path(tmp)
+        rtts = {link: sorted(_round_trips(root / f"rtt-{link}", args.pings, "one", tls=link == "tls"))
+                for link in links} if args.pings > 0 else {}
+        policies = _policies(root / "policies", args.scenario, args.seed)
+        rates: dict[str, list[float]] = {link: [] for link in links}
+        for repeat in range(args.repeats):
+            for link in links if repeat % 2 == 0 else links[::-1]:
+                rates[link].append(_over_zenoh(root / f"launch{repeat}-{link}", args.scenario, policies, args.steps,
+                                               args.seed, separate_router=False, workers=args.render_workers,
+                                               tls=link == "tls"))
+            print(f"repeat {repeat}: plain {rates['plain'][-1]:.1f} steps/s, tls {rates['tls'][-1]:.1f} steps/s, "
+                  f"ratio {rates['tls'][-1] / rates['plain'][-1]:.3f}", file=sys.stderr, flush=True)
+    ratios = [tls / plain for tls, plain in zip(rates["tls"], rates["plain"], strict=True)]
+    figures = {
+        "tls_steps_per_s": round(statistics.median(rates["tls"]), 1),
+        "plain_steps_per_s": round(statistics.median(rates["plain"]), 1),
+        "tls_ratio": round(statistics.median(ratios), 3),
+        "tls_ratios": [round(r, 3) for r in ratios],
+        "tls_rates": [round(r, 1) for r in rates["tls"]],
+        "plain_rates": [round(r, 1) for r in rates["plain"]],
+        "repeats": args.repeats,
+        "steps": args.steps,
+        "scenario": args.scenario,
+        "render_workers": args.render_workers,
+        "goal_tls_ratio": 0.9,
+    }
+    if rtts:
+        figures |= {
+            "rtt_p50_us": _percentile_us(rtts["plain"], 0.5),
+            "rtt_p99_us": _percentile_us(rtts["plain"], 0.99),
+            "rtt_tls_p50_us": _percentile_us(rtts["tls"], 0.5),
+            "rtt_tls_p99_us": _percentile_us(rtts["tls"], 0.99),
+            "rtt_samples": len(rtts["tls"]),
+        }
+    return figures
+
+
 def _percentile_us(sorted_rtts: list[float], q: float) -> float:
     return round(sorted_rtts[min(len(sorted_rtts) - 1, int(len(sorted_rtts) * q))] * 1e6, 1)
 
 
 @contextlib.contextmanager
-def _world_session(folder: Path, hop: str) -> Iterator[tuple[object, str]]:
+def _world_session(folder: Path, hop: str, tls: bool = False) -> Iterator[tuple[object, str]]:
     """The world's session and the endpoint agents connect to: the world's own router (one hop), or a client of a
-    separate `swarm router` process (two hops)."""
+    separate `swarm router` process (two hops); ``tls``: a tls/ endpoint (mutual TLS)."""
     from swarm.fabric import open_session
     from swarm.fabric.router import RouterConfig, open_router
     from swarm.fabric.session import lowlatency_fits
     from swarm.launcher import free_port
     from swarm.processes import Child
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
     creds = folder / "creds"
     if hop == "one":
         # As the world opens its router for frames of this size (low-latency links where they fit).
@@ -114,14 +167,14 @@ def _world_session(folder: Path, hop: str) -> Iterator[tuple[object, str]]:
         router.stop()
 
 
-def _round_trips(folder: Path, pings: int, hop: str) -> list[float]:
+def _round_trips(folder: Path, pings: int, hop: str, tls: bool = False) -> list[float]:
     import numpy as np
     import zenoh
 
     from swarm.fabric import codec, keyspace, wait_matched
     from swarm.processes import Child
 
-    with _world_session(folder, hop) as (session, endpoint):
+    with _world_session(folder, hop, tls) as (session, endpoint):
         pong = Child("pong", ["bench-pong", "--run", RUN, "--connect", endpoint, "--creds-dir", str(folder / "creds")],
                      folder / "pong.log").start()
         try:
@@ -186,14 +239,14 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
 
 
 def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
-                workers: int | None = None) -> float:
+                workers: int | None = None, tls: bool = False) -> float:
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
     extra = {} if workers is None else {"render_workers": workers}
     cfg = LaunchConfig(scenario=scenario, agents=load_scenario(scenario).n_uavs, mode="fly", steps=steps, seed=seed,
                        run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False,
-                       router=separate_router, **extra)
+                       router=separate_router, tls=tls, **extra)
     Launcher(cfg, say=lambda line: None, progress=False).run()
     text = (folder / "logs" / "world.log").read_text()
     found = re.findall(r"world: (\d+) steps, .* ([\d.]+) s$", text, flags=re.MULTILINE)
