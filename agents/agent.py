@@ -117,6 +117,8 @@ class Policy:
         self._segments: list[list] = []
         self._writer = None
         self.resumes = 0
+        self.board = None
+        """Train mode: the learner's loss and epsilon for TensorBoard, beside its checkpoint."""
         if cfg.mode == "train":
             from training.config import load_config
             from training.learner import Learner
@@ -132,6 +134,10 @@ class Policy:
                 from training.finetune import start_learners
 
                 start_learners([self.learner], tcfg, 0 if cfg.central else cfg.uav)
+            from training.tensorboard import LearnerBoard
+
+            resumed_at = self.learner.clock + 1 if self.resumed else None
+            self.board = LearnerBoard(self._checkpoint.parent, purge_step=resumed_at)
         else:
             configure_torch(1)
             self._greedy = load_greedy_policy(cfg.policy)
@@ -204,6 +210,8 @@ class Policy:
 
     def after_action(self) -> None:
         """Called once the action is out: take a checkpoint if one is due (written on the writer thread)."""
+        if self.board is not None:
+            self.board.learner(self.learner, f"learner_{0 if self.cfg.central else self.cfg.uav}")
         if self.learner is not None and self._since_checkpoint >= self.cfg.checkpoint_every:
             self.save(wait=False)
 
@@ -228,6 +236,9 @@ class Policy:
     def close(self) -> None:
         """Write the final checkpoint and stop the writer thread (and a pipelined learner's update thread)."""
         self.save(wait=True)
+        if self.board is not None:
+            self.board.learner(self.learner, f"learner_{0 if self.cfg.central else self.cfg.uav}", force=True)
+            self.board.close()
         if self._writer is not None:
             self._writer.close()
         if self.learner is not None:

@@ -240,6 +240,8 @@ class Launcher:
         self._stop = threading.Event()
         self._abort = threading.Event()
         self._lock = threading.Lock()
+        self.board = None
+        """Train mode: the world's events as TensorBoard figures in the run folder (training.tensorboard)."""
 
     def stop(self) -> None:
         """End the session (the HITL vehicles land first); called again, the gateways stop without waiting."""
@@ -466,6 +468,10 @@ class Launcher:
         if self.cfg.latest is not None and not point_link(self.cfg.latest, self.out):
             self.say(f"{self.cfg.latest} is not a link: left as it is")
         train_toml, steps = self._train_config()
+        if self.cfg.mode == "train":
+            from training.tensorboard import SessionBoard
+
+            self.board = SessionBoard(self.out, self.cfg.agents)
         started = time.monotonic()
         try:
             # The run's router first: a separate one, or the world itself (which then waits for the others).
@@ -481,6 +487,8 @@ class Launcher:
             self._watch(lambda: self._start_agents_and_world(uavs, train_toml, steps))
         finally:
             self._stop_all()
+            if self.board is not None:
+                self.board.close()
         outcomes = [o for e in self.episodes for o in e.get("outcomes", {}).values()]
         return {
             "episodes": len(self.episodes),
@@ -577,6 +585,8 @@ class Launcher:
             except codec.DecodeError:
                 return
             with self._lock:
+                if self.board is not None:
+                    (self.board.status if msg.kind == "status" else self.board.event)(msg.body)
                 if msg.kind == "status":
                     self.status = msg.body
                 elif msg.body.get("event") == "episode_end":

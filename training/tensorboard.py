@@ -18,8 +18,10 @@ folder for training, ``RUN/eval`` for evaluations, and in a launched session ``O
 ``OUT/agents/<uav>`` for each agent's learner. A resumed run's writer purges the points logged after the checkpoint
 it resumed from, as metrics.csv drops those rows.
 
-``tensorboard`` (and torch's writer) is imported only when a writer is made; where it is not installed the run goes
-on without event files, saying so once.
+The files are written with TensorBoard's own event writer (``tensorboard.summary.writer``: the one torch's
+``SummaryWriter`` wraps, without torch, so that the launcher's process does not load it, and about three times
+cheaper a point). ``tensorboard`` is imported only when a writer is made; where it is not installed the run goes on
+without event files, saying so once.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from __future__ import annotations
 import math
 import sys
 import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -54,7 +57,9 @@ class Board:
     def writer(self) -> Any:
         if self._writer is None and not self._failed:
             try:
-                from torch.utils.tensorboard import SummaryWriter
+                from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+                from tensorboard.compat.proto.summary_pb2 import Summary
+                from tensorboard.summary.writer.event_file_writer import EventFileWriter
             except ImportError as exc:  # tensorboard is a dependency; a stripped install runs on without it
                 self._failed = True
                 if not _warned.is_set():
@@ -62,7 +67,12 @@ class Board:
                     print(f"warning: no TensorBoard event files ({exc}); pip install tensorboard", file=sys.stderr)
                 return None
             self.folder.mkdir(parents=True, exist_ok=True)
-            self._writer = SummaryWriter(str(self.folder), purge_step=self.purge_step, flush_secs=self.flush_secs)
+            self._event, self._summary = Event, Summary
+            self._writer = EventFileWriter(str(self.folder), flush_secs=self.flush_secs)
+            if self.purge_step is not None:  # TensorBoard hides the earlier points at or after this step
+                self._writer.add_event(Event(step=self.purge_step, file_version="brain.Event:2"))
+                self._writer.add_event(Event(step=self.purge_step, wall_time=time.time(),
+                                             session_log=SessionLog(status=SessionLog.START)))
         return self._writer
 
     def scalar(self, tag: str, value: Any, step: int) -> None:
@@ -73,7 +83,8 @@ class Board:
             return
         if not math.isfinite(number) or self.writer is None:
             return
-        self.writer.add_scalar(tag, number, int(step))
+        value = self._summary.Value(tag=tag, simple_value=number)
+        self.writer.add_event(self._event(wall_time=time.time(), step=int(step), summary=self._summary(value=[value])))
 
     def scalars(self, prefix: str, values: Mapping[str, Any], step: int, skip: tuple[str, ...] = ()) -> None:
         for key, value in values.items():

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli import main
-from training.tensorboard import SessionBoard, read_scalars
+from training.tensorboard import Board, SessionBoard, read_scalars
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -22,6 +22,9 @@ def test_train_resume_and_eval_write_the_scalars(tmp_path: Path, capsys: pytest.
     run = tmp_path / "run"
     assert main(["train", "--algo", "dqn", "--scenario", "tiny", "--steps", "200", "--log-every", "100",
                  "--out", str(run), "--no-progress"]) == 0
+    stray = Board(run)  # what a run that died after its checkpoint at 200 had logged beyond it
+    stray.scalar("mission/success", 1.0, 250)
+    stray.close()
     assert main(["train", "--resume", str(run), "--steps", "300", "--no-progress"]) == 0
     scalars = read_scalars(run)
     for tag in ("uav_0/episode_reward", "uav_0/arrived", "uav_0/collision", "mission/success",
@@ -39,6 +42,7 @@ def test_train_resume_and_eval_write_the_scalars(tmp_path: Path, capsys: pytest.
     ended_by_300 = sum(int(r["episodes"]) for r in rows)
     assert len(episodes) == len(scalars["uav_0/episode_reward"]) >= ended_by_300
     assert len({step for step, _ in episodes}) == len(episodes) and max(s for s, _ in episodes) <= 300
+    assert (250, 1.0) not in episodes  # purged by the resumed run
     assert summary["episode"] >= len(episodes)
     window = [v for s, v in scalars["uav_0/arrived"] if s <= 100]
     assert sum(window) / len(window) == pytest.approx(float(rows[0]["success_rate"]))  # one UAV: arrival = success
