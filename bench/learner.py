@@ -9,12 +9,28 @@
   but the first (frames need none); 2 FLOPs per multiply-add; element-wise work is not counted.
   ``conv2d_efficiency`` is the same figure for the same update written with ``nn.Conv2d`` layers on
   (B, 3, 84, 84) frames, the plain formulation the patch products replace.
-- ``bytes_per_transition``: replay memory (all arrays' nbytes) per transition at the paper's capacity,
-  against one 84x84x3 frame (21,168 bytes).
+- Frame stores (``training.replay``), ``lz4`` (what learners use) against ``raw`` (one array of frames,
+  the store before compression), both filled alike to ``--store-capacity`` slots with frames the world
+  rendered on ``--store-scenarios`` (random flights, cycled to fill the ring, in episodes of 100 frames):
+  ``bytes_per_transition`` and ``bytes_per_transition_raw`` (the replay's nbytes per stored transition:
+  frames, bookkeeping and, compressed, Python's per-blob header; goal <= 6,000), the growth of the
+  heap in use from building to filling each, per slot (``heap_bytes_per_transition*``, from glibc's
+  mallinfo2: malloc's own headers too; None without glibc), and ``update_steps_per_s_lz4`` / ``_raw``:
+  C51-Duel updates (replay sample plus gradient step, at the ``cpu`` preset's batch, inline:
+  decompression included) per second. Each of ``--store-repeats`` repeats
+  times both stores, ``--store-updates`` updates each, taking turns update by update (raw first in even
+  repeats, then lz4 first in the next pair, and so on);
+  ``update_ratio`` is the median over repeats of lz4 / raw (goal >= 0.95), with its spread (min, max)
+  and every repeat's ratio, and ``cpu_busy`` the busy fraction of each core (from /proc/stat) while
+  timing. The two learners start alike and draw the same batches, so their losses must be equal: checked
+  (``same_losses``).
 - ``train_steps_per_s``: environment steps per second of in-process C51-Duel-IP training on ``--scenario``
   with the ``cpu`` preset, measured over ``--train-steps`` steps once learning has started; learning starts
   at ``--learning-starts`` steps (not 2,000) so that the window is reached quickly, with updates on.
   Its baseline, ``env_steps_per_s``, steps the same world with random actions and no learner.
+
+``update_ms_batch_B`` and ``efficiency`` use random frames, which LZ4 cannot shrink: they are kept as they
+are, so those figures time the network, not the decompression.
 """
 
 from __future__ import annotations
@@ -23,6 +39,7 @@ import argparse
 import statistics
 import tempfile
 import time
+from pathlib import Path
 
 from training.config import TrainConfig
 
@@ -39,6 +56,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--threads", type=int, default=TrainConfig().torch_threads, help="torch threads (default: the presets')"
     )
     parser.add_argument("--skip-train", action="store_true", help="leave out the training measurement")
+    parser.add_argument("--store-repeats", type=int, default=7, help="repeats of the frame-store comparison (>= 5)")
+    parser.add_argument("--store-updates", type=int, default=40, help="timed updates per store and repeat")
+    parser.add_argument(
+        "--store-capacity", type=int, default=TrainConfig().buffer_size, help="replay slots filled per store"
+    )
+    parser.add_argument(
+        "--store-scenarios", default="s1,helsinki,plans", help="comma-separated scenarios whose frames fill them"
+    )
+    parser.add_argument("--store-steps", type=int, default=100, help="world steps rendered per scenario")
+    parser.add_argument("--skip-store", action="store_true", help="leave out the frame-store comparison")
+    parser.add_argument("--skip-updates", action="store_true", help="leave out the matmul and update timings")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -46,8 +74,30 @@ def run(args: argparse.Namespace) -> dict:
 
     from training.runtime import configure_torch
 
+    if not args.skip_store and (args.store_repeats < 5 or args.store_updates < 1 or args.store_capacity < 1024):
+        raise ValueError("--store-repeats must be >= 5, --store-updates >= 1 and --store-capacity >= 1024")
     configure_torch(args.threads)
     figures: dict = {"threads": args.threads}
+    if not args.skip_store:
+        figures |= _store_comparison(args)
+    if not args.skip_updates:
+        figures |= _update_figures(torch, args)
+    if not args.skip_train:
+        env_rate, train_rate = _training_rates(args)
+        figures["env_steps_per_s"] = round(env_rate, 1)
+        figures["train_steps_per_s"] = round(train_rate, 1)
+        figures["train_to_env_ratio"] = round(train_rate / env_rate, 3)
+    figures["goals"] = {
+        "efficiency": 0.3,
+        "bytes_per_transition": 6000,
+        "update_ratio": 0.95,
+        "train_steps_per_s": 40,
+    }
+    return figures
+
+
+def _update_figures(torch, args: argparse.Namespace) -> dict:
+    figures: dict = {}
     matmul_flops = _matmul_flops_per_s(torch, args.matmul_size, args.repeats)
     figures["matmul_gflop_per_s"] = round(matmul_flops / 1e9, 1)
     print(f"matmul {args.matmul_size}^2: {matmul_flops / 1e9:.1f} GFLOP/s", flush=True)
@@ -62,14 +112,6 @@ def run(args: argparse.Namespace) -> dict:
             figures["conv2d_update_ms_batch_256"] = round(conv_seconds * 1e3, 2)
             figures["conv2d_efficiency"] = round(flops / conv_seconds / matmul_flops, 3)
             print(f"update batch {batch} with nn.Conv2d: {conv_seconds * 1e3:.2f} ms", flush=True)
-    figures["bytes_per_transition"] = round(_bytes_per_transition(), 1)
-    figures["bytes_per_transition_ratio_to_frame"] = round(figures["bytes_per_transition"] / FRAME_BYTES, 4)
-    if not args.skip_train:
-        env_rate, train_rate = _training_rates(args)
-        figures["env_steps_per_s"] = round(env_rate, 1)
-        figures["train_steps_per_s"] = round(train_rate, 1)
-        figures["train_to_env_ratio"] = round(train_rate / env_rate, 3)
-    figures["goals"] = {"efficiency": 0.3, "bytes_per_transition": round(1.1 * FRAME_BYTES, 1), "train_steps_per_s": 40}
     return figures
 
 
@@ -163,12 +205,171 @@ def _conv2d_update_time(torch, batch: int, repeats: int) -> float:
     return _median_seconds(update, max(3, repeats // 3))
 
 
-def _bytes_per_transition() -> float:
+def _rendered_frames(scenarios: list[str], steps: int):
+    """Packed frames the world renders on random flights of ``steps`` steps in each of ``scenarios``."""
+    import numpy as np
+
+    from training.networks import pack_frames
+    from world import make_env
+
+    frames = []
+    for scenario in scenarios:
+        env = make_env(scenario)
+        rng = np.random.default_rng(0)
+        observations, _ = env.reset(seed=0)
+        frames += observations.values()
+        for _ in range(steps):
+            if not env.agents:
+                observations, _ = env.reset()
+                frames += observations.values()
+            observations, *_ = env.step({agent: int(rng.integers(7)) for agent in env.agents})
+            frames += observations.values()
+        env.close()
+    return pack_frames(np.stack(frames))
+
+
+def _fill(replay, frames, rng) -> None:
+    """``replay.capacity`` frames drawn from ``frames`` (a fresh permutation each pass), episodes of 100."""
+    import numpy as np
+
+    order = np.concatenate([rng.permutation(len(frames)) for _ in range(-(-replay.capacity // len(frames)))])
+    replay.begin_episode(0)
+    for i in range(replay.capacity):
+        replay.add(0, frames[order[i]], int(rng.integers(7)))
+        end = i % 100 == 99
+        replay.record_outcome(0, float(rng.normal()), terminated=end, truncated=False)
+        if end:
+            replay.begin_episode(0)
+
+
+def _cpu_times() -> list[tuple[int, int]]:
+    """(busy, total) jiffies of each core, from /proc/stat (empty where there is none)."""
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return []
+    cores = []
+    for line in lines:
+        name, *fields = line.split()
+        if name.startswith("cpu") and name != "cpu":
+            values = [int(v) for v in fields]
+            idle = values[3] + (values[4] if len(values) > 4 else 0)
+            cores.append((sum(values) - idle, sum(values)))
+    return cores
+
+
+def _heap_in_use() -> int | None:
+    """Bytes malloc has handed out and not taken back (glibc's mallinfo2, all arenas), or None."""
+    import ctypes
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in
+                    ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                     "keepcost")]  # fmt: skip
+
+    try:
+        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+    mallinfo2.restype = MallInfo2
+    info = mallinfo2()
+    return info.uordblks + info.hblkhd
+
+
+def _busy(before: list[tuple[int, int]], after: list[tuple[int, int]]) -> list[float]:
+    return [round((b1 - b0) / max(1, t1 - t0), 3) for (b0, t0), (b1, t1) in zip(before, after, strict=False)]
+
+
+def _store_comparison(args: argparse.Namespace) -> dict:
+    """Bytes per transition and update steps/s of the lz4 and the raw frame store; see the module docstring."""
+    import numpy as np
+
+    from training.config import make_config
+    from training.learner import Learner
+    from training.networks import PACKED_FRAME_BYTES
     from training.replay import ReplayBuffer
 
-    paper = TrainConfig()
-    replay = ReplayBuffer(paper.buffer_size, gamma=paper.gamma, n_step=paper.n_step)
-    return replay.nbytes / replay.capacity
+    scenarios = [name for name in args.store_scenarios.split(",") if name]
+    frames = _rendered_frames(scenarios, args.store_steps)
+    print(f"frame stores: {len(frames)} frames rendered on {', '.join(scenarios)}", flush=True)
+    config = make_config("c51-duel", "cpu", buffer_size=args.store_capacity)
+    arms: dict[str, Learner] = {}
+    figures: dict = {"store_capacity": args.store_capacity, "store_frames_rendered": len(frames)}
+    for store in ("lz4", "raw"):  # lz4 first: its small blobs could reuse heap memory the raw array freed
+        learner = Learner(config, seed=0)
+        learner.replay = None  # its own, freed before the heap is read
+        heap = _heap_in_use()
+        replay = learner.replay = ReplayBuffer(
+            config.buffer_size, gamma=config.gamma, n_step=config.n_step, frame_shape=(PACKED_FRAME_BYTES,),
+            store=store,
+        )  # fmt: skip
+        _fill(replay, frames, np.random.default_rng(0))
+        heap_per_slot = None if heap is None else (_heap_in_use() - heap) / replay.capacity
+        suffix = "" if store == "lz4" else "_raw"
+        figures[f"bytes_per_transition{suffix}"] = round(replay.nbytes / len(replay), 1)
+        figures[f"heap_bytes_per_transition{suffix}"] = None if heap_per_slot is None else round(heap_per_slot, 1)
+        print(
+            f"store {store}: {replay.nbytes / len(replay):.0f} bytes per transition"
+            + ("" if heap_per_slot is None else f", heap grew {heap_per_slot:.0f} per slot"),
+            flush=True,
+        )
+        arms[store] = learner
+    figures["bytes_per_transition_ratio_to_frame"] = round(figures["bytes_per_transition"] / FRAME_BYTES, 4)
+    batch = config.batch_size
+    losses: dict[str, list[float]] = {store: [] for store in arms}
+
+    def timed(store: str) -> float:
+        learner = arms[store]
+        start = time.perf_counter()
+        losses[store].append(learner.update(learner.replay.sample(batch, learner.rng)))
+        return time.perf_counter() - start
+
+    for _ in range(5):  # warm-up, the same updates for both
+        for store in arms:
+            timed(store)
+    rates: dict[str, list[float]] = {store: [] for store in arms}
+    ratios: list[float] = []
+    cpu_before = _cpu_times()
+    for repeat in range(args.store_repeats):
+        # Update by update, the stores take turns (which goes first alternates), so that the machine's load
+        # drifts alike under both.
+        order = ("raw", "lz4") if repeat % 2 == 0 else ("lz4", "raw")
+        seconds = {store: 0.0 for store in arms}
+        for k in range(args.store_updates):
+            for store in order if k % 2 == 0 else order[::-1]:
+                seconds[store] += timed(store)
+        for store in arms:
+            rates[store].append(args.store_updates / seconds[store])
+        ratios.append(rates["lz4"][-1] / rates["raw"][-1])
+        print(
+            f"repeat {repeat} ({order[0]} first): raw {rates['raw'][-1]:.1f}, lz4 {rates['lz4'][-1]:.1f} "
+            f"updates/s, ratio {ratios[-1]:.3f}",
+            flush=True,
+        )
+    cpu_busy = _busy(cpu_before, _cpu_times())
+    same = losses["raw"] == losses["lz4"]
+    if not same:
+        raise RuntimeError("the lz4 and raw stores gave different losses: their batches differ")
+    figures |= {
+        "update_batch": batch,
+        "update_steps_per_s_raw": round(statistics.median(rates["raw"]), 2),
+        "update_steps_per_s_lz4": round(statistics.median(rates["lz4"]), 2),
+        "update_ratio": round(statistics.median(ratios), 3),
+        "update_ratio_min": round(min(ratios), 3),
+        "update_ratio_max": round(max(ratios), 3),
+        "update_ratios": [round(r, 3) for r in ratios],
+        "store_repeats": args.store_repeats,
+        "cpu_busy": cpu_busy,
+        "same_losses": same,
+    }
+    print(
+        f"update ratio lz4/raw: median {figures['update_ratio']} (min {figures['update_ratio_min']}, max "
+        f"{figures['update_ratio_max']}) over {args.store_repeats} repeats; cores busy {cpu_busy}",
+        flush=True,
+    )
+    for learner in arms.values():
+        learner.close()
+    return figures
 
 
 def _training_rates(args: argparse.Namespace) -> tuple[float, float]:

@@ -175,15 +175,13 @@ class Lz4Frames:
     def decode(self, blobs: Sequence[bytes | None]) -> np.ndarray:
         """The frames of ``blobs`` (None: a slot never written, zeros), in one new array."""
         size = self.frame_bytes
-        out = np.empty((len(blobs), size), dtype=np.uint8)
-        for row, blob in enumerate(blobs):
-            if blob is None:
-                out[row] = 0
-                continue
-            if len(blob) != size:
-                blob = lz4.block.decompress(blob, uncompressed_size=size)
-            out[row] = np.frombuffer(blob, dtype=np.uint8)
-        return out.reshape(len(blobs), *self.frame_shape)
+        zeros = bytes(size)
+        decompress = lz4.block.decompress
+        # One join of the decompressed frames is faster than copying them into an array row by row.
+        buffer = bytearray().join(
+            [zeros if b is None else b if len(b) == size else decompress(b, uncompressed_size=size) for b in blobs]
+        )
+        return np.frombuffer(buffer, dtype=np.uint8).reshape(len(blobs), *self.frame_shape)
 
 
 _BYTES_HEADER = 33
