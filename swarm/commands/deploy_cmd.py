@@ -114,12 +114,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _gateway(args: argparse.Namespace) -> int:
     from deploy.gateway import GatewayConfig, GatewayError
 
-    if args.run is None and (args.connect or args.creds_dir or args.tls):
-        raise ValueError("--connect, --creds-dir and --tls need --run")
-    if args.run is not None:
-        args.creds_dir = args.creds_dir or Path("runs") / args.run / "creds"
-        args.connect = list(client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir,
-                                             role=f"gateway{args.uav}", run=args.run))
+    if args.run is None and (args.connect or args.creds_dir):
+        raise ValueError("--connect and --creds-dir need --run")
+    if args.run is None and args.tls:
+        raise ValueError("--tls needs --run")
     overrides = _given(
         uav=args.uav,
         mavlink_url=args.mavlink,
@@ -139,6 +137,10 @@ def _gateway(args: argparse.Namespace) -> int:
     if args.scenario is not None:
         overrides = {**_scenario_fields(args.scenario, args.uav), **overrides}
     config = GatewayConfig.from_toml(args.config, **overrides) if args.config else GatewayConfig(**overrides)
+    if args.run is not None:  # its certificate is checked before the MAVLink link or Zenoh is opened
+        args.creds_dir = args.creds_dir or Path("runs") / args.run / "creds"
+        args.connect = list(client_endpoints(args.connect, args.tls, DEFAULT_ENDPOINT, creds_dir=args.creds_dir,
+                                             role=f"gateway{config.uav}", run=args.run))
     _log_to_stderr()
     stop, abort = threading.Event(), threading.Event()
 
