@@ -9,20 +9,29 @@ import stat
 import subprocess
 import sys
 
+import pytest
+
 from swarm.fabric.tls import check_files, role_files
 from swarm.recording.inspection import inspect_recording
 from tests.agents.test_fly_cli import fly, moving_policy
 from tests.agents.test_launch_cli import gone, pids_in
 
 
-def test_a_tls_fly_session_runs_end_to_end(tmp_path):
+@pytest.mark.parametrize(
+    ("flags", "hub", "processes"),
+    [((), r"world \(pid \d+\): ready: world router", 3),
+     (("--router",), r"router \(pid \d+\): ready: swarm router", 4)],
+    ids=["one-hop", "separate-router"],
+)
+def test_a_tls_fly_session_runs_end_to_end(tmp_path, flags, hub, processes):
     policies = moving_policy(tmp_path / "policies")
-    done = fly(tmp_path, "--policy-dir", str(policies), "--episodes", "2", "--tls")
+    done = fly(tmp_path, "--policy-dir", str(policies), "--episodes", "2", "--tls", *flags)
     out = done.stdout + done.stderr
     assert done.returncode == 0, out
     pids = pids_in(out)
-    assert len(pids) == 3 and all(gone(pid) for pid in pids)  # the world (the run's router), recorder, agent
-    assert re.search(r"world \(pid \d+\): ready: world router run=flycli listen=tls/127\.0\.0\.1:\d+ ", out), out
+    # The world (the run's router) or the router and the world (its client), the recorder, the agent.
+    assert len(pids) == processes and all(gone(pid) for pid in pids)
+    assert re.search(rf"{hub} run=flycli listen=tls/127\.0\.0\.1:\d+ ", out), out
     assert "launch: 2 episodes" in out
     assert len(re.findall(r"^episode \d+: (success|failure) in \d+ steps", out, re.MULTILINE)) == 2
     found = inspect_recording(tmp_path / "run" / "session.mcap")  # the recorder connected over TLS too
