@@ -3,8 +3,10 @@
 `swarm train` (``training.trainer.Trainer.run``) polls ``requested`` between environment steps. The first SIGINT
 (Ctrl-C) or SIGTERM (``swarm sweep`` stopping its trials, a batch system's pre-emption) sets it; the run then
 takes a checkpoint at the step it reached and raises ``KeyboardInterrupt`` (the command exits with status 130),
-so that ``--resume`` continues from exactly there. A second signal interrupts at once, as Python's default
-SIGINT does (the last complete checkpoint is still whole: every checkpoint is committed by one atomic rename).
+so that ``--resume`` continues from exactly there. A second SIGINT interrupts at once, as Python's default SIGINT
+does (the last complete checkpoint is still whole: every checkpoint is committed by one atomic rename); further
+SIGTERMs change nothing (a parent-death signal, ``PR_SET_PDEATHSIG``, comes once for every thread of the parent
+that exits).
 
 Only the main thread can take signals; elsewhere nothing is installed and ``requested`` stays False.
 """
@@ -34,9 +36,10 @@ class StopOnSignal:
                 self._previous[signum] = signal.signal(signum, self._handle)
 
     def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested is not None:
-            raise KeyboardInterrupt(f"a second {signal.Signals(signum).name}")
-        self.requested = signal.Signals(signum).name
+        if self.requested is None:
+            self.requested = signal.Signals(signum).name
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt("a second SIGINT")
 
     def restore(self) -> None:
         """Put back the handlers that were there before."""

@@ -153,11 +153,11 @@ class Trainer:
                 bar.update(1)
                 if self.step % 50 == 0:
                     bar.set_postfix(self._bar_figures(), refresh=False)
+            if self._checkpointed_step != self.step:
+                self.checkpoint()
         finally:
             bar.close()
             stop.restore()
-        if self._checkpointed_step != self.step:
-            self.checkpoint()
         stop.raise_if_requested(f"stopped at step {self.step}, checkpointed: --resume {self.run_dir} continues")
         return {"step": self.step, "episode": self.episode, **self._bar_figures()}
 
