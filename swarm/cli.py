@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "swarm.commands.bench_pong_cmd",
     "swarm.commands.record_cmd",
     "swarm.commands.view_cmd",
+    "swarm.commands.sweep_cmd",
 )
 
 

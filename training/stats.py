@@ -88,3 +88,67 @@ def read_results(paths: Sequence[Path]) -> list[dict[str, Any]]:
             raise ValueError(f"{path} is not a swarm eval --json result: {exc}") from None
         results.append(result)
     return results
+
+
+# --- over tasks: rliable's aggregates of a sweep ----------------------------------------------------------------
+# A "task" is what the scores are aggregated over besides the seeds (a scenario); with one task these are the
+# figures above. Each task is given as (per-run success rates, per-run evaluation episodes or None).
+
+Task = tuple[Sequence[float], Sequence[int] | None]
+
+
+def _draws(tasks: Sequence[Task], resamples: int, seed: int) -> np.ndarray:
+    """Stratified bootstrap resamples of every run's score: within each task its runs drawn with replacement (the
+    task keeps its number of runs), and where a task gives its runs' episodes, each drawn run's episodes too.
+    Returns (resamples, all runs) in task order."""
+    rng = np.random.default_rng(seed)
+    columns = []
+    for rates, episodes in tasks:
+        r = np.asarray(rates, dtype=np.float64)
+        if len(r) == 0 or np.any(~np.isfinite(r)) or np.any((r < 0) | (r > 1)):
+            raise ValueError("each task needs at least one run, each run a success rate in 0 .. 1")
+        drawn = rng.integers(len(r), size=(resamples, len(r)))
+        if episodes is None:
+            columns.append(r[drawn])
+            continue
+        n = np.asarray(episodes, dtype=np.int64)
+        if len(n) != len(r) or np.any(n < 1):
+            raise ValueError("each run's episodes (>= 1), one per run")
+        columns.append(rng.binomial(n[drawn], r[drawn]) / n[drawn])
+    return np.concatenate(columns, axis=1)
+
+
+def _iqm_rows(values: np.ndarray) -> np.ndarray:
+    """The interquartile mean of each row (``iqm`` of every row at once)."""
+    ordered = np.sort(values, axis=1)
+    cut = ordered.shape[1] // 4
+    return ordered[:, cut:ordered.shape[1] - cut].mean(axis=1)
+
+
+def stratified_iqm(tasks: Sequence[Task], *, resamples: int = BOOTSTRAP_RESAMPLES, confidence: float = 0.95,
+                   seed: int = 0) -> tuple[float, float, float]:
+    """The IQM over every run of every task (rliable's aggregate of a runs x tasks score matrix) and its stratified
+    bootstrap interval (``_draws``); with one task and episodes, the interval ``iqm_interval`` gives, drawn
+    alike."""
+    point = iqm([score for rates, _ in tasks for score in rates])
+    stats = _iqm_rows(_draws(tasks, resamples, seed))
+    tail = (1.0 - confidence) / 2.0
+    return point, float(np.quantile(stats, tail)), float(np.quantile(stats, 1.0 - tail))
+
+
+def performance_profile(tasks: Sequence[Task], thresholds: Sequence[float], *, resamples: int = 2_000,
+                        confidence: float = 0.95, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rliable's performance profile: at each threshold tau, the share of runs whose score is above tau (each task
+    weighing the same), and its stratified bootstrap band. Returns (profile, low, high), one value per threshold."""
+    taus = np.asarray(thresholds, dtype=np.float64)
+
+    def shares(scores_by_task: list[np.ndarray]) -> np.ndarray:
+        # scores_by_task[t]: (..., runs of task t) -> (..., thresholds), the mean over tasks of each task's share
+        return np.mean([(s[..., None] > taus).mean(axis=-2) for s in scores_by_task], axis=0)
+
+    point = shares([np.asarray(rates, dtype=np.float64) for rates, _ in tasks])
+    draws = _draws(tasks, resamples, seed)
+    split = np.cumsum([len(rates) for rates, _ in tasks])[:-1]
+    band = shares(np.split(draws, split, axis=1))
+    tail = (1.0 - confidence) / 2.0
+    return point, np.quantile(band, tail, axis=0), np.quantile(band, 1.0 - tail, axis=0)
