@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from training.sweep import load_spec, plan, run_sweep
+    from swarm.sweep import load_spec, plan, run_sweep
 
     spec = load_spec(args.spec, args.out)
     if args.cpus is not None and args.cpus < 1:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli import main
-from training.sweep import load_spec, run_sweep
+from swarm.sweep import load_spec, run_sweep
 from training.tensorboard import read_scalars
 
 

@@ -36,7 +36,7 @@ its run's last checkpoint (`swarm train --resume`), a distill trial from its las
 --resume`); a launch trial starts again (`swarm launch` does not resume a session) and an eval trial is flown
 again. A trial that fails is reported with its log's last lines; the others go on.
 
-Each trial is a Ray task holding its CPUs, which runs the command in a child process (`python -m training.sweep
+Each trial is a Ray task holding its CPUs, which runs the command in a child process (`python -m swarm.sweep
 child ...`, in its own session, ended with the task that started it: ``PR_SET_PDEATHSIG``). Without ``address``
 the sweep starts a local Ray instance and stops it at the end; ``address="auto"`` or ``"HOST:PORT"`` joins a
 cluster (`ray start --head` on one machine, `ray start --address HOST:PORT` on the others), whose nodes must see
@@ -368,7 +368,7 @@ def run_child(commands: list[dict[str, Any]], log: Path, cwd: Path, stop: Callab
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as out:
         child = subprocess.Popen(
-            [sys.executable, "-u", "-m", "training.sweep", "child", str(os.getpid()), json.dumps(commands)],
+            [sys.executable, "-u", "-m", "swarm.sweep", "child", str(os.getpid()), json.dumps(commands)],
             stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=str(cwd) if cwd.is_dir() else None,
             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
@@ -903,7 +903,7 @@ def _number(value: Any, form: str) -> str:
 
 
 def _child(argv: list[str]) -> int:
-    """``python -m training.sweep child PARENT_PID COMMANDS_JSON``: run swarm commands one after the other (each
+    """``python -m swarm.sweep child PARENT_PID COMMANDS_JSON``: run swarm commands one after the other (each
     ``{"argv": [...], "stdout": FILE or None}``), ended (SIGTERM: a training run checkpoints) if the Ray task that
     started it dies; the exit status of the first that fails, else 0."""
     parent, commands = int(argv[0]), json.loads(argv[1])
@@ -935,4 +935,4 @@ def _child(argv: list[str]) -> int:
 if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "child":
         sys.exit(_child(sys.argv[2:]))
-    sys.exit("usage: python -m training.sweep child PARENT_PID COMMANDS_JSON")
+    sys.exit("usage: python -m swarm.sweep child PARENT_PID COMMANDS_JSON")
