@@ -17,13 +17,13 @@
   heap in use from building to filling each, per slot (``heap_bytes_per_transition*``, from glibc's
   mallinfo2: malloc's own headers too; None without glibc), and ``update_steps_per_s_lz4`` / ``_raw``:
   C51-Duel updates (replay sample plus gradient step, at the ``cpu`` preset's batch, inline:
-  decompression included) per second. Each of ``--store-repeats`` repeats
-  times both stores, ``--store-updates`` updates each, taking turns update by update (raw first in even
-  repeats, then lz4 first in the next pair, and so on);
-  ``update_ratio`` is the median over repeats of lz4 / raw (goal >= 0.95), with its spread (min, max)
-  and every repeat's ratio, and ``cpu_busy`` the busy fraction of each core (from /proc/stat) while
-  timing. The two learners start alike and draw the same batches, so their losses must be equal: checked
-  (``same_losses``).
+  decompression included) per second. Each of ``--store-repeats`` repeats times both stores,
+  ``--store-updates`` updates each, taking turns update by update (raw first in even repeats, then lz4
+  first in the next pair, and so on); ``update_ratio`` is the median over repeats of lz4 / raw (goal
+  >= 0.95), with its spread (min, max) and every repeat's ratio, ``sample_ms_*`` the median time of the
+  sampling alone (frames decompressed included), and ``cpu_busy`` the busy fraction of each core (from
+  /proc/stat) while timing. The two learners start alike and draw the same batches, so their losses
+  must be equal: checked (``same_losses``).
 - ``train_steps_per_s``: environment steps per second of in-process C51-Duel-IP training on ``--scenario``
   with the ``cpu`` preset, measured over ``--train-steps`` steps once learning has started; learning starts
   at ``--learning-starts`` steps (not 2,000) so that the window is reached quickly, with updates on.
@@ -318,10 +318,16 @@ def _store_comparison(args: argparse.Namespace) -> dict:
     batch = config.batch_size
     losses: dict[str, list[float]] = {store: [] for store in arms}
 
+    sampling: dict[str, list[float]] = {store: [] for store in arms}
+
     def timed(store: str) -> float:
         learner = arms[store]
         start = time.perf_counter()
-        losses[store].append(learner.update(learner.replay.sample(batch, learner.rng)))
+        sample = learner.replay.sample(batch, learner.rng)
+        sample.frames, sample.next_frames  # noqa: B018 - decompressed here, to time the sampling apart
+        sampled = time.perf_counter()
+        losses[store].append(learner.update(sample))
+        sampling[store].append(sampled - start)
         return time.perf_counter() - start
 
     for _ in range(5):  # warm-up, the same updates for both
@@ -358,6 +364,8 @@ def _store_comparison(args: argparse.Namespace) -> dict:
         "update_ratio_min": round(min(ratios), 3),
         "update_ratio_max": round(max(ratios), 3),
         "update_ratios": [round(r, 3) for r in ratios],
+        "sample_ms_raw": round(statistics.median(sampling["raw"]) * 1e3, 3),
+        "sample_ms_lz4": round(statistics.median(sampling["lz4"]) * 1e3, 3),
         "store_repeats": args.store_repeats,
         "cpu_busy": cpu_busy,
         "same_losses": same,

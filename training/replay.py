@@ -21,8 +21,8 @@ Frames are kept by a frame store (``store``): ``"lz4"`` (the default) keeps each
 with LZ4 when it is written, and decompresses only the frames a batch draws, when the batch's frames are
 first read (on a pipelined learner's update thread, off the acting path); ``"raw"`` keeps them as they are in
 one array. Both give the same bytes back, so the same draws give the same batches. A rendered city frame
-takes about 1,100 bytes compressed (``swarm bench learner`` measures it), against 21,168 raw; a frame that
-LZ4 does not make smaller is kept as it is.
+takes about 1,500 bytes compressed (``swarm bench learner`` measures it), against 21,168 raw; a frame that
+LZ4 does not make smaller is kept uncompressed.
 
 So memory per transition is one frame (compressed or not) plus 46 bytes of bookkeeping (and, compressed,
 about 41 bytes of Python object per frame), and one more frame per truncated episode.
@@ -119,13 +119,20 @@ class RawFrames:
 class Lz4Frames:
     """A frame store that keeps each frame LZ4-compressed, as its own bytes object, one per slot.
 
-    A frame is compressed when it is put (about 10 us for 21 KB) and decompressed when it is read (about 5
-    us). Frames LZ4 does not make smaller are kept as they are (a blob of exactly the frame's size is raw).
-    A batch keeps the blobs it drew, which are immutable, so decompressing them later gives the frames as
-    they were when drawn, even if the ring has overwritten the slots since.
+    A frame is compressed when it is put (about 10 us for 21 KB) and decompressed when it is read (about 3
+    us). Before compressing, each frame is XORed with a fixed 48-byte key (``KEY``), repeated: a flat area
+    (one colour, 3 bytes a pixel) then repeats every 48 bytes rather than every 3, and LZ4 decodes long
+    matches at an offset of 16 bytes or more about twice as fast as at 3; reading XORs the batch back, 8
+    bytes at a time. Frames LZ4 does not make smaller are kept uncompressed (a blob of exactly the
+    frame's size is the XORed frame). A batch keeps the blobs it drew, which are immutable, so
+    decompressing them later gives the frames as they were when drawn, even if the ring has overwritten
+    the slots since.
     """
 
     kind = "lz4"
+
+    KEY = np.random.default_rng(48).integers(0, 256, 48, dtype=np.uint8)
+    """The XOR key; blobs live in memory only (checkpoints hold frames), so it may change between versions."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...]) -> None:
         self.frame_shape = tuple(frame_shape)
@@ -135,6 +142,11 @@ class Lz4Frames:
         """Bytes of the blobs held now."""
         self.stored = 0
         """Slots holding a blob."""
+        key = np.resize(self.KEY, self.frame_bytes)
+        self._key = key.view(np.uint64) if self.frame_bytes % 8 == 0 else key
+        """The key over one frame, as words where the frame is a whole number of them."""
+        self._empty = key.tobytes()
+        """The blob of a slot never written: zeros, XORed."""
 
     def __len__(self) -> int:
         return len(self.blobs)
@@ -145,7 +157,7 @@ class Lz4Frames:
         return self.payload + self.stored * _BYTES_HEADER + len(self.blobs) * 8
 
     def put(self, slot: int, frame: np.ndarray) -> None:
-        data = np.ascontiguousarray(frame)
+        data = np.ascontiguousarray(frame).reshape(-1).view(self._key.dtype) ^ self._key
         blob = lz4.block.compress(data, store_size=False)
         if len(blob) >= self.frame_bytes:
             blob = data.tobytes()
@@ -174,14 +186,15 @@ class Lz4Frames:
 
     def decode(self, blobs: Sequence[bytes | None]) -> np.ndarray:
         """The frames of ``blobs`` (None: a slot never written, zeros), in one new array."""
-        size = self.frame_bytes
-        zeros = bytes(size)
+        size, empty = self.frame_bytes, self._empty
         decompress = lz4.block.decompress
         # One join of the decompressed frames is faster than copying them into an array row by row.
         buffer = bytearray().join(
-            [zeros if b is None else b if len(b) == size else decompress(b, uncompressed_size=size) for b in blobs]
+            [empty if b is None else b if len(b) == size else decompress(b, uncompressed_size=size) for b in blobs]
         )
-        return np.frombuffer(buffer, dtype=np.uint8).reshape(len(blobs), *self.frame_shape)
+        words = np.frombuffer(buffer, dtype=self._key.dtype).reshape(len(blobs), -1)
+        np.bitwise_xor(words, self._key, out=words)
+        return words.view(np.uint8).reshape(len(blobs), *self.frame_shape)
 
 
 _BYTES_HEADER = 33
