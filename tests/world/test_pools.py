@@ -58,6 +58,14 @@ def test_shipped_training_pools_keep_off_the_held_out_seeds():
     assert not is_training_pool(pools["s1"]) and not is_training_pool(pools["s1-cam150"])
 
 
+def city_seed_of(env, seed: int) -> int:
+    """The city seed a fresh world draws for episode ``seed``; the world is closed (40 open ones hold 1.2 GB)."""
+    try:
+        return env.reset(seed=seed)[1]["uav_0"]["city_seed"]
+    finally:
+        env.close()
+
+
 def test_the_same_episode_seed_gives_the_same_city_and_starts():
     b = make_env("s1-wide")
     for seed in (3, 11, 3, 250, 11):
@@ -71,7 +79,7 @@ def test_the_same_episode_seed_gives_the_same_city_and_starts():
         assert all(np.array_equal(obs_b[k], obs_t[k]) for k in obs_b)
         assert np.array_equal(b.city.box_min, twin.city.box_min)
         twin.close()
-    cities = {make_env("s1-wide").reset(seed=s)[1]["uav_0"]["city_seed"] for s in range(40)}
+    cities = {city_seed_of(make_env("s1-wide"), s) for s in range(40)}
     assert len(cities) > 8 and all(1000 <= c <= 1015 for c in cities)  # seeds spread over the pool
     b.close()
 
