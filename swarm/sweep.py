@@ -461,6 +461,9 @@ def figures(trial: dict[str, Any]) -> dict[str, Any]:
         rows = _csv_rows(run / "distill.csv")
         if rows:
             last = rows[-1]
+            seconds = sum(float(r["seconds"]) for r in rows)
+            if seconds > 0:
+                out["steps_per_s"] = float(last["env_steps"]) / seconds
             out.update(steps=int(float(last["env_steps"])), iterations=len(rows),
                        train_success=float(last["success_rate"]), teacher_agreement=float(last["teacher_agreement"]),
                        loss=float(last["loss"]))
@@ -474,8 +477,9 @@ def figures(trial: dict[str, Any]) -> dict[str, Any]:
         steps = _json_toml(run / "train.toml").get("steps")
         if steps:
             out["steps"] = int(steps)
-            if said:
-                out["steps_per_s"] = int(steps) / max(float(said[-1][3]), 1e-9)
+        rate = progress_of(trial)["rate"]  # the world's last rate on the session's progress line
+        if math.isfinite(rate):
+            out["steps_per_s"] = rate
     result = _json(Path(trial["folder"]) / EVAL_FILE)
     if result:
         episodes = int(result.get("episodes", 0))
@@ -907,7 +911,12 @@ def _child(argv: list[str]) -> int:
     ``{"argv": [...], "stdout": FILE or None}``), ended (SIGTERM: a training run checkpoints) if the Ray task that
     started it dies; the exit status of the first that fails, else 0."""
     parent, commands = int(argv[0]), json.loads(argv[1])
-    signal.pthread_sigmask(signal.SIG_SETMASK, [])  # a Ray worker blocks SIGINT, and a child inherits the mask
+    # A Ray worker blocks or ignores SIGINT, and a child inherits both (an ignored SIGINT through exec, so that
+    # Python does not install its handler): put back what a process started from a shell has.
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    for signum in (signal.SIGTERM, signal.SIGQUIT):
+        signal.signal(signum, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         import ctypes
 

@@ -134,7 +134,7 @@ log-every = 250
 steps = [200]
 seed = [0]
 [[grid]]
-steps = [2000]
+steps = [3000]
 seed = [1]
 """
 
@@ -142,7 +142,7 @@ seed = [1]
 def test_ctrl_c_stops_at_a_checkpoint_and_a_killed_sweep_resumes(tmp_path: Path, ray_cluster: str) -> None:
     path = _spec(tmp_path, STOPPED)
     spec = load_spec(path)
-    short, long = spec.out / "steps-200_seed-0", spec.out / "steps-2000_seed-1"
+    short, long = spec.out / "steps-200_seed-0", spec.out / "steps-3000_seed-1"
 
     def sweep() -> subprocess.Popen:  # swarm sweep joining the module's Ray instance
         return subprocess.Popen([sys.executable, "-m", "swarm.cli", "sweep", str(path), "--address", ray_cluster,
@@ -163,7 +163,7 @@ def test_ctrl_c_stops_at_a_checkpoint_and_a_killed_sweep_resumes(tmp_path: Path,
     assert _state(long)["state"] == "interrupted"
     stopped_at = json.loads((long / "run" / "checkpoint.json").read_text())["step"]
     assert f"SIGINT: stopped at step {stopped_at}, checkpointed" in (long / "log.txt").read_text()
-    assert 250 <= stopped_at < 2000
+    assert 250 <= stopped_at < 3000
 
     # Killed (SIGKILL) while the resumed trial runs: its process still stops at a checkpoint (SIGTERM, from its
     # Ray task's end), and nothing is left running.
@@ -186,7 +186,7 @@ def test_ctrl_c_stops_at_a_checkpoint_and_a_killed_sweep_resumes(tmp_path: Path,
     assert summary["done"] == 2, said
     assert _state(short)["attempts"] == 1 and (short / "log.txt").read_text().count("--- sweep attempt") == 1
     assert _state(long)["attempts"] == 3
-    assert [int(r["step"]) for r in _rows(long / "run" / "metrics.csv")] == list(range(250, 2001, 250))
+    assert [int(r["step"]) for r in _rows(long / "run" / "metrics.csv")] == list(range(250, 3001, 250))
     assert any("resumed from its checkpoint at step" in line for line in said)
 
 
