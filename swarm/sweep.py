@@ -654,8 +654,9 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
         else:
             # A worker that exits leaves its trial's child to its PR_SET_PDEATHSIG (SIGTERM: a training run
             # checkpoints at the step it reached) instead of killing it outright.
-            ray.init(num_cpus=cpus or os.cpu_count() or 1, include_dashboard=False, logging_level=logging.WARNING,
-                     log_to_driver=False, object_store_memory=128 * 2**20,
+            # address="local": a new instance even where a `ray start` cluster runs on this machine.
+            ray.init(address="local", num_cpus=cpus or os.cpu_count() or 1, include_dashboard=False,
+                     logging_level=logging.WARNING, log_to_driver=False, object_store_memory=128 * 2**20,
                      _system_config={"kill_child_processes_on_worker_exit": False})
     stop = _Stop()
     interrupted = False

@@ -26,7 +26,7 @@ def ray_cluster() -> Iterator[str]:
     """One local Ray instance of two CPUs for the module's sweeps (which use it as it is), shut down after them."""
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
              object_store_memory=128 * 2**20, _system_config={"kill_child_processes_on_worker_exit": False})
     try:
         yield ray.get_runtime_context().gcs_address
