@@ -413,19 +413,21 @@ def tail(log: Path, lines: int = TAIL_LINES) -> str:
     return "\n".join(attempt.replace("\r", "\n").strip().splitlines()[-lines:])
 
 
-def progress_of(trial: dict[str, Any]) -> dict[str, Any]:
-    """Where a running trial is: units done, of how many, at what rate (per second), from its run folder."""
+def progress_of(trial: dict[str, Any], since: float = 0.0) -> dict[str, Any]:
+    """Where a running trial is: units done, of how many, at what rate (per second), from its run folder; a rate
+    logged before ``since`` (an earlier attempt's) is not taken."""
     run, command = Path(trial["run_dir"]), trial["command"]
     if command == "train":
         rows = _csv_rows(run / "metrics.csv")
         total = _json_toml(run / "config.toml").get("steps")
         done = max([int(float(r["step"])) for r in rows] + [int(_json(run / "checkpoint.json").get("step", 0))])
-        rate = float(rows[-1]["steps_per_s"]) if rows else math.nan
+        rate = float(rows[-1]["steps_per_s"]) if rows and _mtime(run / "metrics.csv") >= since else math.nan
         return {"unit": "step", "done": done, "total": total, "rate": rate}
     if command == "distill":
         rows = _csv_rows(run / "distill.csv")
         total = trial["settings"].get("iterations", _json_toml(run / "distill.toml").get("iterations", 10))
-        rate = 1.0 / float(rows[-1]["seconds"]) if rows and float(rows[-1]["seconds"]) > 0 else math.nan
+        fresh = rows and float(rows[-1]["seconds"]) > 0 and _mtime(run / "distill.csv") >= since
+        rate = 1.0 / float(rows[-1]["seconds"]) if fresh else math.nan
         return {"unit": "iteration", "done": len(rows), "total": total, "rate": rate}
     if command == "launch":
         found = re.findall(r"(\d+)/(\d+) \[[^\]]*?([\d.]+)(?:step|it)/s", tail(Path(trial["log"]), 4))
@@ -434,6 +436,13 @@ def progress_of(trial: dict[str, Any]) -> dict[str, Any]:
             return {"unit": "step", "done": int(done), "total": int(total), "rate": float(rate)}
         return {"unit": "step", "done": 0, "total": trial["settings"].get("steps"), "rate": math.nan}
     return {"unit": "trial", "done": 0, "total": 1, "rate": math.nan}
+
+
+def _mtime(path: Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return 0.0
 
 
 def _csv_rows(path: Path) -> list[dict[str, str]]:
@@ -539,6 +548,12 @@ def _run_trial(payload: dict[str, Any]) -> dict[str, Any]:
     if code != 0:
         return {"state": "failed", "returncode": code, "tail": tail(log), "wall_s": wall,
                 "during": "evaluation" if is_eval else None}
+    if payload["command"] == "eval":  # TensorBoard sees an eval trial in its own folder too (run/)
+        from training.tensorboard import eval_board_of, write_eval
+
+        source = next((a for a in payload["argv"][1:] if not a.startswith("-")), None)
+        found = eval_board_of(Path(source)) if source and Path(source).is_dir() else None
+        write_eval(Path(payload["run_dir"]), found[1] if found else 0, _json(folder / EVAL_FILE))
     return {"state": "done", "returncode": 0, "figures": figures(payload), "wall_s": wall}
 
 
@@ -778,7 +793,8 @@ def _running(pending: dict[Any, Trial], payloads: dict[str, dict[str, Any]]) -> 
     for trial in pending.values():
         started = _json(trial.folder / STARTED_FILE)
         if started:
-            found[trial.name] = {**progress_of(payloads[trial.name]), "elapsed_s": time.time() - started["at"]}
+            found[trial.name] = {**progress_of(payloads[trial.name], since=started["at"]),
+                                 "elapsed_s": time.time() - started["at"]}
     return found
 
 
