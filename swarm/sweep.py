@@ -637,9 +637,41 @@ def run_sweep(spec: Spec, *, address: str | None = None, cpus: int | None = None
             f"done before, {len(todo)} to run")
         if not todo:
             return finish(spec, say, interrupted=False)
-        return _run_on_ray(spec, todo, saved, address, cpus, say, progress_every_s, stop_wait_s)
+        before = _cpu_ticks()
+        summary = _run_on_ray(spec, todo, saved, address, cpus, say, progress_every_s, stop_wait_s)
+        busy = _busy(before, _cpu_ticks())
+        if busy is not None:
+            summary["cpu_busy"] = busy
+            table = spec.out / RESULTS_JSON
+            table.write_text(json.dumps({**json.loads(table.read_text()), "cpu_busy": busy}, indent=1,
+                                        sort_keys=True) + "\n")
+            say(f"this machine's cores were busy {busy['share']:.1%} of the sweep's {_clock(busy['wall_s'])} "
+                f"({busy['cores']} cores, /proc/stat: every process, not only the sweep's)")
+        return summary
     finally:
         (spec.out / LOCK_FILE).unlink(missing_ok=True)
+
+
+def _cpu_ticks() -> tuple[float, list[int]] | None:
+    """The time and /proc/stat's CPU counters (user nice system idle iowait irq softirq steal), or None."""
+    try:
+        with open("/proc/stat") as stream:
+            fields = stream.readline().split()
+    except OSError:
+        return None
+    return time.monotonic(), [int(v) for v in fields[1:9]]
+
+
+def _busy(before: tuple[float, list[int]] | None, after: tuple[float, list[int]] | None) -> dict[str, Any] | None:
+    """The share of the cores' time that was not idle between two ``_cpu_ticks``."""
+    if before is None or after is None:
+        return None
+    delta = [b - a for a, b in zip(before[1], after[1], strict=True)]
+    total = sum(delta)
+    if total <= 0:
+        return None
+    idle = delta[3] + delta[4]
+    return {"share": (total - idle) / total, "wall_s": after[0] - before[0], "cores": os.cpu_count()}
 
 
 def _lock(folder: Path) -> None:
@@ -660,7 +692,10 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
                 say: Callable[[str], None], progress_every_s: float, stop_wait_s: float) -> dict[str, Any]:
     import logging
 
-    import ray
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("swarm sweep runs its trials on Ray, which is not installed here: pip install ray") from None
 
     own = not ray.is_initialized()
     if own:
