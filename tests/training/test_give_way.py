@@ -110,9 +110,9 @@ def test_a_run_can_start_from_another_runs_networks_and_frames(tmp_path, capsys)
     resumed = json.loads((tuned / "checkpoint.json").read_text())["distilled"]
     assert resumed["config"]["init_from"] == str(source) and resumed["state"]["iteration"] == 2
     assert resumed["state"]["serial"][0] > state["serial"][0]
-    # A source that is not a run, or has another number of UAVs, is a one-line error.
+    # A source that does not exist, or has another number of UAVs, is a one-line error.
     assert main(["distill", "--out", str(tmp_path / "a"), "--init-from", str(tmp_path / "nowhere"), *settings]) == 2
-    assert "is not a run folder" in capsys.readouterr().err
+    assert "does not exist: give a run folder, a snapshot folder or a policy folder" in capsys.readouterr().err
     assert main(["distill", "--out", str(tmp_path / "b"), "--init-from", str(source), "--scenario", "s1-held-out",
                  "--iterations", "1"]) == 2
     err = capsys.readouterr().err
