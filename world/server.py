@@ -131,6 +131,8 @@ class ServerStats:
     """Action messages that did not decode, or came stale from their sender (dropped)."""
     future_actions_dropped: int = 0
     """Actions for a step beyond the next one (dropped: the world keeps the current and the next step's only)."""
+    actions_received: int = 0
+    """Action messages that reached the world, taken or dropped (a flood the router drops is not among them)."""
     steps_per_s: float = 0.0
     """Steps per second over the last status period."""
     elapsed_s: float = 0.0
@@ -399,6 +401,7 @@ class WorldServer:
                     trace.close()
                 self.stats.dropped = sum(intake.counts.dropped for intake in intakes)
                 self.stats.future_actions_dropped = self.box.future_dropped
+                self.stats.actions_received = sum(intake.counts.received for intake in intakes)
                 publish_json("status", {**self.stats.to_dict(), "state": "stopped"})
                 liveliness.undeclare()
                 for sub in subscribers:
@@ -597,6 +600,7 @@ class WorldServer:
                 stats.late_actions = self.box.late
                 stats.future_actions_dropped = self.box.future_dropped
                 stats.dropped = sum(intake.counts.dropped for intake in intakes)
+                stats.actions_received = sum(intake.counts.received for intake in intakes)
                 stats.present = sorted(self.present())
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now

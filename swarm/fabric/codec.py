@@ -365,6 +365,11 @@ class IntakeCounts:
     def dropped(self) -> int:
         return self.stale + self.repeats + sum(self.malformed.values())
 
+    @property
+    def received(self) -> int:
+        """Every message given to the receiver, taken or dropped: what reached it."""
+        return self.accepted + self.dropped
+
 
 class Intake(Generic[M]):
     """Receives one sender's stream (one key): decodes, drops and counts malformed or stale messages.

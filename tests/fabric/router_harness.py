@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from swarm.fabric import open_session
+from swarm.fabric.limits import DEFAULT_ACTION_RATE_HZ
 from swarm.fabric.router import READY_PREFIX, RouterConfig, open_router, ready_line
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -195,8 +197,13 @@ def watch(session: zenoh.Session, key_expr: str) -> Listener:
 
 
 def flush(sender: zenoh.Publisher | zenoh.Session, key: str, listener: Listener) -> None:
-    """Put two markers on ``key`` and wait for both: everything sent before them has been dispatched."""
-    for marker in (b"marker-1", b"marker-2"):
+    """Put two markers on ``key`` and wait for both: everything sent before them has been dispatched.
+
+    The second goes a few ms after the first: the router takes no more than `DEFAULT_ACTION_RATE_HZ` messages a
+    second from one client on an action key (`swarm.fabric.limits`), and drops one that follows sooner."""
+    for k, marker in enumerate((b"marker-1", b"marker-2")):
+        if k:
+            time.sleep(3.0 / DEFAULT_ACTION_RATE_HZ)
         if isinstance(sender, zenoh.Publisher):
             sender.put(marker)
         else:
