@@ -13,12 +13,19 @@ on ingress, each UAV's action key ``swarm/<run>/uav/<i>/action``:
 In lockstep an agent answers once per frame and the world publishes the next frame only once it has every
 action of the step, so two legitimate actions of one UAV are at least one world step apart: the default rate
 (`DEFAULT_ACTION_RATE_HZ`, a minimum gap of 1 ms) is several times the fastest world step rate measured here
-(about 260 steps/s, 3.8 ms a step). A world that steps faster than that needs a higher limit (``swarm router
---action-rate-hz``; 0 turns the rate limit off).
+(about 260 steps/s, 3.8 ms a step).
+
+The size limit is on by default. The rate limit is off unless asked for (``RouterConfig.action_rate_hz``, or the
+environment variable ``SWARM_ACTION_RATE_HZ`` of the process that runs the router: the world server, or `swarm
+router`, which the launcher's children inherit), because Zenoh's downsampling is a minimum gap, not a bucket with
+room for a burst: an agent that answers a frame within 1/rate of its previous answer (a late answer to a step the
+world gave up on, followed at once by the answer to the frame already waiting) has that second answer dropped,
+and the world waits out its lockstep timeout for it.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from swarm.fabric.keyspace import action_key
@@ -27,6 +34,24 @@ DEFAULT_ACTION_RATE_HZ = 1000.0
 """Most actions per second the router takes from one client on one UAV's action key."""
 DEFAULT_ACTION_MAX_BYTES = 1024
 """Longest action message the router takes (the world's intake takes no longer one either)."""
+
+
+RATE_ENV = "SWARM_ACTION_RATE_HZ"
+"""Environment variable with the action rate limit of a router whose configuration names none (unset or 0: off)."""
+
+
+def env_action_rate_hz() -> float | None:
+    """The action rate limit the environment asks for (``SWARM_ACTION_RATE_HZ``), None when unset or 0."""
+    text = os.environ.get(RATE_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        raise ValueError(f"{RATE_ENV}={text!r} is not a number of actions per second (0: no limit)") from None
+    if not rate >= 0:
+        raise ValueError(f"{RATE_ENV}={text!r}: the action rate limit must be >= 0 (0: no limit)")
+    return rate or None
 
 
 def action_limits(

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from swarm.fabric.acl import access_control, run_grants
 from swarm.fabric.credentials import dictionary_file, ensure_credentials
-from swarm.fabric.limits import DEFAULT_ACTION_MAX_BYTES, DEFAULT_ACTION_RATE_HZ, action_limits
+from swarm.fabric.limits import DEFAULT_ACTION_MAX_BYTES, action_limits, env_action_rate_hz
 from swarm.fabric.session import DEFAULT_ENDPOINT, router_config, zenoh_config
 from swarm.fabric.tls import check_router, ensure_tls, listen_names, uses_tls
 
@@ -44,9 +44,10 @@ class RouterConfig:
     lowlatency: bool = False
     """Offer clients the low-latency transport: only if no message of the run is ever longer than
     `LOWLATENCY_MAX_BYTES` (the world's own router knows its frames' size)."""
-    action_rate_hz: float | None = DEFAULT_ACTION_RATE_HZ
+    action_rate_hz: float | None = None
     """Most actions per second taken from one client on one UAV's action key; the rest are dropped at the
-    router (`swarm.fabric.limits`). None or 0: no rate limit."""
+    router (`swarm.fabric.limits`, e.g. its DEFAULT_ACTION_RATE_HZ). None: the environment's
+    ``SWARM_ACTION_RATE_HZ``, else no rate limit; 0: no rate limit."""
     action_max_bytes: int | None = DEFAULT_ACTION_MAX_BYTES
     """Longest action message taken; longer ones are dropped at the router. None or 0: no size limit."""
 
@@ -69,7 +70,8 @@ def router_settings(cfg: RouterConfig) -> tuple[dict[str, Any], tuple[str, ...]]
         listen=cfg.listen, dictionary_file=dictionary_file(cfg.creds_dir), access_control=access_control(grants),
         lowlatency=cfg.lowlatency, tls=tls,
     )
-    settings.update(action_limits(cfg.run, cfg.agents, rate_hz=cfg.action_rate_hz, max_bytes=cfg.action_max_bytes))
+    rate = env_action_rate_hz() if cfg.action_rate_hz is None else cfg.action_rate_hz
+    settings.update(action_limits(cfg.run, cfg.agents, rate_hz=rate, max_bytes=cfg.action_max_bytes))
     return settings, roles
 
 

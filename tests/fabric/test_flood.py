@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from swarm.fabric import codec, keyspace, open_session
-from swarm.fabric.limits import DEFAULT_ACTION_MAX_BYTES, DEFAULT_ACTION_RATE_HZ, action_limits
-from swarm.fabric.router import RouterConfig, open_router
+from swarm.fabric.limits import DEFAULT_ACTION_MAX_BYTES, DEFAULT_ACTION_RATE_HZ, RATE_ENV, action_limits
+from swarm.fabric.router import RouterConfig, open_router, router_settings
 from tests.fabric.router_harness import OUTBOUND, free_port, wait_matched
 
 RUN = "floodrun"
@@ -54,6 +54,21 @@ def test_action_limits_sections() -> None:
     assert action_limits(RUN, 1, rate_hz=0, max_bytes=None) == {}
     with pytest.raises(ValueError):
         action_limits(RUN, 1, rate_hz=-1.0)
+
+
+def test_the_rate_limit_is_asked_for_and_the_size_limit_is_on(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.delenv(RATE_ENV, raising=False)
+    settings, _ = router_settings(RouterConfig(run=RUN, agents=1, creds_dir=tmp_path))
+    assert "downsampling" not in settings
+    assert settings["low_pass_filter"][0]["size_limit"] == DEFAULT_ACTION_MAX_BYTES
+    monkeypatch.setenv(RATE_ENV, "250")
+    settings, _ = router_settings(RouterConfig(run=RUN, agents=1, creds_dir=tmp_path))
+    assert settings["downsampling"][0]["rules"][0]["freq"] == 250.0
+    settings, _ = router_settings(RouterConfig(run=RUN, agents=1, creds_dir=tmp_path, action_rate_hz=0))
+    assert "downsampling" not in settings
+    monkeypatch.setenv(RATE_ENV, "fast")
+    with pytest.raises(ValueError, match=RATE_ENV):
+        router_settings(RouterConfig(run=RUN, agents=1, creds_dir=tmp_path))
 
 
 def test_flood_is_dropped_at_the_router(tmp_path: Path) -> None:
