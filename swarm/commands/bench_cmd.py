@@ -13,6 +13,7 @@ BENCHES = {
     "transport": "bench.transport",
     "record": "bench.record",
     "chaos": "bench.chaos",
+    "flood": "bench.flood",
     "view": "bench.view",
     "train": "bench.train",
 }

@@ -1,0 +1,189 @@
+"""Flood while it is sent: the world's steps/s while one agent's credentials flood its own action key.
+
+A `swarm launch --mode fly` session (lockstep, the shipped policies) runs while a driver measures the world's
+steps/s over windows in turn: quiet, then flooded by a separate process that logs in as ``uav<--flood-uav>``
+and puts valid actions for future steps on that UAV's own key as fast as it can, at nice 19 (a stand-in for a
+sender on another host, whose CPU is not this machine's), then quiet again, then flooded by the same sender at
+normal priority (nice 0: part of the slowdown is the sender's own CPU, taken from the world on this machine).
+The router drops on ingress what exceeds the per-key action rate limit (`swarm.fabric.limits`); the world's
+``actions_received`` counts what reached it.
+
+Goal: ``ratio_nice19`` (median over rounds of steps/s during the nice-19 flood over the quiet window before it)
+>= 0.9; ``ratio_nice0`` is printed beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+FLOODER = """
+import sys, time
+from pathlib import Path
+import zenoh
+from swarm.fabric import codec, keyspace, open_session
+run, uav, endpoint, creds = sys.argv[1], int(sys.argv[2]), sys.argv[3], Path(sys.argv[4])
+with open_session(f"uav{uav}", run, [endpoint], creds) as session:
+    pub = session.declare_publisher(keyspace.action_key(run, uav), congestion_control=zenoh.CongestionControl.DROP)
+    stream, seq = codec.new_stream_id(), 0
+    while True:
+        seq += 1
+        pub.put(codec.encode_action(codec.Action(run, stream, 0, 1_000_000 + seq, seq, 0)))
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--window-s", type=float, default=8.0, help="length of each steps/s window")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of (quiet, nice-19 flood, quiet, nice-0 flood)")
+    parser.add_argument("--flood-uav", type=int, default=0, help="the agent whose key is flooded")
+    parser.add_argument("--warmup-steps", type=int, default=200, help="world steps before the first window")
+    parser.add_argument("--action-rate-hz", type=float, default=None, help="the router's limit on actions a second "
+                        "per UAV (default: swarm.fabric.limits.DEFAULT_ACTION_RATE_HZ; 0: no limit, the baseline)")
+    parser.add_argument("--router", action="store_true", help="a separate `swarm router` process (two hops), so "
+                        "that the router's work on the flood is not done in the world's process")
+    parser.add_argument("--out", type=Path, default=None, help="keep the run folder here")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from swarm.fabric.limits import DEFAULT_ACTION_RATE_HZ
+
+    if args.action_rate_hz is None:
+        args.action_rate_hz = DEFAULT_ACTION_RATE_HZ
+    if args.rounds < 1 or args.window_s <= 0:
+        raise ValueError("--rounds must be >= 1 and --window-s > 0")
+    with tempfile.TemporaryDirectory(prefix="bench-flood-") as scratch:
+        return Flood(args, Path(args.out or scratch)).run()
+
+
+class Flood:
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        from swarm.launcher import LaunchConfig, Launcher
+        from world import load_scenario
+
+        self.args = args
+        self.agents = load_scenario(args.scenario).n_uavs
+        if not 0 <= args.flood_uav < self.agents:
+            raise ValueError(f"--flood-uav {args.flood_uav} is not a UAV of {args.scenario} (0..{self.agents - 1})")
+        self.out = work / "run"
+        self.cfg = LaunchConfig(scenario=args.scenario, agents=self.agents, mode="fly", seed=args.seed, run="flood",
+                                out=self.out, router=args.router)
+        self.launcher = Launcher(self.cfg, say=lambda line: None, progress=False)
+
+    def _steps(self) -> int:
+        return int(self.launcher.status.get("total_steps") or 0)
+
+    def _wait(self, condition, timeout_s: float, what: str, thread: threading.Thread) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if not thread.is_alive():
+                raise RuntimeError(f"the session ended while waiting for {what}; see {self.out / 'logs'}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"timed out waiting for {what}; see {self.out / 'logs'}")
+            time.sleep(0.05)
+
+    def _rate_over(self, seconds: float, thread: threading.Thread) -> float:
+        """The world's steps/s over the next ``seconds``, from the steps its status messages report."""
+        self._wait(lambda: True, 1.0, "", thread)
+        t0, s0 = time.monotonic(), self._steps()
+        last = (t0, s0)
+        end_at = t0 + seconds
+        while time.monotonic() < end_at:
+            if not thread.is_alive():
+                raise RuntimeError(f"the session ended during a window; see {self.out / 'logs'}")
+            steps = self._steps()
+            if steps != last[1]:
+                last = (time.monotonic(), steps)
+            time.sleep(0.02)
+        (t1, s1) = last
+        return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+
+    def _flooded(self, nice: int, thread: threading.Thread) -> tuple[float, int]:
+        root = Path(__file__).resolve().parent.parent
+        env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+        received0 = int(self.launcher.status.get("actions_received") or 0)
+        flooder = subprocess.Popen(
+            [sys.executable, "-c", FLOODER, self.cfg.run, str(self.args.flood_uav), self.launcher.connect,
+             str(self.launcher.creds)],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=lambda: os.nice(nice),
+        )
+        try:
+            time.sleep(1.0)  # its session opens and its publisher matches the world's subscriber
+            rate = self._rate_over(self.args.window_s, thread)
+        finally:
+            flooder.terminate()
+            try:
+                flooder.wait(10.0)
+            except subprocess.TimeoutExpired:
+                flooder.kill()
+                flooder.wait()
+        return rate, int(self.launcher.status.get("actions_received") or 0) - received0
+
+    def run(self) -> dict[str, Any]:
+        from swarm.fabric.limits import RATE_ENV
+
+        # The router (the world's session, or `swarm router`) reads its action rate limit from its environment.
+        os.environ[RATE_ENV] = str(self.args.action_rate_hz)
+        thread = threading.Thread(target=self.launcher.run, daemon=True, name="launcher")
+        thread.start()
+        quiet19, during19, quiet0, during0, received19, received0 = [], [], [], [], [], []
+        try:
+            warmup = self.args.warmup_steps
+            self._wait(lambda: self._steps() >= warmup, 600.0, f"the session's first {warmup} steps", thread)
+            for _ in range(self.args.rounds):
+                quiet19.append(self._rate_over(self.args.window_s, thread))
+                rate, received = self._flooded(19, thread)
+                during19.append(rate)
+                received19.append(received)
+                quiet0.append(self._rate_over(self.args.window_s, thread))
+                rate, received = self._flooded(0, thread)
+                during0.append(rate)
+                received0.append(received)
+            after = self._rate_over(self.args.window_s, thread)
+        finally:
+            self.launcher.stop()
+            thread.join(120.0)
+        status = dict(self.launcher.status)
+
+        def ratio(quiet: list[float], during: list[float]) -> float | None:
+            ratios = [d / q for q, d in zip(quiet, during, strict=True) if q > 0]
+            return round(statistics.median(ratios), 3) if ratios else None
+
+        figures = {
+            "steps_per_s_quiet": round(statistics.median(quiet19 + quiet0), 2),
+            "steps_per_s_flood_nice19": round(statistics.median(during19), 2),
+            "steps_per_s_flood_nice0": round(statistics.median(during0), 2),
+            "steps_per_s_after": round(after, 2),
+            "ratio_nice19": ratio(quiet19, during19),
+            "ratio_nice0": ratio(quiet0, during0),
+            "windows": {"quiet": [round(r, 2) for r in quiet19 + quiet0],
+                        "nice19": [round(r, 2) for r in during19], "nice0": [round(r, 2) for r in during0]},
+            # Action messages that reached the world during each flood window (its status period's resolution),
+            # all UAVs: the router lets at most action_rate_hz a second through per UAV.
+            "actions_received_flood_nice19": received19,
+            "actions_received_flood_nice0": received0,
+            "action_rate_hz": self.args.action_rate_hz,
+            "missed_actions": status.get("missed_actions"),
+            "total_steps": status.get("total_steps"),
+            "separate_router": self.args.router,
+            "scenario": self.args.scenario,
+            "agents": self.agents,
+            "cpus": os.cpu_count(),
+            "goal_ratio_nice19": 0.9,
+        }
+        print(
+            f"steps/s quiet {figures['steps_per_s_quiet']}, during the flood at nice 19 "
+            f"{figures['steps_per_s_flood_nice19']} (ratio {figures['ratio_nice19']}), at nice 0 "
+            f"{figures['steps_per_s_flood_nice0']} (ratio {figures['ratio_nice0']})",
+            flush=True,
+        )
+        return figures
