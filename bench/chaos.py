@@ -37,6 +37,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.session import wait_for
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
@@ -187,14 +189,7 @@ class Chaos:
             self.samples.append((time.monotonic(), steps))
 
     def _wait(self, condition, timeout_s: float, what: str, thread: threading.Thread) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if not thread.is_alive():
-                raise RuntimeError(f"the session ended while waiting for {what}; see {self.out / 'logs'}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"timed out waiting for {what}; see {self.out / 'logs'}")
-            self._sample()
-            time.sleep(0.05)
+        wait_for(condition, timeout_s, what, thread, self.out, each=self._sample)
         self._sample()
 
     def _wait_steps(self, steps: int, thread: threading.Thread) -> None:

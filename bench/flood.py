@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.session import wait_for
+
 FLOODER = """
 import sys, time
 from pathlib import Path
@@ -83,13 +85,7 @@ class Flood:
         return int(self.launcher.status.get("total_steps") or 0)
 
     def _wait(self, condition, timeout_s: float, what: str, thread: threading.Thread) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if not thread.is_alive():
-                raise RuntimeError(f"the session ended while waiting for {what}; see {self.out / 'logs'}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"timed out waiting for {what}; see {self.out / 'logs'}")
-            time.sleep(0.05)
+        wait_for(condition, timeout_s, what, thread, self.out)
 
     def _rate_over(self, seconds: float, thread: threading.Thread) -> float:
         """The world's steps/s over the next ``seconds``, from the steps its status messages report."""

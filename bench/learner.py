@@ -205,7 +205,7 @@ def _conv2d_update_time(torch, batch: int, repeats: int) -> float:
     return _median_seconds(update, max(3, repeats // 3))
 
 
-def _rendered_frames(scenarios: list[str], steps: int):
+def rendered_frames(scenarios: list[str], steps: int):
     """Packed frames the world renders on random flights of ``steps`` steps in each of ``scenarios``."""
     import numpy as np
 
@@ -290,7 +290,7 @@ def _store_comparison(args: argparse.Namespace) -> dict:
     from training.replay import ReplayBuffer
 
     scenarios = [name for name in args.store_scenarios.split(",") if name]
-    frames = _rendered_frames(scenarios, args.store_steps)
+    frames = rendered_frames(scenarios, args.store_steps)
     print(f"frame stores: {len(frames)} frames rendered on {', '.join(scenarios)}", flush=True)
     config = make_config("c51-duel", "cpu", buffer_size=args.store_capacity)
     arms: dict[str, Learner] = {}

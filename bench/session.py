@@ -55,6 +55,21 @@ def follow(
     return result[0], samples
 
 
+def wait_for(condition: Callable[[], bool], timeout_s: float, what: str, thread: threading.Thread, out: Path,
+             each: Callable[[], None] | None = None) -> None:
+    """Poll ``condition`` until it holds while a launch runs on ``thread`` (its run folder ``out``), calling
+    ``each`` on every poll; a RuntimeError that names the run's logs if the launch ends or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if not thread.is_alive():
+            raise RuntimeError(f"the session ended while waiting for {what}; see {out / 'logs'}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out waiting for {what}; see {out / 'logs'}")
+        if each is not None:
+            each()
+        time.sleep(0.05)
+
+
 def steps_per_s(samples: Samples, out: Path, what: str = "session") -> float:
     """World steps a second between the first and the last sample; an error names the run folder."""
     if len(samples) < 2:

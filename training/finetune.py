@@ -4,10 +4,10 @@ A source is a run folder (its latest checkpoint: a ``swarm train`` or a ``swarm 
 snapshot folder (``RUN/snapshots/<step>/learner_<i>.pt``) or a policy folder of single networks (what ``swarm
 export --all`` writes: the TorchScript files hold the weights in the layout the network computes them in,
 turned back here). A policy folder of ensembles starts from one member of each: ``FOLDER#K`` takes member K
-of every UAV's ensemble (``agents/policies/generalist#0``). Each is checked before any weight is used: the algorithm and the
-C51 support, the number of networks against the run's learners, and the camera of the scenario the networks
-learnt with against the run's (a network taught on a 150-degree camera sees unlike frames through a 90-degree
-one); every refusal is one line.
+of every UAV's ensemble (``agents/policies/generalist#0``). Each is checked before any weight is used: the
+algorithm and the C51 support, the number of networks against the run's learners, and the camera of the
+scenario the networks learnt with against the run's (a network taught on a 150-degree camera sees unlike
+frames through a 90-degree one); every refusal is one line.
 
 The learner then flies and learns from these weights (``Learner.start_from``); the options that follow the
 starting network (``prior_weight``, ``guide_steps``, ``refit_steps``) keep a frozen copy of it.

@@ -401,7 +401,8 @@ class CorridorTeacher:
         options = []
         for k, (action, di, dj) in enumerate(MOVES):
             ni, nj = i + di, j + dj
-            if 0 <= ni < nx and 0 <= nj < ny and r.edges[k][i, j] and self._to_corridor[ni, nj] < self._to_corridor[i, j]:
+            inside = 0 <= ni < nx and 0 <= nj < ny
+            if inside and r.edges[k][i, j] and self._to_corridor[ni, nj] < self._to_corridor[i, j]:
                 options.append(action)
         return tuple(options) or self.routes.actions(position, target_xy)
 

@@ -41,8 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tune.add_argument("--init-from", type=Path, metavar="SOURCE",
                       help="start every learner from SOURCE's networks: a run folder (its latest checkpoint, e.g. a "
                       "swarm distill run), a snapshot folder (RUN/snapshots/<step>) or a policy folder (swarm export "
-                      "--all; FOLDER#K: member K of each UAV's ensemble); same algorithm, camera and number of learners; the scenario "
-                      "defaults to the source's")
+                      "--all; FOLDER#K: member K of each UAV's ensemble); same algorithm, camera and number of "
+                      "learners; the scenario defaults to the source's")
     tune.add_argument("--epsilon-start", type=float, metavar="P",
                       help="exploration at the first step, falling to 0.01 over 50,000 steps (default 1.0; a "
                       "fine-tune starts low, e.g. 0.1, or its first episodes are random)")
@@ -162,14 +162,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
     teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                       help="street, corridor or slide teacher: UAV i first climbs i*K vertical steps and keeps within its own layer "
-                       "(K - 1 steps of slack above it), so that the UAVs' paths never cross at one height and they "
-                       "cannot meet (0 .. 8, default 0: all at the take-off altitude)")
+                       help="street, corridor or slide teacher: UAV i first climbs i*K vertical steps and keeps "
+                       "within its own layer (K - 1 steps of slack above it), so that the UAVs' paths never cross "
+                       "at one height and they cannot meet (0 .. 8, default 0: all at the take-off altitude)")
     teach.add_argument("--flight-levels", type=int, default=0, metavar="K",
-                       help="street, corridor or slide teacher: each UAV flies a level of its own, by a rule around its network: UAV i "
-                       "climbs i*K vertical steps at take-off, then its network chooses among the level moves only "
-                       "(as swarm eval, export and launch then fly it), so that no two UAVs meet; each network is "
-                       "taught at its own level (0 .. 8, default 0: no levels)")
+                       help="street, corridor or slide teacher: each UAV flies a level of its own, by a rule "
+                       "around its network: UAV i climbs i*K vertical steps at take-off, then its network chooses "
+                       "among the level moves only (as swarm eval, export and launch then fly it), so that no two "
+                       "UAVs meet; each network is taught at its own level (0 .. 8, default 0: no levels)")
     teach.add_argument("--give-way", type=float, default=0.0, metavar="M",
                        help="the teacher hovers while another UAV is within M metres of its camera and in its view "
                        "(not behind a building): the UAV that sees the other one gives way, on what its own frame "

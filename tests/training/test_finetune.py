@@ -1,8 +1,9 @@
 """Fine-tuning: a run that starts from distilled networks (``--init-from``) and learns on from the reward.
 
-On the tiny-wall family a distilled student taught briefly passes about one unseen wall in four. A fine-tune with plain TD from it forgets what it was taught (the distilled scores are
-logits, not returns); one where the student flies the first steps of each episode (jump-start RL, its span
-falling to 0) learns past it on walls neither run saw.
+On the tiny-wall family a distilled student taught briefly passes about one unseen wall in four. A fine-tune
+with plain TD from it forgets what it was taught (the distilled scores are logits, not returns); one where
+the student flies the first steps of each episode (jump-start RL, its span falling to 0) learns past it on
+walls neither run saw.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ import pytest
 
 from training.config import make_config
 from training.learner import Learner
-from training.networks import PACKED_FRAME_BYTES, pack_frames
+from training.networks import PACKED_FRAME_BYTES
 from training.replay import ReplayBuffer
 
 BYTES_PER_TRANSITION_BOUND = 6_000
@@ -17,22 +17,9 @@ BYTES_PER_TRANSITION_BOUND = 6_000
 @pytest.fixture(scope="module")
 def rendered() -> np.ndarray:
     """Packed frames rendered by the world: random flights in the plain, real-district and planned cities."""
-    from world import make_env
+    from bench.learner import rendered_frames
 
-    frames = []
-    for scenario in ("s1", "helsinki", "plans"):
-        env = make_env(scenario)
-        rng = np.random.default_rng(0)
-        observations, _ = env.reset(seed=0)
-        frames += observations.values()
-        for _ in range(30):
-            if not env.agents:
-                observations, _ = env.reset()
-                frames += observations.values()
-            observations, *_ = env.step({agent: int(rng.integers(7)) for agent in env.agents})
-            frames += observations.values()
-        env.close()
-    return pack_frames(np.stack(frames))
+    return rendered_frames(["s1", "helsinki", "plans"], 30)
 
 
 def replay_of(store: str, capacity: int, **kwargs) -> ReplayBuffer:
