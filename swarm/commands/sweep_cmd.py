@@ -40,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a sweep's figures over seeds: interquartile means with 95%% stratified bootstrap intervals, a "
         "performance profile and learning curves with bands",
         description="Group a sweep's trials by their settings but the seed (and the task, --task, e.g. the "
-        "scenario), and give each group's interquartile mean of final greedy success over its seeds with a 95%% "
+        "scenario), and give each group's interquartile mean of final greedy success over its seeds with a 95% "
         "stratified bootstrap interval (seeds drawn within each task, then each seed's evaluation episodes), as "
         "rliable does; draw a performance profile (the share of runs above each success threshold, with its band) "
         "and learning curves (success rate against steps from each trial's metrics.csv: the IQM over seeds, with "

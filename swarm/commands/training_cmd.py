@@ -217,8 +217,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "seeds",
         help="one recipe over seeds: each seed's mission success and their interquartile mean with its interval",
         description="Read the swarm eval --json results of one recipe run with several seeds (the same scenario "
-        "and evaluation episodes for each), and print each seed's mission success with its 95%% Wilson interval, "
-        "and the interquartile mean over seeds (the mean of the middle half; the mean for 1-3 seeds) with a 95%% "
+        "and evaluation episodes for each), and print each seed's mission success with its 95% Wilson interval, "
+        "and the interquartile mean over seeds (the mean of the middle half; the mean for 1-3 seeds) with a 95% "
         "two-level bootstrap interval (seeds drawn with replacement, then each drawn seed's episodes).",
         epilog="example: swarm eval runs/a-s0 --scenario plans-held-out-cam150 --episodes 200 --json > s0.json; "
         "(the same for s1, s2); swarm seeds s0.json s1.json s2.json",
