@@ -33,12 +33,16 @@ from pathlib import Path
 import zenoh
 from swarm.fabric import codec, keyspace, open_session
 run, uav, endpoint, creds = sys.argv[1], int(sys.argv[2]), sys.argv[3], Path(sys.argv[4])
+import signal
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
 with open_session(f"uav{uav}", run, [endpoint], creds) as session:
     pub = session.declare_publisher(keyspace.action_key(run, uav), congestion_control=zenoh.CongestionControl.DROP)
     stream, seq = codec.new_stream_id(), 0
-    while True:
+    while not stop:
         seq += 1
         pub.put(codec.encode_action(codec.Action(run, stream, 0, 1_000_000 + seq, seq, 0)))
+    print(seq, flush=True)
 """
 
 
@@ -103,26 +107,47 @@ class Flood:
         (t1, s1) = last
         return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
 
-    def _flooded(self, nice: int, thread: threading.Thread) -> tuple[float, int]:
+    def _cpu_s(self, flooder: subprocess.Popen | None = None) -> dict[str, float]:
+        """CPU seconds (user + system) used so far by the world, the router (when separate) and the sender."""
+        pids = {name: child.process.pid for name, child in self.launcher.children.items()
+                if name in ("world", "router") and getattr(child, "process", None) is not None}
+        if flooder is not None:
+            pids["sender"] = flooder.pid
+        return {name: seconds for name, pid in pids.items() if (seconds := process_cpu_s(pid)) is not None}
+
+    def _quiet(self, thread: threading.Thread) -> tuple[float, dict[str, float]]:
+        before, t0 = self._cpu_s(), time.monotonic()
+        rate = self._rate_over(self.args.window_s, thread)
+        return rate, cpu_shares(before, self._cpu_s(), time.monotonic() - t0)
+
+    def _flooded(self, nice: int, thread: threading.Thread) -> tuple[float, int, dict[str, float], float | None]:
         root = Path(__file__).resolve().parent.parent
         env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
         received0 = int(self.launcher.status.get("actions_received") or 0)
         flooder = subprocess.Popen(
             [sys.executable, "-c", FLOODER, self.cfg.run, str(self.args.flood_uav), self.launcher.connect,
              str(self.launcher.creds)],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=lambda: os.nice(nice),
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(nice),
         )
+        sent_rate = None
         try:
             time.sleep(1.0)  # its session opens and its publisher matches the world's subscriber
+            before, t0 = self._cpu_s(flooder), time.monotonic()
             rate = self._rate_over(self.args.window_s, thread)
+            shares = cpu_shares(before, self._cpu_s(flooder), time.monotonic() - t0)
         finally:
             flooder.terminate()
             try:
-                flooder.wait(10.0)
+                out, _ = flooder.communicate(timeout=10.0)
+                words = out.split()
+                if words and words[-1].isdigit():
+                    # Everything it put, from its start (1 s before the window) to its stop: a lower bound
+                    # of its rate while it floods.
+                    sent_rate = int(words[-1]) / max(time.monotonic() - t0 + 1.0, 1e-9)
             except subprocess.TimeoutExpired:
                 flooder.kill()
                 flooder.wait()
-        return rate, int(self.launcher.status.get("actions_received") or 0) - received0
+        return rate, int(self.launcher.status.get("actions_received") or 0) - received0, shares, sent_rate
 
     def run(self) -> dict[str, Any]:
         from swarm.fabric.limits import RATE_ENV
@@ -132,18 +157,29 @@ class Flood:
         thread = threading.Thread(target=self.launcher.run, daemon=True, name="launcher")
         thread.start()
         quiet19, during19, quiet0, during0, received19, received0 = [], [], [], [], [], []
+        sent19: list[float | None] = []
+        sent0: list[float | None] = []
+        cpu: dict[str, list[dict[str, float]]] = {"quiet": [], "nice19": [], "nice0": []}
         try:
             warmup = self.args.warmup_steps
             self._wait(lambda: self._steps() >= warmup, 600.0, f"the session's first {warmup} steps", thread)
             for _ in range(self.args.rounds):
-                quiet19.append(self._rate_over(self.args.window_s, thread))
-                rate, received = self._flooded(19, thread)
+                rate, shares = self._quiet(thread)
+                quiet19.append(rate)
+                cpu["quiet"].append(shares)
+                rate, received, shares, sent = self._flooded(19, thread)
                 during19.append(rate)
                 received19.append(received)
-                quiet0.append(self._rate_over(self.args.window_s, thread))
-                rate, received = self._flooded(0, thread)
+                cpu["nice19"].append(shares)
+                sent19.append(sent)
+                rate, shares = self._quiet(thread)
+                quiet0.append(rate)
+                cpu["quiet"].append(shares)
+                rate, received, shares, sent = self._flooded(0, thread)
                 during0.append(rate)
                 received0.append(received)
+                cpu["nice0"].append(shares)
+                sent0.append(sent)
             after = self._rate_over(self.args.window_s, thread)
         finally:
             self.launcher.stop()
@@ -167,6 +203,11 @@ class Flood:
             # all UAVs: the router lets at most action_rate_hz a second through per UAV.
             "actions_received_flood_nice19": received19,
             "actions_received_flood_nice0": received0,
+            # What the sender put a second (from its own count), and each process's CPU (cores, median over
+            # windows) in the quiet windows and during each flood: where the flood's cost lands.
+            "sender_puts_per_s_nice19": [None if r is None else round(r) for r in sent19],
+            "sender_puts_per_s_nice0": [None if r is None else round(r) for r in sent0],
+            "cpu_cores": {window: median_shares(rows) for window, rows in cpu.items()},
             "action_rate_hz": self.args.action_rate_hz,
             "missed_actions": status.get("missed_actions"),
             "total_steps": status.get("total_steps"),
@@ -183,3 +224,23 @@ class Flood:
             flush=True,
         )
         return figures
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` (all its threads) from /proc, None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    # After the command's closing parenthesis: state is field 3 of stat(5), utime 14 and stime 15.
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_shares(before: dict[str, float], after: dict[str, float], seconds: float) -> dict[str, float]:
+    """Cores each process used between two readings of `Flood._cpu_s` ``seconds`` apart."""
+    return {name: (after[name] - before[name]) / seconds for name in before if name in after and seconds > 0}
+
+
+def median_shares(rows: list[dict[str, float]]) -> dict[str, float]:
+    names = sorted({name for row in rows for name in row})
+    return {name: round(statistics.median(row[name] for row in rows if name in row), 3) for name in names}
