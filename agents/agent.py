@@ -121,13 +121,14 @@ class Policy:
         """Train mode: the learner's loss and epsilon for TensorBoard, beside its checkpoint."""
         if cfg.mode == "train":
             from training.config import load_config
-            from training.learner import Learner
+            from training.learner import Learner, update_offset
 
             tcfg = load_config(cfg.train_config)
             configure_torch(tcfg.torch_threads)
             n = cfg.num_uavs if cfg.central else 1
             seed = tcfg.seed if cfg.central else tcfg.seed + cfg.uav
-            self.learner = Learner(tcfg, seed, num_streams=n)
+            offset = 0 if cfg.central else update_offset(tcfg, cfg.uav)
+            self.learner = Learner(tcfg, seed, num_streams=n, offset=offset)
             self.streams = list(self.learner.streams)
             self.resumed = self._resume()
             if not self.resumed:
@@ -203,13 +204,17 @@ class Policy:
             stream.cut()  # a new episode began while the last one's end never came
             self.resumes += 1
         action = stream.step(
-            frame, reward, terminated, truncated, first, env_step=run_step, applied=applied, origin=key
+            frame, reward, terminated, truncated, first, env_step=run_step, applied=applied, origin=key,
+            defer_updates=True,
         )
         self._since_checkpoint += 1
         return action
 
     def after_action(self) -> None:
-        """Called once the action is out: take a checkpoint if one is due (written on the writer thread)."""
+        """Called once the action is out: run the updates due after it (their replay samples included, left by
+        ``act``), then take a checkpoint if one is due (written on the writer thread)."""
+        if self.learner is not None:
+            self.learner.run_due()
         if self.board is not None:
             self.board.learner(self.learner, f"learner_{0 if self.cfg.central else self.cfg.uav}")
         if self.learner is not None and self._since_checkpoint >= self.cfg.checkpoint_every:

@@ -35,6 +35,7 @@ ALGOS = ("dqn", "duel", "c51-duel")
 POLICIES = ("ip", "sp")
 PRESETS = ("cpu", "paper")
 AUGMENTS = ("none", "shift", "vshift")
+UPDATE_PRIORITIES = ("normal", "low", "idle")
 # What the learners store of each world reward, in both presets: (reward - step cost) x scale (see
 # TrainConfig.reward_scale and TrainConfig.step_cost, and docs/results.md for what each did).
 DEFAULT_REWARD_SCALE = 0.05
@@ -117,6 +118,18 @@ class TrainConfig:
     than they would inline (the update due after the action of step t acts from step t + 1 + update_lag on).
     The lag counts world steps, not time, so a run stays deterministic whatever the timing. 0: every update
     runs inline before the next action (the paper's schedule)."""
+    update_priority: str = "normal"
+    """The scheduling priority of a pipelined learner's update thread (``update_lag`` >= 1; Linux only, elsewhere
+    ignored): ``normal`` (the process's), ``low`` (nice 10 above the process's, at most 19: it yields the core
+    to the threads that step the world and act, but not to a background job at nice 15) or ``idle``
+    (SCHED_IDLE: it runs only where a core would otherwise idle; a background job at any nice comes first).
+    The lag fixes which weights act at which step, so the priority changes the speed, never the run."""
+    update_stagger: bool = False
+    """Learner i of an IP run (UAV i) updates at the environment steps t where (t + i) is a multiple of
+    ``train_every``, instead of every learner at the same steps, so that the learners' updates spread over
+    the steps between two of them. It changes which steps update, hence the run (the in-process trainer and
+    ``swarm launch --mode train`` alike); off: every learner at the multiples of ``train_every``. A shared
+    learner (SP) is learner 0."""
     init_from: str = ""
     """Where every learner's networks start (a fine-tuning run): a run folder (its latest checkpoint), a run's
     snapshot folder (``RUN/snapshots/<step>``) or a policy folder of single networks (``swarm export --all``),
@@ -148,6 +161,9 @@ class TrainConfig:
         _check_choice("policy", self.policy, POLICIES)
         _check_choice("preset", self.preset, PRESETS)
         _check_choice("augment", self.augment, AUGMENTS)
+        _check_choice("update_priority", self.update_priority, UPDATE_PRIORITIES)
+        if not isinstance(self.update_stagger, bool):
+            raise ValueError(f"update_stagger = {self.update_stagger!r} is not allowed: true or false")
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ValueError(f"scenario = {self.scenario!r} is not allowed: give a scenario name")
         for name, low, high in _INT_RANGES:

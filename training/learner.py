@@ -15,7 +15,13 @@ the caller's thread and with the learner's generator (so every draw happens in t
 and computed on the learner's ``UpdateWorker`` thread, in order, while the world steps. Acting uses a copy
 of the online network published after each update: the action of world step s uses the copy left by the
 last update of tick s - update_lag or earlier, and waits for that update if it is still running. Which
-weights act at which step is thus fixed by the steps, not by the timing.
+weights act at which step is thus fixed by the steps, not by the timing, so neither the update thread's
+scheduling priority (``update_priority``) nor when the caller runs the updates due changes the run. An agent
+process asks ``UavStream.step`` to leave them (``defer_updates``) and runs them with ``Learner.run_due`` once
+its action is published: the replay is then sampled off the path from frame to action, in the same order.
+
+Staggered updates (``update_stagger``): learner i updates at the steps t where t + i is a multiple of
+``train_every`` (``update_offset``), so that the learners of an IP run do not all update at the same steps.
 
 Losses:
 
@@ -29,6 +35,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import sys
 import threading
 from collections import deque
 
@@ -45,14 +53,27 @@ from training.schedules import linear_epsilon
 
 CHECKPOINT_FORMAT = "uav-swarm-learner"
 CHECKPOINT_VERSION = 1
+LOW_PRIORITY_NICE = 10
+"""How much nicer than its process a pipelined learner's update thread runs with ``update_priority = "low"``."""
+
+
+def update_offset(config: TrainConfig, index: int) -> int:
+    """The step offset of learner ``index``'s updates: ``index`` modulo ``train_every`` where ``update_stagger``
+    is on, else 0 (every learner at the multiples of ``train_every``)."""
+    return index % config.train_every if config.update_stagger else 0
 
 
 class Learner:
-    """One policy and everything it learns with; fed by ``num_streams`` UAV streams (1 for IP, N for SP)."""
+    """One policy and everything it learns with; fed by ``num_streams`` UAV streams (1 for IP, N for SP).
 
-    def __init__(self, config: TrainConfig, seed: int, *, num_streams: int = 1) -> None:
+    ``offset``: it updates at the environment steps t >= ``learning_starts`` where t + ``offset`` is a multiple
+    of ``train_every`` (``update_offset``; 0 unless updates are staggered).
+    """
+
+    def __init__(self, config: TrainConfig, seed: int, *, num_streams: int = 1, offset: int = 0) -> None:
         self.config = config
         self.seed = seed
+        self.offset = offset
         self.rng = np.random.default_rng(seed)
         """Draws exploration and replay samples."""
         self.torch_generator = torch.Generator().manual_seed(seed)
@@ -80,6 +101,8 @@ class Learner:
         """Gradient updates done so far."""
         self.last_loss = float("nan")
         self._replay_ready = False
+        self._due = 0
+        """Environment steps whose updates a deferred ``UavStream.step`` left for ``run_due``."""
         self.streams = [UavStream(self, index) for index in range(num_streams)]
         self.prior: QNetwork | None = None
         """The network the run started from, frozen (``start_from``), where an option follows it
@@ -162,7 +185,8 @@ class Learner:
         c = self.config
         for tick in range(self.clock + 1, env_steps_done + 1):
             batch = None
-            if tick >= c.learning_starts and tick % c.train_every == 0 and self._replay_can_sample():
+            due = (tick + self.offset) % c.train_every == 0
+            if tick >= c.learning_starts and due and self._replay_can_sample():
                 batch = self.replay.sample(c.batch_size, self.rng)
             copy_target = tick % c.target_update_every == 0
             if self.worker is not None:
@@ -177,6 +201,11 @@ class Learner:
         self.clock = max(self.clock, env_steps_done)
         if self.worker is not None:  # this step's actions are out (a shared learner's other UAVs act at clock - 1)
             self.worker.advance_floor(self.clock - 1 - c.update_lag)
+
+    def run_due(self) -> None:
+        """Run (or start) the updates a deferred ``UavStream.step`` left; nothing if none are due."""
+        if self._due > self.clock:
+            self.advance_clock(self._due)
 
     def _replay_can_sample(self) -> bool:
         # A full scan, but only until the replay first holds a complete transition: it always will after.
@@ -241,6 +270,7 @@ class Learner:
         A pipelined learner first finishes the updates it has started, and adds the acting copies that later
         steps will still act with.
         """
+        self.run_due()
         extra = {}
         if self.worker is not None:
             self.worker.drain()
@@ -324,8 +354,37 @@ class UpdateWorker:
         self._spare: list[QNetwork] = []
         self._published: deque[tuple[int, QNetwork, float | None]] = deque([(-1, self._copy_of_online(), None)])
         """(tick, acting copy, loss) of each update since the one acting now, oldest first."""
+        self.native_id: int | None = None
+        """The update thread's id in the kernel (its /proc/self/task entry), once it runs."""
+        self.priority = "normal"
+        """The priority the update thread runs at: ``update_priority``'s, or ``normal`` where it could not be set."""
+        self._started = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"learner-{learner.seed}-updates", daemon=True)
         self._thread.start()
+
+    def wait_started(self, timeout_s: float = 10.0) -> bool:
+        """Wait until the update thread runs with its priority set; False if it did not within ``timeout_s``."""
+        return self._started.wait(timeout_s)
+
+    def _set_priority(self) -> None:
+        """Lower the calling thread's (the update thread's) priority as ``update_priority`` says, on Linux.
+
+        Linux schedules threads, not processes: the nice value and policy set here are this thread's alone
+        (threads it starts would inherit them). Elsewhere the setting is ignored.
+        """
+        self.native_id = threading.get_native_id()
+        wanted = self.learner.config.update_priority
+        if wanted == "normal" or not sys.platform.startswith("linux"):
+            return
+        try:
+            if wanted == "idle":
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            else:
+                nice = os.getpriority(os.PRIO_PROCESS, self.native_id)
+                os.setpriority(os.PRIO_PROCESS, self.native_id, min(19, nice + LOW_PRIORITY_NICE))
+        except (OSError, AttributeError):  # not permitted here: the thread runs at the process's priority
+            return
+        self.priority = wanted
 
     def submit(self, tick: int, batch: Batch | None, copy_target: bool) -> None:
         with self._lock:
@@ -408,6 +467,8 @@ class UpdateWorker:
 
     def _run(self) -> None:
         learner = self.learner
+        self._set_priority()
+        self._started.set()
         while True:
             with self._lock:
                 while not self._jobs and not self._closed:
@@ -502,6 +563,7 @@ class UavStream:
         *,
         applied: int | None = None,
         origin: tuple[int, int, int] | None = None,
+        defer_updates: bool = False,
     ) -> int | None:
         """Take the UAV's latest observation and return its next action, or None once its episode is over.
 
@@ -512,8 +574,14 @@ class UavStream:
         ``applied`` is the action the world applied at the last step where it says so (it replaces the one
         this stream chose, in the replay); ``origin`` tags the stored frame with (world stream, episode, step).
         A step both terminated and truncated counts as terminated.
+
+        ``defer_updates``: the updates due after this action (their replay samples, drawn with the learner's
+        generator) are left for ``Learner.run_due``, which the caller runs once the action is out; the next
+        ``step`` of any of the learner's streams runs them first if the caller did not, so the draws come in
+        the same order either way.
         """
         learner, replay, stream = self.learner, self.learner.replay, self.index
+        learner.run_due()
         if terminated:
             truncated = False
         if first:
@@ -534,7 +602,10 @@ class UavStream:
         self.episode_step += 1
         replay.add(stream, pack_frames(frame), action, origin=origin)
         learner.transitions += 1
-        learner.advance_clock(env_step + 1)
+        if defer_updates:
+            learner._due = max(learner._due, env_step + 1)
+        else:
+            learner.advance_clock(env_step + 1)
         return action
 
     def cut(self) -> None:

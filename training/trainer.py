@@ -39,7 +39,7 @@ import numpy as np
 
 from training.checkpoint import atomic_write, load_learner, save_learner
 from training.config import TrainConfig
-from training.learner import Learner, UavStream
+from training.learner import Learner, UavStream, update_offset
 from training.metrics import EpisodeTally, Window, append_row, truncate_after, write_header
 from training.runtime import configure_torch
 from training.stopping import StopOnSignal
@@ -58,9 +58,10 @@ Feed = Mapping[str, tuple[np.ndarray, float, bool, bool, bool]]
 
 
 def build_learners(config: TrainConfig, num_uavs: int) -> list[Learner]:
-    """IP: one learner per UAV, learner i seeded ``seed + i``. SP: one learner with a stream per UAV."""
+    """IP: one learner per UAV, learner i seeded ``seed + i`` (its updates offset by ``update_offset``). SP: one
+    learner with a stream per UAV."""
     if config.policy == "ip":
-        return [Learner(config, config.seed + i) for i in range(num_uavs)]
+        return [Learner(config, config.seed + i, offset=update_offset(config, i)) for i in range(num_uavs)]
     return [Learner(config, config.seed, num_streams=num_uavs)]
 
 

@@ -50,15 +50,22 @@ def normalise(record: dict) -> dict:
     return json.loads(json.dumps(record, sort_keys=True))
 
 
-@pytest.mark.parametrize(("policy", "steps", "lag", "tuned"),
-                         [("ip", STEPS, 0, False), ("sp", STEPS // 2, 0, False), ("ip", STEPS, 2, False),
-                          ("ip", STEPS // 2, 0, True)])
-def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps, lag, tuned):
+# Pipelined learners whose updates are staggered (UAV i at the steps t where t + i is a multiple of 3) and run
+# at a lower priority than the threads that act.
+STAGGERED = {"train_every": 3, "update_stagger": True, "update_priority": "low"}
+
+
+@pytest.mark.parametrize(("policy", "steps", "lag", "tuned", "extra"),
+                         [("ip", STEPS, 0, False, {}), ("sp", STEPS // 2, 0, False, {}), ("ip", STEPS, 2, False, {}),
+                          ("ip", STEPS // 2, 0, True, {}), ("ip", STEPS // 2, 2, False, STAGGERED)],
+                         ids=["ip", "sp", "ip-pipelined", "ip-tuned", "ip-pipelined-staggered-low"])
+def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps, lag, tuned, extra):
     """IP: three agent processes, one learner each. SP: one central agent process acting for all three.
     With ``lag``, the learners are pipelined (their updates on threads, acting ``lag`` steps later) in both.
     ``tuned``: a fine-tune, every learner started from another run's networks, with a guided span, a margin
-    loss toward them and a refit of the values (each agent process loads its own UAV's network)."""
-    learner = LEARNER | ({"update_lag": lag} if lag else {})
+    loss toward them and a refit of the values (each agent process loads its own UAV's network). ``extra``:
+    more learner settings, the same in both."""
+    learner = LEARNER | ({"update_lag": lag} if lag else {}) | extra
     if tuned:
         source = tmp_path / "source"
         start = make_config("c51-duel", "cpu", scenario="s1", seed=8, steps=60, **LEARNER)
