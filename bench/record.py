@@ -4,18 +4,18 @@ Each repeat runs the same fly-mode session (scenario, seed, policies, steps) twi
 recorder on the run (which of the two goes first alternates between repeats), started as `swarm launch
 --record` starts it: its own `swarm record` process, ready before the world steps. steps/s is the world's
 stepping rate, from the first to the last of its status messages that report steps, so start-up and shut-down
-are left out. Reported: the median ``record_ratio`` over repeats (goal >= 0.95) and each repeat's
-(``record_ratios``), the median steps/s of each kind, ``bytes_per_step`` of the recordings,
-``recorder_cpu_ms_per_step`` (the recorder process's CPU time per world step while the world stepped: a cost
-figure that a busy machine does not blur as it blurs rates), on Linux split by thread into
+are left out. Reported: the median ``record_ratio`` over repeats of each repeat's paired ratio (goal >= 0.95),
+its spread (``record_ratio_min``, ``_max``) and each repeat's (``record_ratios``); ``cpu_busy``, the busy
+fraction of each core (from /proc/stat, every process on the machine) while each session's world stepped, per
+repeat (``cpu_busy_median``: its median per kind); the median steps/s of each kind; ``bytes_per_step`` of the
+recordings; ``recorder_cpu_ms_per_step`` (the recorder process's CPU time per world step while the world
+stepped: a cost figure that a busy machine does not blur as it blurs rates), on Linux split by thread into
 ``recorder_python_cpu_ms_per_step`` (the thread that records) and ``recorder_zenoh_cpu_ms_per_step`` (Zenoh's
-own threads, which receive), the same two parts measured without the session (``_offline``: the samples of the
+own threads, which receive); the same two parts measured without the session (``_offline``: the samples of the
 first recording through SessionRecorder and the MCAP writer in this process, the writer also without its CRCs:
-``offline_writer_no_crc_ms_per_step``), and ``dropped`` (sequence numbers the recorder never saw, worst repeat;
-goal 0).
-The policies are untrained
-learner checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy
-learnt.
+``offline_writer_no_crc_ms_per_step``); and ``dropped`` (sequence numbers the recorder never saw, worst repeat;
+goal 0). Fewer than 5 repeats give a smoke figure (a note says so). The policies are untrained learner
+checkpoints that fly (not hover) unless --policy-dir is given: speed does not depend on what a policy learnt.
 """
 
 from __future__ import annotations
@@ -27,11 +27,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.cpu import MIN_REPEATS, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
     parser.add_argument("--steps", type=int, default=1000, help="world steps per session")
-    parser.add_argument("--repeats", type=int, default=3, help="pairs of sessions; the median ratio is reported")
+    parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
+                        help=f"pairs of sessions, order alternated; the median ratio is reported "
+                        f"(default {MIN_REPEATS})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy-dir", type=Path, default=None, help="folder with uav<i>.pt (default: untrained)")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0, help="the world's wait for an action")
@@ -43,22 +47,26 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.steps < 10 or args.repeats < 1:
         raise ValueError("--steps must be >= 10 and --repeats >= 1")
+    if note := repeats_note(args.repeats):
+        print(note, flush=True)
     agents = load_scenario(args.scenario).n_uavs
     with tempfile.TemporaryDirectory(prefix="bench-record-") as scratch:
         work = Path(args.out or scratch)
         policies = args.policy_dir or _untrained_policies(work / "policies", args.scenario, args.seed)
         plain, recorded, ratios, sizes, dropped, cpu = [], [], [], [], [], []
         by_thread: dict[str, list[float]] = {}
+        busy: dict[str, list[list[float] | None]] = {"plain": [], "record": []}
         for repeat in range(args.repeats):
             path = work / f"record-{repeat}" / "session.mcap"
             # Alternating which kind goes first, so that a drift in the machine's speed favours neither.
-            for kind in ("plain", "record") if repeat % 2 == 0 else ("record", "plain"):
+            for kind in arm_order(("plain", "record"), repeat):
                 if kind == "plain":
-                    rate_plain, _, _, _ = _session(args, agents, policies, work / f"plain-{repeat}", None)
+                    rate_plain, _, _, _, cores = _session(args, agents, policies, work / f"plain-{repeat}", None)
                 else:
-                    rate_record, steps, cpu_per_step, threads = _session(
+                    rate_record, steps, cpu_per_step, threads, cores = _session(
                         args, agents, policies, work / f"record-{repeat}", path
                     )
+                busy[kind].append(cores)
             found = _inspect(path)
             plain.append(rate_plain)
             recorded.append(rate_record)
@@ -69,14 +77,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for kind, seconds in threads.items():
                 by_thread.setdefault(kind, []).append(seconds * 1000.0)
             print(
-                f"repeat {repeat}: {rate_plain:.1f} steps/s plain, {rate_record:.1f} recorded, "
+                f"repeat {repeat}: {rate_plain:.1f} steps/s plain ({format_busy(busy['plain'][-1])}), "
+                f"{rate_record:.1f} recorded ({format_busy(busy['record'][-1])}), ratio {ratios[-1]:.3f}, "
                 f"{sizes[-1]:.0f} bytes/step, recorder {cpu[-1]:.2f} CPU ms/step, dropped {dropped[-1]}",
                 flush=True,
             )
         offline = _offline(work / "record-0" / "session.mcap", args.repeats)
+    pairs = paired(recorded, plain)
+    print(f"record ratio: median {pairs['median']} (min {pairs['min']}, max {pairs['max']}, {args.repeats} repeats); "
+          f"recorded {format_busy(median_busy(busy['record']))}", flush=True)
     return {
-        "record_ratio": round(statistics.median(ratios), 3),
-        "record_ratios": [round(r, 3) for r in ratios],
+        "record_ratio": pairs["median"],
+        "record_ratio_min": pairs["min"],
+        "record_ratio_max": pairs["max"],
+        "record_ratios": pairs["ratios"],
+        "cpu_busy": busy,
+        "cpu_busy_median": {kind: median_busy(cores) for kind, cores in busy.items()},
         "steps_per_s_plain": round(statistics.median(plain), 2),
         "steps_per_s_recorded": round(statistics.median(recorded), 2),
         "bytes_per_step": round(statistics.median(sizes)),
@@ -115,9 +131,10 @@ def _untrained_policies(folder: Path, scenario: str, seed: int) -> Path:
 
 def _session(
     args: argparse.Namespace, agents: int, policies: Path, out: Path, record: Path | None
-) -> tuple[float, int, float, dict[str, float]]:
-    """One fly-mode session: the world's steps/s, its steps, the recorder's CPU seconds per step (0 without) and
-    the same by kind of thread (``_thread_cpu_s``; empty where threads cannot be told apart)."""
+) -> tuple[float, int, float, dict[str, float], list[float] | None]:
+    """One fly-mode session: the world's steps/s, its steps, the recorder's CPU seconds per step (0 without),
+    the same by kind of thread (``_thread_cpu_s``; empty where threads cannot be told apart) and the cores'
+    busy fractions while the world stepped."""
     from bench.session import cpu_s, follow, steps_per_s
     from swarm.launcher import LaunchConfig, Launcher
     from swarm.processes import Child
@@ -141,8 +158,10 @@ def _session(
     # the world has stopped.
     first: list[tuple[float, dict[str, float]]] = []
     last: list[tuple[float, dict[str, float]]] = []
+    meter = WindowMeter()
 
     def each(status: dict, samples: list) -> None:
+        meter(status, samples)
         if record is not None and not recorder and "recorder" in launcher.children:
             recorder.append(launcher.children["recorder"])
         if not recorder:
@@ -166,7 +185,7 @@ def _session(
     cpu_first, threads_first = first[0] if first else (0.0, {})
     cpu_last, threads_last = last[0] if last else (0.0, {})
     threads = {kind: (threads_last[kind] - threads_first.get(kind, 0.0)) / (s1 - s0) for kind in threads_last}
-    return rate, s1, (cpu_last - cpu_first) / (s1 - s0), threads
+    return rate, s1, (cpu_last - cpu_first) / (s1 - s0), threads, meter.cores
 
 
 class _Discard:

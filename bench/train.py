@@ -10,9 +10,16 @@ soon), over ``--steps`` world steps once learning has started:
 - ``distributed``: ``swarm launch --mode train`` with the same learners (pipelined alike): the world server
   and one agent process per UAV over Zenoh; its rate is read from the world's status messages.
 
-Reported: the median steps/s of each and the median over repeats of each repeat's ratios
-``pipelined_ratio`` (pipelined / serial, goal >= 1.5) and ``distributed_ratio`` (distributed / serial, goal
->= 1.6).
+``--update-priority`` and ``--update-stagger`` set the pipelined and distributed learners' ``update_priority`` and
+``update_stagger`` (the serial arm keeps the defaults: it is the baseline).
+
+The arms run in the order serial, pipelined, distributed in even repeats and the reverse in odd ones
+(``bench.cpu.arm_order``), so that none always goes first. Reported: the median steps/s of each; the median
+over repeats of each repeat's paired ratios ``pipelined_ratio`` (pipelined / serial of the same repeat, goal
+>= 1.5) and ``distributed_ratio`` (goal >= 1.6), with their spread (``*_ratio_min``, ``*_ratio_max``) and
+every repeat's (``*_ratios``); and ``cpu_busy``, the busy fraction of each core (from /proc/stat, every
+process on the machine) over each arm's timed window, per repeat, with its median per arm and core
+(``cpu_busy_median``). Fewer than 5 repeats give a smoke figure (a note says so).
 """
 
 from __future__ import annotations
@@ -25,70 +32,104 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.cpu import MIN_REPEATS, CpuMeter, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
+from training.config import UPDATE_PRIORITIES
+
+ARMS = ("serial", "pipelined", "distributed")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario (default s1, 3 UAVs)")
     parser.add_argument("--steps", type=int, default=1500, help="world steps timed once learning has started")
     parser.add_argument("--learning-starts", type=int, default=400, help="steps before the first update")
     parser.add_argument("--update-lag", type=int, default=2, help="steps an update's weights act later, pipelined")
-    parser.add_argument("--repeats", type=int, default=3, help="repeats; medians are reported")
+    parser.add_argument("--update-priority", choices=UPDATE_PRIORITIES, default="normal",
+                        help="the pipelined and distributed learners' update threads (default: normal)")
+    parser.add_argument("--update-stagger", action="store_true",
+                        help="the pipelined and distributed learners update at staggered steps (update_stagger)")
+    parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
+                        help=f"repeats, arms alternated; medians are reported (default {MIN_REPEATS})")
     parser.add_argument("--seed", type=int, default=0)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.steps < 100 or args.repeats < 1 or args.learning_starts < 0 or args.update_lag < 1:
         raise ValueError("--steps must be >= 100, --repeats >= 1, --learning-starts >= 0 and --update-lag >= 1")
-    rates: dict[str, list[float]] = {"serial": [], "pipelined": [], "distributed": []}
+    if note := repeats_note(args.repeats):
+        print(note, file=sys.stderr, flush=True)
+    rates: dict[str, list[float]] = {arm: [] for arm in ARMS}
+    busy: dict[str, list[list[float] | None]] = {arm: [] for arm in ARMS}
     with tempfile.TemporaryDirectory(prefix="swarm-bench-train-") as tmp:
         for repeat in range(args.repeats):
             folder = Path(tmp) / f"repeat{repeat}"
-            rates["serial"].append(_in_process(args, 0, folder / "serial"))
-            rates["pipelined"].append(_in_process(args, args.update_lag, folder / "pipelined"))
-            rates["distributed"].append(_distributed(args, folder / "distributed"))
-            print(f"repeat {repeat}: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rates.items()) + " steps/s",
+            for arm in arm_order(ARMS, repeat):
+                if arm == "distributed":
+                    rate, cores = _distributed(args, folder / arm)
+                else:
+                    rate, cores = _in_process(args, 0 if arm == "serial" else args.update_lag, folder / arm)
+                rates[arm].append(rate)
+                busy[arm].append(cores)
+            print(f"repeat {repeat} ({'-'.join(arm_order(ARMS, repeat))}): "
+                  + ", ".join(f"{arm} {rates[arm][-1]:.1f} steps/s ({format_busy(busy[arm][-1])})" for arm in ARMS)
+                  + "; ratios " + ", ".join(f"{arm} {rates[arm][-1] / rates['serial'][-1]:.3f}"
+                                            for arm in ARMS[1:]),
                   file=sys.stderr, flush=True)
-    ratios = {kind: [r / s for r, s in zip(rates[kind], rates["serial"], strict=True)]
-              for kind in ("pipelined", "distributed")}
+    ratios = {arm: paired(rates[arm], rates["serial"]) for arm in ARMS[1:]}
+    for arm in ARMS[1:]:
+        print(f"{arm}/serial: median {ratios[arm]['median']} (min {ratios[arm]['min']}, max {ratios[arm]['max']}, "
+              f"{args.repeats} repeats); {arm} {format_busy(median_busy(busy[arm]))}", file=sys.stderr, flush=True)
     return {
-        "serial_steps_per_s": round(statistics.median(rates["serial"]), 1),
-        "pipelined_steps_per_s": round(statistics.median(rates["pipelined"]), 1),
-        "distributed_steps_per_s": round(statistics.median(rates["distributed"]), 1),
-        "pipelined_ratio": round(statistics.median(ratios["pipelined"]), 3),
-        "distributed_ratio": round(statistics.median(ratios["distributed"]), 3),
-        "pipelined_ratios": [round(r, 3) for r in ratios["pipelined"]],
-        "distributed_ratios": [round(r, 3) for r in ratios["distributed"]],
+        **{f"{arm}_steps_per_s": round(statistics.median(rates[arm]), 1) for arm in ARMS},
+        **{f"{arm}_ratio": ratios[arm]["median"] for arm in ARMS[1:]},
+        **{f"{arm}_ratio_min": ratios[arm]["min"] for arm in ARMS[1:]},
+        **{f"{arm}_ratio_max": ratios[arm]["max"] for arm in ARMS[1:]},
+        **{f"{arm}_ratios": ratios[arm]["ratios"] for arm in ARMS[1:]},
+        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in ARMS},
+        "cpu_busy": busy,
+        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in ARMS},
+        "order": [list(arm_order(ARMS, repeat)) for repeat in range(args.repeats)],
         "scenario": args.scenario,
         "steps": args.steps,
         "update_lag": args.update_lag,
+        "update_priority": args.update_priority,
+        "update_stagger": args.update_stagger,
         "repeats": args.repeats,
         "goal_pipelined_ratio": 1.5,
         "goal_distributed_ratio": 1.6,
+        "goal_cpu_busy": 0.9,
     }
 
 
 def _overrides(args: argparse.Namespace, lag: int) -> dict[str, Any]:
-    return {"learning_starts": args.learning_starts, "log_every": 10**6, "update_lag": lag}
+    tuned = {"update_priority": args.update_priority, "update_stagger": args.update_stagger} if lag else {}
+    return {"learning_starts": args.learning_starts, "log_every": 10**6, "update_lag": lag, **tuned}
 
 
-def _in_process(args: argparse.Namespace, lag: int, run_dir: Path) -> float:
+def _in_process(args: argparse.Namespace, lag: int, run_dir: Path) -> tuple[float, list[float] | None]:
+    """Steps/s of the in-process trainer over the timed window, and the cores' busy fractions over it."""
     from training.config import make_config
     from training.trainer import Trainer
 
     config = make_config("c51-duel", "cpu", scenario=args.scenario, seed=args.seed,
                          steps=args.learning_starts + args.steps + 1, **_overrides(args, lag))
     trainer = Trainer(config, run_dir)
+    meter = CpuMeter()
     try:
         while trainer.step < args.learning_starts:
             trainer.act_and_step()
+        meter.start()
         first, start = trainer.step, time.perf_counter()
         while trainer.step < first + args.steps:
             trainer.act_and_step()
-        return (trainer.step - first) / (time.perf_counter() - start)
+        rate = (trainer.step - first) / (time.perf_counter() - start)
+        return rate, meter.stop()
     finally:
         trainer.close()
 
 
-def _distributed(args: argparse.Namespace, out: Path) -> float:
+def _distributed(args: argparse.Namespace, out: Path) -> tuple[float, list[float] | None]:
+    """Steps/s of the launch after learning began (from the world's statuses), and the cores' busy fractions
+    between the first and the last of those statuses."""
     from bench.session import follow, steps_per_s
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
@@ -97,6 +138,8 @@ def _distributed(args: argparse.Namespace, out: Path) -> float:
     cfg = LaunchConfig(scenario=args.scenario, agents=load_scenario(args.scenario).n_uavs, mode="train", steps=steps,
                        seed=args.seed, run="bench-train", out=out, restart_agents=False,
                        train_overrides=_overrides(args, args.update_lag))
-    _, samples = follow(Launcher(cfg, say=lambda line: None, progress=False), out,
+    meter = WindowMeter()
+    _, samples = follow(Launcher(cfg, say=lambda line: None, progress=False), out, meter,
                         min_steps=max(1, args.learning_starts), poll_s=0.01)
-    return steps_per_s(samples, out, "launch, after learning began,")
+    cores = meter.cores
+    return steps_per_s(samples, out, "launch, after learning began,"), cores

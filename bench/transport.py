@@ -8,15 +8,19 @@ action's arrival. `rtt_two_hop_*`: the same with a separate `swarm router` proce
 world a client of it (`swarm launch --router`).
 
 `lockstep_ratio`: steps/s of the world server + one fly-mode agent process per UAV over Zenoh (one hop),
-divided by steps/s of the same scenario and the same policies stepped in one process, in the same run
-(untrained networks: the fabric's cost does not depend on the weights); `lockstep_two_hop_ratio` the same
-with the separate router.
+divided by steps/s of the same scenario and the same policies stepped in one process (untrained networks: the
+fabric's cost does not depend on the weights): the median over repeats of each repeat's paired ratio, with its
+spread (`lockstep_ratio_min`, `_max`) and every repeat's (`lockstep_ratios`); `lockstep_two_hop_ratio` the same
+with the separate router. The arms of a repeat (in process, one hop, two hops) run in that order in even
+repeats and the reverse in odd ones. `cpu_busy` is the busy fraction of each core (from /proc/stat, every
+process on the machine) over each arm's timed window, per repeat; `cpu_busy_median` its median per arm.
 
 With `--tls`: the cost of mutual TLS on every link instead. Each repeat runs the same fly session (one hop, the
 world the router) over plain TCP and over TLS with client certificates (`swarm launch --tls`), which one goes
 first alternating between repeats; `tls_steps_per_s` and `plain_steps_per_s` are the medians, `tls_ratio` the
-median of the repeats' paired ratios (TLS over plain; goal >= 0.9), `tls_ratios` each repeat's. The round trip of
-a frame is measured over both links too (`rtt_tls_p50_us` against `rtt_p50_us`).
+median of the repeats' paired ratios (TLS over plain; goal >= 0.9), `tls_ratios` each repeat's, `tls_ratio_min`
+and `_max` their spread, `cpu_busy` each session's cores as above. The round trip of a frame is measured over both
+links too (`rtt_tls_p50_us` against `rtt_p50_us`). Fewer than 5 repeats give a smoke figure (a note says so).
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from bench.cpu import MIN_REPEATS, CpuMeter, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
+
 RUN = "bench-rtt"
 FRAME_SHAPE = (84, 84, 3)
 
@@ -38,7 +44,8 @@ FRAME_SHAPE = (84, 84, 3)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario for the lockstep ratio (default: s1)")
     parser.add_argument("--steps", type=int, default=600, help="world steps per lockstep measurement")
-    parser.add_argument("--repeats", type=int, default=3, help="lockstep measurements; the median is reported")
+    parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
+                        help=f"lockstep measurements, arms alternated; the median is reported (default {MIN_REPEATS})")
     parser.add_argument("--pings", type=int, default=2000, help="round trips for each RTT figure")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-two-hop", action="store_true", help="measure the one-hop figures only")
@@ -51,41 +58,66 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> dict:
     if args.tls:
         return _tls_run(args)
+    if args.repeats < 1:
+        raise ValueError(f"--repeats {args.repeats} is out of range: at least 1")
+    if note := repeats_note(args.repeats):
+        print(note, file=sys.stderr, flush=True)
     hops = ("one", "two") if not args.no_two_hop else ("one",)
+    arms = ("single", *hops)
     with tempfile.TemporaryDirectory(prefix="swarm-bench-transport-") as tmp:
         root = Path(tmp)
         rtts = {hop: sorted(_round_trips(root / f"rtt-{hop}", args.pings, hop)) for hop in hops}
         policies = _policies(root / "policies", args.scenario, args.seed)
-        rates: dict[str, list[float]] = {"single": [], **{hop: [] for hop in hops}}
+        rates: dict[str, list[float]] = {arm: [] for arm in arms}
+        busy: dict[str, list[list[float] | None]] = {arm: [] for arm in arms}
         for repeat in range(args.repeats):
-            rates["single"].append(_in_process(args.scenario, policies, args.steps, args.seed))
-            for hop in hops:
-                rates[hop].append(_over_zenoh(root / f"launch{repeat}-{hop}", args.scenario, policies, args.steps,
-                                              args.seed, separate_router=hop == "two", workers=args.render_workers))
-            print(f"repeat {repeat}: " + ", ".join(f"{name} {values[-1]:.1f} steps/s" for name, values in
-                                                   rates.items()), file=sys.stderr, flush=True)
-    single = statistics.median(rates["single"])
-    one = statistics.median(rates["one"])
+            for arm in arm_order(arms, repeat):
+                if arm == "single":
+                    rate, cores = _in_process(args.scenario, policies, args.steps, args.seed)
+                else:
+                    rate, cores = _over_zenoh(root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps,
+                                              args.seed, separate_router=arm == "two", workers=args.render_workers)
+                rates[arm].append(rate)
+                busy[arm].append(cores)
+            print(f"repeat {repeat} ({'-'.join(arm_order(arms, repeat))}): "
+                  + ", ".join(f"{arm} {rates[arm][-1]:.1f} steps/s ({format_busy(busy[arm][-1])})" for arm in arms)
+                  + "; ratios " + ", ".join(f"{hop} hop {rates[hop][-1] / rates['single'][-1]:.3f}" for hop in hops),
+                  file=sys.stderr, flush=True)
+    ratios = {hop: paired(rates[hop], rates["single"]) for hop in hops}
+    for hop in hops:
+        print(f"lockstep ratio, {hop} hop: median {ratios[hop]['median']} (min {ratios[hop]['min']}, max "
+              f"{ratios[hop]['max']}, {args.repeats} repeats); {format_busy(median_busy(busy[hop]))}",
+              file=sys.stderr, flush=True)
     figures = {
         "rtt_p50_us": _percentile_us(rtts["one"], 0.5),
         "rtt_p99_us": _percentile_us(rtts["one"], 0.99),
         "rtt_samples": len(rtts["one"]),
-        "lockstep_steps_per_s": round(one, 1),
-        "in_process_steps_per_s": round(single, 1),
-        "lockstep_ratio": round(one / single, 3),
-        "lockstep_ratios": [round(a / b, 3) for a, b in zip(rates["one"], rates["single"], strict=True)],
+        "lockstep_steps_per_s": round(statistics.median(rates["one"]), 1),
+        "in_process_steps_per_s": round(statistics.median(rates["single"]), 1),
+        "lockstep_ratio": ratios["one"]["median"],
+        "lockstep_ratio_min": ratios["one"]["min"],
+        "lockstep_ratio_max": ratios["one"]["max"],
+        "lockstep_ratios": ratios["one"]["ratios"],
+        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in arms},
+        "cpu_busy": busy,
+        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in arms},
+        "order": [list(arm_order(arms, repeat)) for repeat in range(args.repeats)],
+        "repeats": args.repeats,
+        "steps": args.steps,
         "scenario": args.scenario,
         "render_workers": args.render_workers,
         "goal_rtt_p50_us": 200,
         "goal_lockstep_ratio": 1.2,
     }
     if "two" in rtts:
-        two = statistics.median(rates["two"])
         figures |= {
             "rtt_two_hop_p50_us": _percentile_us(rtts["two"], 0.5),
             "rtt_two_hop_p99_us": _percentile_us(rtts["two"], 0.99),
-            "lockstep_two_hop_steps_per_s": round(two, 1),
-            "lockstep_two_hop_ratio": round(two / single, 3),
+            "lockstep_two_hop_steps_per_s": round(statistics.median(rates["two"]), 1),
+            "lockstep_two_hop_ratio": ratios["two"]["median"],
+            "lockstep_two_hop_ratio_min": ratios["two"]["min"],
+            "lockstep_two_hop_ratio_max": ratios["two"]["max"],
+            "lockstep_two_hop_ratios": ratios["two"]["ratios"],
         }
     return figures
 
@@ -94,6 +126,8 @@ def _tls_run(args: argparse.Namespace) -> dict:
     """Steps/s and round trips over mutual TLS against plain TCP, in the same run, repeats paired."""
     if args.repeats < 1:
         raise ValueError(f"--repeats {args.repeats} is out of range: at least 1")
+    if note := repeats_note(args.repeats):
+        print(note, file=sys.stderr, flush=True)
     links = ("plain", "tls")
     with tempfile.TemporaryDirectory(prefix="swarm-bench-tls-") as tmp:
         root = Path(tmp)
@@ -101,21 +135,31 @@ def _tls_run(args: argparse.Namespace) -> dict:
                 for link in links} if args.pings > 0 else {}
         policies = _policies(root / "policies", args.scenario, args.seed)
         rates: dict[str, list[float]] = {link: [] for link in links}
+        busy: dict[str, list[list[float] | None]] = {link: [] for link in links}
         for repeat in range(args.repeats):
-            for link in links if repeat % 2 == 0 else links[::-1]:
-                rates[link].append(_over_zenoh(root / f"launch{repeat}-{link}", args.scenario, policies, args.steps,
-                                               args.seed, separate_router=False, workers=args.render_workers,
-                                               tls=link == "tls"))
-            print(f"repeat {repeat}: plain {rates['plain'][-1]:.1f} steps/s, tls {rates['tls'][-1]:.1f} steps/s, "
+            for link in arm_order(links, repeat):
+                rate, cores = _over_zenoh(root / f"launch{repeat}-{link}", args.scenario, policies, args.steps,
+                                          args.seed, separate_router=False, workers=args.render_workers,
+                                          tls=link == "tls")
+                rates[link].append(rate)
+                busy[link].append(cores)
+            print(f"repeat {repeat}: plain {rates['plain'][-1]:.1f} steps/s ({format_busy(busy['plain'][-1])}), "
+                  f"tls {rates['tls'][-1]:.1f} steps/s ({format_busy(busy['tls'][-1])}), "
                   f"ratio {rates['tls'][-1] / rates['plain'][-1]:.3f}", file=sys.stderr, flush=True)
-    ratios = [tls / plain for tls, plain in zip(rates["tls"], rates["plain"], strict=True)]
+    ratios = paired(rates["tls"], rates["plain"])
+    print(f"tls/plain: median {ratios['median']} (min {ratios['min']}, max {ratios['max']}, {args.repeats} repeats); "
+          f"tls {format_busy(median_busy(busy['tls']))}", file=sys.stderr, flush=True)
     figures = {
         "tls_steps_per_s": round(statistics.median(rates["tls"]), 1),
         "plain_steps_per_s": round(statistics.median(rates["plain"]), 1),
-        "tls_ratio": round(statistics.median(ratios), 3),
-        "tls_ratios": [round(r, 3) for r in ratios],
+        "tls_ratio": ratios["median"],
+        "tls_ratio_min": ratios["min"],
+        "tls_ratio_max": ratios["max"],
+        "tls_ratios": ratios["ratios"],
         "tls_rates": [round(r, 1) for r in rates["tls"]],
         "plain_rates": [round(r, 1) for r in rates["plain"]],
+        "cpu_busy": busy,
+        "cpu_busy_median": {link: median_busy(busy[link]) for link in links},
         "repeats": args.repeats,
         "steps": args.steps,
         "scenario": args.scenario,
@@ -215,7 +259,8 @@ def _policies(folder: Path, scenario: str, seed: int) -> Path:
     return folder
 
 
-def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
+def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> tuple[float, list[float] | None]:
+    """Steps/s of the scenario with the policies in this process, and the cores' busy fractions meanwhile."""
     from agents.agent import load_greedy_policy
     from training.runtime import configure_torch
     from world import episode_seed, make_env
@@ -226,6 +271,8 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
     try:
         episode = 0
         observations, _ = env.reset(seed=episode_seed(seed, episode))
+        meter = CpuMeter()
+        meter.start()
         start = time.perf_counter()
         for _ in range(steps):
             actions = {a: acts[int(a.split("_")[1])](observations[a]) for a in env.agents}
@@ -233,13 +280,17 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
             if not env.agents:
                 episode += 1
                 observations, _ = env.reset(seed=episode_seed(seed, episode))
-        return steps / (time.perf_counter() - start)
+        rate = steps / (time.perf_counter() - start)
+        return rate, meter.stop()
     finally:
         env.close()
 
 
 def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
-                workers: int | None = None, tls: bool = False) -> float:
+                workers: int | None = None, tls: bool = False) -> tuple[float, list[float] | None]:
+    """Steps/s of a fly session (from the world's own summary), and the cores' busy fractions while it stepped
+    (between the first and the last of its status messages that report steps)."""
+    from bench.session import follow
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
@@ -247,10 +298,11 @@ def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: i
     cfg = LaunchConfig(scenario=scenario, agents=load_scenario(scenario).n_uavs, mode="fly", steps=steps, seed=seed,
                        run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False,
                        router=separate_router, tls=tls, **extra)
-    Launcher(cfg, say=lambda line: None, progress=False).run()
+    meter = WindowMeter()
+    follow(Launcher(cfg, say=lambda line: None, progress=False), folder, meter)
     text = (folder / "logs" / "world.log").read_text()
     found = re.findall(r"world: (\d+) steps, .* ([\d.]+) s$", text, flags=re.MULTILINE)
     if not found:
         raise RuntimeError(f"the world printed no summary: see {folder / 'logs' / 'world.log'}")
     total, elapsed = found[-1]
-    return int(total) / float(elapsed)
+    return int(total) / float(elapsed), meter.cores

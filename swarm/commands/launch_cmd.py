@@ -52,6 +52,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--update-lag", type=int, default=None, metavar="K",
                         help="train mode: pipelined learners, each updating on its own thread while the world "
                         "steps, an update's weights acting K steps later (deterministic); default 0: inline")
+    parser.add_argument("--update-priority", choices=("normal", "low", "idle"), default=None,
+                        help="train mode: pipelined learners' update threads: normal (default), low (nice +10) or "
+                        "idle (SCHED_IDLE); the run is the same at any priority")
+    parser.add_argument("--update-stagger", action="store_true",
+                        help="train mode: learner i updates at the steps t where t + i is a multiple of "
+                        "train_every (changes the run, as swarm train --update-stagger does)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run", default="swarm", help="run name: key prefix")
     parser.add_argument("--out", type=Path, default=None,
@@ -164,7 +170,10 @@ def _launch(args: argparse.Namespace) -> int:
         target_sysid=target_sysid,
         overwrite=args.overwrite,
         latest=latest,
-        train_overrides={} if args.update_lag is None else {"update_lag": args.update_lag},
+        train_overrides={key: value for key, value in (("update_lag", args.update_lag),
+                                                       ("update_priority", args.update_priority),
+                                                       ("update_stagger", args.update_stagger or None))
+                         if value is not None},
     )
     launcher = Launcher(cfg, say=tqdm.write)
     install_stop_handlers(launcher.stop)

@@ -34,6 +34,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="pipelined learners: each updates on its own thread while the world steps in a child "
                        "process, an update's weights acting K steps later than inline (deterministic); "
                        "default 0: updates inline, the paper's schedule")
+    train.add_argument("--update-priority", choices=("normal", "low", "idle"),
+                       help="pipelined learners' update threads: normal (default), low (nice +10) or idle "
+                       "(SCHED_IDLE); the run is the same at any priority")
+    train.add_argument("--update-stagger", action="store_const", const=True,
+                       help="learner i updates at the steps t where t + i is a multiple of train_every (changes "
+                       "the run; default: every learner at the same steps)")
     train.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in this folder")
     tune = train.add_argument_group(
         "fine-tuning", "start from trained or distilled networks and learn on from the scenario's reward (the "
@@ -256,6 +262,8 @@ def _train(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "log_every": args.log_every,
         "update_lag": args.update_lag,
+        "update_priority": args.update_priority,
+        "update_stagger": args.update_stagger,
         "init_from": None if args.init_from is None else str(args.init_from),
         "epsilon_start": args.epsilon_start,
         "prior_weight": args.prior_weight,
