@@ -22,8 +22,8 @@
   first in the next pair, and so on); ``update_ratio`` is the median over repeats of lz4 / raw (goal
   >= 0.95), with its spread (min, max) and every repeat's ratio, ``sample_ms_*`` the median time of the
   sampling alone (frames decompressed included), and ``cpu_busy`` the busy fraction of each core (from
-  /proc/stat) while timing. The two learners start alike and draw the same batches, so their losses
-  must be equal: checked (``same_losses``).
+  /proc/stat, ``bench.cpu``) while timing, also per repeat (``cpu_busy_per_repeat``). The two learners
+  start alike and draw the same batches, so their losses must be equal: checked (``same_losses``).
 - ``train_steps_per_s``: environment steps per second of in-process C51-Duel-IP training on ``--scenario``
   with the ``cpu`` preset, measured over ``--train-steps`` steps once learning has started; learning starts
   at ``--learning-starts`` steps (not 2,000) so that the window is reached quickly, with updates on.
@@ -39,8 +39,8 @@ import argparse
 import statistics
 import tempfile
 import time
-from pathlib import Path
 
+from bench.cpu import CpuMeter, format_busy
 from training.config import TrainConfig
 
 FRAME_BYTES = 84 * 84 * 3
@@ -242,22 +242,6 @@ def _fill(replay, frames, rng) -> None:
             replay.begin_episode(0)
 
 
-def _cpu_times() -> list[tuple[int, int]]:
-    """(busy, total) jiffies of each core, from /proc/stat (empty where there is none)."""
-    try:
-        lines = Path("/proc/stat").read_text().splitlines()
-    except OSError:
-        return []
-    cores = []
-    for line in lines:
-        name, *fields = line.split()
-        if name.startswith("cpu") and name != "cpu":
-            values = [int(v) for v in fields]
-            idle = values[3] + (values[4] if len(values) > 4 else 0)
-            cores.append((sum(values) - idle, sum(values)))
-    return cores
-
-
 def _heap_in_use() -> int | None:
     """Bytes malloc has handed out and not taken back (glibc's mallinfo2, all arenas), or None."""
     import ctypes
@@ -274,10 +258,6 @@ def _heap_in_use() -> int | None:
     mallinfo2.restype = MallInfo2
     info = mallinfo2()
     return info.uordblks + info.hblkhd
-
-
-def _busy(before: list[tuple[int, int]], after: list[tuple[int, int]]) -> list[float]:
-    return [round((b1 - b0) / max(1, t1 - t0), 3) for (b0, t0), (b1, t1) in zip(before, after, strict=False)]
 
 
 def _store_comparison(args: argparse.Namespace) -> dict:
@@ -335,8 +315,12 @@ def _store_comparison(args: argparse.Namespace) -> dict:
             timed(store)
     rates: dict[str, list[float]] = {store: [] for store in arms}
     ratios: list[float] = []
-    cpu_before = _cpu_times()
+    per_repeat: list[list[float] | None] = []
+    whole = CpuMeter()
+    whole.start()
     for repeat in range(args.store_repeats):
+        meter = CpuMeter()
+        meter.start()
         # Update by update, the stores take turns (which goes first alternates), so that the machine's load
         # drifts alike under both.
         order = ("raw", "lz4") if repeat % 2 == 0 else ("lz4", "raw")
@@ -347,12 +331,13 @@ def _store_comparison(args: argparse.Namespace) -> dict:
         for store in arms:
             rates[store].append(args.store_updates / seconds[store])
         ratios.append(rates["lz4"][-1] / rates["raw"][-1])
+        per_repeat.append(meter.stop())
         print(
             f"repeat {repeat} ({order[0]} first): raw {rates['raw'][-1]:.1f}, lz4 {rates['lz4'][-1]:.1f} "
-            f"updates/s, ratio {ratios[-1]:.3f}",
+            f"updates/s, ratio {ratios[-1]:.3f}, {format_busy(per_repeat[-1])}",
             flush=True,
         )
-    cpu_busy = _busy(cpu_before, _cpu_times())
+    cpu_busy = whole.stop()
     same = losses["raw"] == losses["lz4"]
     if not same:
         raise RuntimeError("the lz4 and raw stores gave different losses: their batches differ")
@@ -368,6 +353,7 @@ def _store_comparison(args: argparse.Namespace) -> dict:
         "sample_ms_lz4": round(statistics.median(sampling["lz4"]) * 1e3, 3),
         "store_repeats": args.store_repeats,
         "cpu_busy": cpu_busy,
+        "cpu_busy_per_repeat": per_repeat,
         "same_losses": same,
     }
     print(

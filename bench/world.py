@@ -3,8 +3,12 @@
 `frames_per_s` counts frames of whole world steps (motion, collisions, reward and rendering). The
 baseline renders the same city from the same camera poses with PyBullet's camera call at its defaults
 (shadows and segmentation mask on), in the same run; `render_only_frames_per_s` renders those poses
-with the world's own camera call. Figures are medians over repeats. `reset_ms` is the median time of a
-reset with a new episode seed, which with a city pool (`--scenario s1-wide-fresh`) includes a change of city.
+with the world's own camera call. Figures are medians over repeats; `ratio_to_baseline` is the median of the
+repeats' paired ratios (each repeat's frames/s over its own baseline, rendered right after it from its poses),
+with its spread (`ratio_to_baseline_min`, `_max`). `cpu_busy` is the busy fraction of each core (from
+/proc/stat, every process on the machine) while each repeat stepped the world, printed beside its figures.
+`reset_ms` is the median time of a reset with a new episode seed, which with a city pool
+(`--scenario s1-wide-fresh`) includes a change of city.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import argparse
 import resource
 import statistics
 import time
+
+from bench.cpu import CpuMeter, format_busy, median_busy, paired
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,12 +48,15 @@ def run(args: argparse.Namespace) -> dict:
     if other is not None:
         other.reset(seed=args.seed)
     frames_per_s, steps_per_s, baseline, render_only, other_fps = [], [], [], [], []
+    busy: list[list[float] | None] = []
     try:
         for repeat in range(args.repeats):
             if other is not None and repeat % 2 == 0:
                 other_fps.append(_frames_per_s(other, other_rng, args.steps))
             poses = []
             frames = 0
+            meter = CpuMeter()
+            meter.start()
             start = time.perf_counter()
             for _ in range(args.steps):
                 if not env.agents:
@@ -57,6 +66,7 @@ def run(args: argparse.Namespace) -> dict:
                 frames += len(observations)
                 poses.extend(env.positions[int(a.split("_")[1])].copy() for a in observations)
             elapsed = time.perf_counter() - start
+            busy.append(meter.stop())
             frames_per_s.append(frames / elapsed)
             steps_per_s.append(args.steps / elapsed)
 
@@ -82,8 +92,9 @@ def run(args: argparse.Namespace) -> dict:
                 other_fps.append(_frames_per_s(other, other_rng, args.steps))
             print(
                 f"repeat: {frames_per_s[-1]:.0f} frames/s, {steps_per_s[-1]:.0f} steps/s, "
-                f"baseline {baseline[-1]:.0f} frames/s"
-                + (f", {args.compare} {other_fps[-1]:.0f} frames/s" if other is not None else ""),
+                f"baseline {baseline[-1]:.0f} frames/s, ratio {frames_per_s[-1] / baseline[-1]:.2f}"
+                + (f", {args.compare} {other_fps[-1]:.0f} frames/s" if other is not None else "")
+                + f"; {format_busy(busy[-1])}",
                 flush=True,
             )
         reset_ms = []
@@ -98,12 +109,13 @@ def run(args: argparse.Namespace) -> dict:
     fps = statistics.median(frames_per_s)
     compared = None
     if other is not None:
-        ratios = [a / b for a, b in zip(frames_per_s, other_fps, strict=True)]
+        pairs = paired(frames_per_s, other_fps)
         compared = {"scenario": args.compare, "buildings": other.city.n_buildings,
                     "frames_per_s": round(statistics.median(other_fps), 1),
-                    "ratio_median_of_pairs": round(statistics.median(ratios), 3),
-                    "ratios": [round(r, 3) for r in ratios]}
+                    "ratio_median_of_pairs": pairs["median"], "ratio_min": pairs["min"], "ratio_max": pairs["max"],
+                    "ratios": pairs["ratios"]}
     base = statistics.median(baseline)
+    to_baseline = paired(frames_per_s, baseline, digits=2)
     return {
         "scenario": args.scenario,
         "uavs": env.config.n_uavs,
@@ -113,7 +125,11 @@ def run(args: argparse.Namespace) -> dict:
         "steps_per_s": round(statistics.median(steps_per_s), 1),
         "render_only_frames_per_s": round(statistics.median(render_only), 1),
         "baseline_frames_per_s": round(base, 1),
-        "ratio_to_baseline": round(fps / base, 2),
+        "ratio_to_baseline": to_baseline["median"],
+        "ratio_to_baseline_min": to_baseline["min"],
+        "ratio_to_baseline_max": to_baseline["max"],
+        "cpu_busy": busy,
+        "cpu_busy_median": median_busy(busy),
         "reset_ms": round(statistics.median(reset_ms), 2) if reset_ms else None,
         "city_pool": env.config.city_seeds or None,
         "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),

@@ -69,6 +69,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench.cpu import CpuTimes, busy_total, read_cpu
+
 COMMANDS = ("train", "distill", "launch", "eval")
 SPEC_KEYS = {"command", "out", "cpus", "base", "grid", "eval", "description", "seed_key"}
 MANAGED = {
@@ -652,26 +654,17 @@ def run_sweep(spec: Spec, *, address: str | None = None, cpus: int | None = None
         (spec.out / LOCK_FILE).unlink(missing_ok=True)
 
 
-def _cpu_ticks() -> tuple[float, list[int]] | None:
-    """The time and /proc/stat's CPU counters (user nice system idle iowait irq softirq steal), or None."""
-    try:
-        with open("/proc/stat") as stream:
-            fields = stream.readline().split()
-    except OSError:
-        return None
-    return time.monotonic(), [int(v) for v in fields[1:9]]
+def _cpu_ticks() -> tuple[float, CpuTimes | None]:
+    """The time and /proc/stat's counters (``bench.cpu.read_cpu``; None where there is none)."""
+    return time.monotonic(), read_cpu()
 
 
-def _busy(before: tuple[float, list[int]] | None, after: tuple[float, list[int]] | None) -> dict[str, Any] | None:
-    """The share of the cores' time that was not idle between two ``_cpu_ticks``."""
-    if before is None or after is None:
+def _busy(before: tuple[float, CpuTimes | None], after: tuple[float, CpuTimes | None]) -> dict[str, Any] | None:
+    """The share of the cores' time that was not idle between two ``_cpu_ticks``, or None."""
+    share = busy_total(before[1], after[1])
+    if share is None:
         return None
-    delta = [b - a for a, b in zip(before[1], after[1], strict=True)]
-    total = sum(delta)
-    if total <= 0:
-        return None
-    idle = delta[3] + delta[4]
-    return {"share": (total - idle) / total, "wall_s": after[0] - before[0], "cores": os.cpu_count()}
+    return {"share": share, "wall_s": after[0] - before[0], "cores": os.cpu_count()}
 
 
 def _lock(folder: Path) -> None:
