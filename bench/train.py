@@ -11,7 +11,9 @@ soon), over ``--steps`` world steps once learning has started:
   and one agent process per UAV over Zenoh; its rate is read from the world's status messages.
 
 ``--update-priority`` and ``--update-stagger`` set the pipelined and distributed learners' ``update_priority`` and
-``update_stagger`` (the serial arm keeps the defaults: it is the baseline).
+``update_stagger`` (the serial arm keeps the defaults: it is the baseline). Several priorities
+(``--update-priority normal,low``) give a pipelined and a distributed arm each, ``<kind>_<priority>``, all
+run in every repeat, so that the priorities are compared within the same repeats.
 
 The arms run in the order serial, pipelined, distributed in even repeats and the reverse in odd ones
 (``bench.cpu.arm_order``), so that none always goes first. Reported: the median steps/s of each; the median
@@ -35,7 +37,7 @@ from typing import Any
 from bench.cpu import MIN_REPEATS, CpuMeter, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
 from training.config import UPDATE_PRIORITIES
 
-ARMS = ("serial", "pipelined", "distributed")
+KINDS = ("pipelined", "distributed")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,8 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=1500, help="world steps timed once learning has started")
     parser.add_argument("--learning-starts", type=int, default=400, help="steps before the first update")
     parser.add_argument("--update-lag", type=int, default=2, help="steps an update's weights act later, pipelined")
-    parser.add_argument("--update-priority", choices=UPDATE_PRIORITIES, default="normal",
-                        help="the pipelined and distributed learners' update threads (default: normal)")
+    parser.add_argument("--update-priority", type=_priorities, default=("normal",), metavar="P[,P...]",
+                        help="the pipelined and distributed learners' update threads: normal, low or idle "
+                        "(default: normal); several, comma-separated: a pipelined and a distributed arm each, "
+                        "named <kind>_<priority>, all in every repeat")
     parser.add_argument("--update-stagger", action="store_true",
                         help="the pipelined and distributed learners update at staggered steps (update_stagger)")
     parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
@@ -52,46 +56,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
 
 
+def _priorities(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    bad = [name for name in names if name not in UPDATE_PRIORITIES]
+    if not names or bad or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"{text!r}: give one or more of {', '.join(UPDATE_PRIORITIES)}, "
+                                         "comma-separated, each once")
+    return names
+
+
+def arms_of(priorities: tuple[str, ...]) -> dict[str, tuple[str, str | None]]:
+    """Each arm's name and (kind, update priority): serial, then a pipelined and a distributed arm per priority
+    (named ``pipelined`` and ``distributed`` where there is one priority, ``<kind>_<priority>`` otherwise)."""
+    arms: dict[str, tuple[str, str | None]] = {"serial": ("serial", None)}
+    for priority in priorities:
+        for kind in KINDS:
+            arms[kind if len(priorities) == 1 else f"{kind}_{priority}"] = (kind, priority)
+    return arms
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.steps < 100 or args.repeats < 1 or args.learning_starts < 0 or args.update_lag < 1:
         raise ValueError("--steps must be >= 100, --repeats >= 1, --learning-starts >= 0 and --update-lag >= 1")
     if note := repeats_note(args.repeats):
         print(note, file=sys.stderr, flush=True)
-    rates: dict[str, list[float]] = {arm: [] for arm in ARMS}
-    busy: dict[str, list[list[float] | None]] = {arm: [] for arm in ARMS}
+    arms = arms_of(args.update_priority)
+    names = tuple(arms)
+    rates: dict[str, list[float]] = {arm: [] for arm in names}
+    busy: dict[str, list[list[float] | None]] = {arm: [] for arm in names}
     with tempfile.TemporaryDirectory(prefix="swarm-bench-train-") as tmp:
         for repeat in range(args.repeats):
             folder = Path(tmp) / f"repeat{repeat}"
-            for arm in arm_order(ARMS, repeat):
-                if arm == "distributed":
-                    rate, cores = _distributed(args, folder / arm)
+            for arm in arm_order(names, repeat):
+                kind, priority = arms[arm]
+                if kind == "distributed":
+                    rate, cores = _distributed(args, priority, folder / arm)
                 else:
-                    rate, cores = _in_process(args, 0 if arm == "serial" else args.update_lag, folder / arm)
+                    rate, cores = _in_process(args, priority, folder / arm)
                 rates[arm].append(rate)
                 busy[arm].append(cores)
-            print(f"repeat {repeat} ({'-'.join(arm_order(ARMS, repeat))}): "
-                  + ", ".join(f"{arm} {rates[arm][-1]:.1f} steps/s ({format_busy(busy[arm][-1])})" for arm in ARMS)
+            print(f"repeat {repeat} ({'-'.join(arm_order(names, repeat))}): "
+                  + ", ".join(f"{arm} {rates[arm][-1]:.1f} steps/s ({format_busy(busy[arm][-1])})" for arm in names)
                   + "; ratios " + ", ".join(f"{arm} {rates[arm][-1] / rates['serial'][-1]:.3f}"
-                                            for arm in ARMS[1:]),
+                                            for arm in names[1:]),
                   file=sys.stderr, flush=True)
-    ratios = {arm: paired(rates[arm], rates["serial"]) for arm in ARMS[1:]}
-    for arm in ARMS[1:]:
+    ratios = {arm: paired(rates[arm], rates["serial"]) for arm in names[1:]}
+    for arm in names[1:]:
         print(f"{arm}/serial: median {ratios[arm]['median']} (min {ratios[arm]['min']}, max {ratios[arm]['max']}, "
               f"{args.repeats} repeats); {arm} {format_busy(median_busy(busy[arm]))}", file=sys.stderr, flush=True)
     return {
-        **{f"{arm}_steps_per_s": round(statistics.median(rates[arm]), 1) for arm in ARMS},
-        **{f"{arm}_ratio": ratios[arm]["median"] for arm in ARMS[1:]},
-        **{f"{arm}_ratio_min": ratios[arm]["min"] for arm in ARMS[1:]},
-        **{f"{arm}_ratio_max": ratios[arm]["max"] for arm in ARMS[1:]},
-        **{f"{arm}_ratios": ratios[arm]["ratios"] for arm in ARMS[1:]},
-        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in ARMS},
+        **{f"{arm}_steps_per_s": round(statistics.median(rates[arm]), 1) for arm in names},
+        **{f"{arm}_ratio": ratios[arm]["median"] for arm in names[1:]},
+        **{f"{arm}_ratio_min": ratios[arm]["min"] for arm in names[1:]},
+        **{f"{arm}_ratio_max": ratios[arm]["max"] for arm in names[1:]},
+        **{f"{arm}_ratios": ratios[arm]["ratios"] for arm in names[1:]},
+        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in names},
         "cpu_busy": busy,
-        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in ARMS},
-        "order": [list(arm_order(ARMS, repeat)) for repeat in range(args.repeats)],
+        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in names},
+        "order": [list(arm_order(names, repeat)) for repeat in range(args.repeats)],
         "scenario": args.scenario,
         "steps": args.steps,
         "update_lag": args.update_lag,
-        "update_priority": args.update_priority,
+        "update_priority": args.update_priority[0] if len(args.update_priority) == 1 else list(args.update_priority),
         "update_stagger": args.update_stagger,
         "repeats": args.repeats,
         "goal_pipelined_ratio": 1.5,
@@ -100,18 +126,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _overrides(args: argparse.Namespace, lag: int) -> dict[str, Any]:
-    tuned = {"update_priority": args.update_priority, "update_stagger": args.update_stagger} if lag else {}
-    return {"learning_starts": args.learning_starts, "log_every": 10**6, "update_lag": lag, **tuned}
+def _overrides(args: argparse.Namespace, priority: str | None) -> dict[str, Any]:
+    """The learners' settings: serial (``priority`` None) inline with the defaults, else pipelined as asked."""
+    if priority is None:
+        return {"learning_starts": args.learning_starts, "log_every": 10**6, "update_lag": 0}
+    return {"learning_starts": args.learning_starts, "log_every": 10**6, "update_lag": args.update_lag,
+            "update_priority": priority, "update_stagger": args.update_stagger}
 
 
-def _in_process(args: argparse.Namespace, lag: int, run_dir: Path) -> tuple[float, list[float] | None]:
+def _in_process(args: argparse.Namespace, priority: str | None, run_dir: Path) -> tuple[float, list[float] | None]:
     """Steps/s of the in-process trainer over the timed window, and the cores' busy fractions over it."""
     from training.config import make_config
     from training.trainer import Trainer
 
     config = make_config("c51-duel", "cpu", scenario=args.scenario, seed=args.seed,
-                         steps=args.learning_starts + args.steps + 1, **_overrides(args, lag))
+                         steps=args.learning_starts + args.steps + 1, **_overrides(args, priority))
     trainer = Trainer(config, run_dir)
     meter = CpuMeter()
     try:
@@ -127,7 +156,7 @@ def _in_process(args: argparse.Namespace, lag: int, run_dir: Path) -> tuple[floa
         trainer.close()
 
 
-def _distributed(args: argparse.Namespace, out: Path) -> tuple[float, list[float] | None]:
+def _distributed(args: argparse.Namespace, priority: str, out: Path) -> tuple[float, list[float] | None]:
     """Steps/s of the launch after learning began (from the world's statuses), and the cores' busy fractions
     between the first and the last of those statuses."""
     from bench.session import follow, steps_per_s
@@ -137,7 +166,7 @@ def _distributed(args: argparse.Namespace, out: Path) -> tuple[float, list[float
     steps = args.learning_starts + args.steps
     cfg = LaunchConfig(scenario=args.scenario, agents=load_scenario(args.scenario).n_uavs, mode="train", steps=steps,
                        seed=args.seed, run="bench-train", out=out, restart_agents=False,
-                       train_overrides=_overrides(args, args.update_lag))
+                       train_overrides=_overrides(args, priority))
     meter = WindowMeter()
     _, samples = follow(Launcher(cfg, say=lambda line: None, progress=False), out, meter,
                         min_steps=max(1, args.learning_starts), poll_s=0.01)
