@@ -17,8 +17,9 @@ of the online network published after each update: the action of world step s us
 last update of tick s - update_lag or earlier, and waits for that update if it is still running. Which
 weights act at which step is thus fixed by the steps, not by the timing, so neither the update thread's
 scheduling priority (``update_priority``) nor when the caller runs the updates due changes the run. An agent
-process asks ``UavStream.step`` to leave them (``defer_updates``) and runs them with ``Learner.run_due`` once
-its action is published: the replay is then sampled off the path from frame to action, in the same order.
+process (and the pipelined trainer) asks ``UavStream.step`` to leave them (``defer_updates``) and runs them with
+``Learner.run_due`` once its action is published: the replay is then sampled off the path from frame to
+action, in the same order.
 
 Staggered updates (``update_stagger``): learner i updates at the steps t where t + i is a multiple of
 ``train_every`` (``update_offset``), so that the learners of an IP run do not all update at the same steps.

@@ -163,11 +163,17 @@ class Trainer:
         return {"step": self.step, "episode": self.episode, **self._bar_figures()}
 
     def act_and_step(self) -> bool:
-        """Feed every UAV's observation to its stream and step the world; False if an episode began instead."""
+        """Feed every UAV's observation to its stream and step the world; False if an episode began instead.
+
+        Pipelined, the updates due after the actions (their replay samples) are started once the world has
+        the actions, while it renders the next frames (``UavStream.step``'s ``defer_updates``): the same draws
+        in the same order as inline.
+        """
         actions = {}
+        defer = self.config.update_lag > 0
         for agent in self.agents:
             if agent in self.feed:
-                action = self.streams[agent].step(*self.feed[agent], env_step=self.step)
+                action = self.streams[agent].step(*self.feed[agent], env_step=self.step, defer_updates=defer)
                 if action is not None:
                     actions[agent] = action
         if not actions:
@@ -175,6 +181,8 @@ class Trainer:
             self._begin_episode()
             return False
         self._step_world(actions, count=True)
+        for learner in self.learners:
+            learner.run_due()
         self.step += 1
         return True
 
