@@ -39,7 +39,7 @@ import numpy as np
 
 from training.checkpoint import atomic_write, load_learner, save_learner
 from training.config import TrainConfig
-from training.learner import Learner, UavStream
+from training.learner import Learner, UavStream, update_offset
 from training.metrics import EpisodeTally, Window, append_row, truncate_after, write_header
 from training.runtime import configure_torch
 from training.stopping import StopOnSignal
@@ -58,9 +58,10 @@ Feed = Mapping[str, tuple[np.ndarray, float, bool, bool, bool]]
 
 
 def build_learners(config: TrainConfig, num_uavs: int) -> list[Learner]:
-    """IP: one learner per UAV, learner i seeded ``seed + i``. SP: one learner with a stream per UAV."""
+    """IP: one learner per UAV, learner i seeded ``seed + i`` (its updates offset by ``update_offset``). SP: one
+    learner with a stream per UAV."""
     if config.policy == "ip":
-        return [Learner(config, config.seed + i) for i in range(num_uavs)]
+        return [Learner(config, config.seed + i, offset=update_offset(config, i)) for i in range(num_uavs)]
     return [Learner(config, config.seed, num_streams=num_uavs)]
 
 
@@ -162,11 +163,17 @@ class Trainer:
         return {"step": self.step, "episode": self.episode, **self._bar_figures()}
 
     def act_and_step(self) -> bool:
-        """Feed every UAV's observation to its stream and step the world; False if an episode began instead."""
+        """Feed every UAV's observation to its stream and step the world; False if an episode began instead.
+
+        Pipelined, the updates due after the actions (their replay samples) are started once the world has
+        the actions, while it renders the next frames (``UavStream.step``'s ``defer_updates``): the same draws
+        in the same order as inline.
+        """
         actions = {}
+        defer = self.config.update_lag > 0
         for agent in self.agents:
             if agent in self.feed:
-                action = self.streams[agent].step(*self.feed[agent], env_step=self.step)
+                action = self.streams[agent].step(*self.feed[agent], env_step=self.step, defer_updates=defer)
                 if action is not None:
                     actions[agent] = action
         if not actions:
@@ -174,6 +181,8 @@ class Trainer:
             self._begin_episode()
             return False
         self._step_world(actions, count=True)
+        for learner in self.learners:
+            learner.run_due()
         self.step += 1
         return True
 
