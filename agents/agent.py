@@ -9,9 +9,11 @@ by the intake. A frame that does not follow the last one handled (a step was los
 re-sent to this agent after it rejoined, is a resume, not a transition: the pending action's outcome is
 unknown, so the chain ends there (``UavStream.cut``) and a new one starts, within the episode; and when the
 re-sent frame is the one the pending action was taken from (the agent restarted from a checkpoint taken at
-that step), that action is sent again and nothing is stored. The frame an agent restarted from a
-checkpoint last acted on is the origin of its replay's pending slot. The learner stores
-the action the world says it applied (hover for an action that came too late), not the one it chose.
+that step), that action is sent again and nothing is stored. A world restarted from its checkpoint (a new
+world stream, the same episodes and steps) re-sends the step it resumed at: the frame of the pending action is
+answered with that action again, and the step after the last one handled is a transition like any other. The
+frame an agent restarted from a checkpoint last acted on is the origin of its replay's pending slot. The learner
+stores the action the world says it applied (hover for an action that came too late), not the one it chose.
 Checkpoints are taken after the action has gone out and written on a thread of their own.
 
 The shared-policy baseline (``central``) is the one exception: one process, role ``central``, reads
@@ -181,6 +183,13 @@ class Policy:
         last, self._last_key[slot] = self._last_key[slot], key
         if last is None and pending is not None and pending[0][0] >= 0:
             last = pending[0]  # restarted from a checkpoint: the frame its last action was taken from
+        if resent and key is not None and last is not None and key[0] != last[0]:
+            # A restarted world (a new stream) that resumed from its checkpoint: the same episodes and steps.
+            if pending is not None and key[1:] == tuple(pending[0][1:]):
+                self.resumes += 1
+                return pending[1]  # the frame of the pending action: the same action again, nothing stored
+            if stream.in_episode and key[1] == last[1] and key[2] == last[2] + 1:
+                resent, last = False, (key[0], *last[1:])  # the step after the last one handled: it follows
         if resent and pending is not None and key == pending[0]:
             # The frame of the pending action again (this agent restarted before the world stepped): the same
             # action goes out again, and nothing is stored twice.

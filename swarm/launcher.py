@@ -4,8 +4,15 @@ By default the world process is the run's Zenoh router (one hop: each frame goes
 to its agent; every other process connects to the world as an authenticated client under the run's access
 control); with ``router=True`` a separate `swarm router` process sits between them all (two hops). The
 launcher shows one progress line fed by the world's status (it listens as the read-only recorder
-role), restarts an agent that dies (it resumes from its own checkpoint and rejoins), and stops every
-process it started, by PID, at the end of the run or on Ctrl-C.
+role), restarts an agent that dies (it resumes from its own checkpoint and rejoins), restarts a world that
+dies (up to ``world_restarts`` times: it resumes from its own checkpoint, `world.server.WorldJournal`), and
+stops every process it started, by PID, at the end of the run or on Ctrl-C.
+
+A world restart with one hop: the world is the router, so its death takes every client's router with it. The
+new world listens again on the same endpoint, with the same credentials and access control (they are in the
+run folder), and every client's Zenoh session reconnects to it on its own (Zenoh retries a client's configured
+endpoints), declaring its subscriptions and presence tokens again: the world sees the agents present and sends
+each the frame of the step it resumed at. With ``router=True`` only the world's own link goes and comes back.
 """
 
 from __future__ import annotations
@@ -89,6 +96,11 @@ class LaunchConfig:
     """Agent checkpoints, in transitions."""
     restart_agents: bool = True
     """Restart an agent that dies, from its last checkpoint."""
+    world_restarts: int = 3
+    """Times a world that dies is restarted within the session, from its checkpoint (OUT/world/state.jsonl):
+    in train mode at the step it died at (the agents re-synchronise, no step stored twice or lost), in fly mode
+    at the next episode (a world_restart event in the recording marks the gap). 0: the session ends with its
+    world. HITL sessions do not restart their world (the vehicles are in the air)."""
     train_overrides: dict[str, Any] = field(default_factory=dict)
     """Learner config fields to change from the preset."""
     trace: Path | None = None
@@ -121,6 +133,7 @@ class LaunchConfig:
         _check_int("port", self.port, 1, 65535, optional=True)
         _check_int("checkpoint_every", self.checkpoint_every, 1)
         _check_int("render_workers", self.render_workers, 0, 16)
+        _check_int("world_restarts", self.world_restarts, 0, 1000)
         _check_float("lockstep_timeout_s", self.lockstep_timeout_s)
         _check_float("world_timeout_s", self.world_timeout_s)
         _check_float("rate_hz", self.rate_hz, optional=True)
@@ -231,6 +244,9 @@ class Launcher:
         self.status: dict[str, Any] = {}
         self.episodes: list[dict[str, Any]] = []
         self.restarts = 0
+        self.world_restarts = 0
+        self.world_state = self.out / "world" / "state.jsonl"
+        """The world's checkpoint, which a restarted world resumes from."""
         self.recorder_exit: int | None = None
         """The recorder's exit status if it exited before the end of the session."""
         self.vehicles_at_end: dict[str, str] = {}
@@ -424,6 +440,8 @@ class Launcher:
             args += ["--trace", str(cfg.trace)]
         if cfg.hitl:
             args += ["--pose-source", "telemetry"]
+        elif cfg.world_restarts:
+            args += ["--state", str(self.world_state)]
         return Child("world", args, self.logs / "world.log")
 
     def _train_config(self) -> tuple[Path | None, int | None]:
@@ -472,6 +490,7 @@ class Launcher:
             from training.tensorboard import SessionBoard
 
             self.board = SessionBoard(self.out, self.cfg.agents)
+        self.world_state.unlink(missing_ok=True)  # an earlier session's (--overwrite): never resumed
         started = time.monotonic()
         try:
             # The run's router first: a separate one, or the world itself (which then waits for the others).
@@ -499,6 +518,7 @@ class Launcher:
             "not_landed": not_landed(self.vehicles_at_end),
             "status": self.status,
             "restarts": self.restarts,
+            "world_restarts": self.world_restarts,
             "wall_s": round(time.monotonic() - started, 1),
             "recording": self._coverage(),
         }
@@ -602,7 +622,11 @@ class Launcher:
         bar = tqdm(total=total, unit=unit, dynamic_ncols=True, leave=True, disable=not self.progress, mininterval=0.5)
         try:
             while not self._stop.wait(0.2):
-                if not world.alive() or run_over(world):
+                if run_over(world):
+                    break
+                if not world.alive():
+                    if self._restart_world(world):
+                        continue
                     break
                 recorder = self.children.get("recorder")
                 if recorder is not None and self.recorder_exit is None and not recorder.alive():
@@ -627,6 +651,32 @@ class Launcher:
         code = world.returncode()
         if code not in (None, 0):
             raise RuntimeError(f"the world exited with status {code}: {world.last_lines()}")
+
+    def _restart_world(self, world: Child) -> bool:
+        """Start a world that died again, from its checkpoint, if restarts are left; whether it was."""
+        code = world.returncode()
+        if code == 0 or self.world_restarts >= self.cfg.world_restarts or self.cfg.hitl or self._stop.is_set():
+            return False
+        self.world_restarts += 1
+        with self._lock:
+            where = f"episode {self.status.get('episode', '?')} step {self.status.get('step', '?')}"
+        # A world that died before its first checkpoint starts the run afresh.
+        resume = ("step" if self.cfg.mode == "train" else "episode") if self.world_state.exists() else None
+        self.say(f"world exited with status {code} during {where}; restarting it "
+                 f"({self.world_restarts} of {self.cfg.world_restarts}"
+                 + (f", resuming at the {'same step' if resume == 'step' else 'next episode'})" if resume else ")"))
+        if "--resume" in world.args:  # appended last, by an earlier restart
+            world.args = world.args[: world.args.index("--resume")]
+        if resume:
+            world.args += ["--resume", resume]
+        world.start()
+        try:
+            world.wait_ready(120.0)
+        except RuntimeError as exc:
+            self.say(str(exc))  # exited again or not ready: the next turn of the watch sees it
+            return True
+        self.say(f"world (pid {world.pid}): {world.ready_line}")
+        return True
 
     def _show_progress(self, bar: Any, unit: str) -> None:
         with self._lock:

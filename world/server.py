@@ -18,12 +18,22 @@ another host).
 
 The episodes are those of `UavCityEnv` with ``reset(seed=seed)`` first and ``reset()`` after, the
 same sequence as the in-process trainer, so the same seeds give the same run.
+
+A world that comes back: with ``state`` the world keeps its checkpoint in one small file (`WorldJournal`), the
+counters at the start of the current episode and every step's applied actions since, one line per step written
+before that step's frames go out. Restarted with ``resume='step'`` (training), it resets the episode from its
+seed, replays the journal to the step where it died (the same city, starts, target and random state: the env is
+deterministic given its reset seed and actions) and sends every UAV of that step its frame again, flagged
+``resent``; an agent that already acted on it sends the same action again and stores nothing, one that never got
+it stores it as the step that follows its last. With ``resume='episode'`` (fly) it starts the next episode. Either
+way it says so on its events key (``world_restart``), which a recording keeps.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -85,8 +95,20 @@ class ServerConfig:
     render_workers: int = 0
     """Processes that hold a replica of the env and render some of each step's cameras while the server renders
     the others (`world.render_workers`); 0: the server renders every camera. Needs pose_source 'world'."""
+    state: Path | None = None
+    """If set, the world's checkpoint (`WorldJournal`, JSON lines): rewritten at each episode's start, one line
+    appended per step."""
+    resume: str | None = None
+    """Resume from ``state`` (a world that died): 'step' replays the journal to the step it died at and goes on
+    from there (training); 'episode' starts the episode after it (fly). None: a new run (``state`` is replaced)."""
 
     def __post_init__(self) -> None:
+        if self.resume is not None and self.resume not in RESUME_MODES:
+            raise ValueError(f"resume={self.resume!r} is unknown: one of {', '.join(RESUME_MODES)} is allowed")
+        if self.resume is not None and self.state is None:
+            raise ValueError("resume needs state: the world's checkpoint file it resumes from")
+        if self.resume == "step" and self.pose_source != "world":
+            raise ValueError("resume='step' replays the world's own moves: it needs pose_source='world'")
         if not self.linger_s >= 0:
             raise ValueError(f"linger_s={self.linger_s!r} is out of range: >= 0 is allowed")
         if self.lockstep_timeout_s <= 0:
@@ -112,7 +134,66 @@ class ServerConfig:
         out = dataclasses.asdict(self)
         out["creds_dir"] = str(self.creds_dir)
         out["trace"] = None if self.trace is None else str(self.trace)
+        out["state"] = None if self.state is None else str(self.state)
         return out
+
+
+RESUME_MODES = ("step", "episode")
+CARRIED = ("total_steps", "episodes_done", "successes", "missed_actions", "world_restarts")
+"""The counters a world's checkpoint carries over a restart."""
+
+
+class WorldJournal:
+    """The world's checkpoint: one JSON-lines file holding the current episode only.
+
+    Its first line is the episode's start (its index and the run's counters then); each later line one step's
+    applied actions and the misses counted at it. A new episode replaces the file atomically; a step's line is
+    written (one write, to the OS) before that step's frames are published, so a world killed at any point left
+    a journal that reaches at least every step whose frames it may have sent. A last line cut short is ignored.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._file = None
+
+    def begin(self, episode: int, counters: dict[str, int]) -> None:
+        self.close()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        staged = self.path.with_name(f".{self.path.name}.tmp")
+        staged.write_text(json.dumps({"kind": "episode", "episode": episode, **counters}) + "\n")
+        os.replace(staged, self.path)
+        self._file = open(self.path, "a", buffering=1)  # noqa: SIM115 - closed by close()
+
+    def step(self, episode: int, step: int, actions: dict[str, int], missed: int) -> None:
+        self._file.write(json.dumps({"kind": "step", "episode": episode, "step": step, "actions": actions,
+                                     "missed": missed}) + "\n")
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    @staticmethod
+    def read(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+        """(the episode's start, its steps in order); ValueError where the file holds no episode start."""
+        try:
+            lines = Path(path).read_text().splitlines()
+        except OSError as exc:
+            raise ValueError(f"cannot resume the world: its checkpoint {path} is unreadable ({exc})") from None
+        records = []
+        for line in lines:
+            try:
+                records.append(json.loads(line))
+            except ValueError:
+                break  # the last line of a world killed while writing it
+        if not records or records[0].get("kind") != "episode":
+            raise ValueError(f"cannot resume the world: {path} holds no episode start")
+        start = records[0]
+        steps = [r for r in records[1:] if r.get("kind") == "step" and r.get("episode") == start["episode"]]
+        for k, record in enumerate(steps):
+            if record["step"] != k:
+                raise ValueError(f"cannot resume the world: {path} skips from step {k - 1} to {record['step']}")
+        return start, steps
 
 
 @dataclass
@@ -138,6 +219,8 @@ class ServerStats:
     elapsed_s: float = 0.0
     """Time since the first observation was published."""
     present: list[int] = field(default_factory=list)
+    world_restarts: int = 0
+    """Times this run's world was restarted from its checkpoint."""
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -263,6 +346,7 @@ class WorldServer:
         self._telemetry: dict[int, dict[str, Any]] = {}
         self._telemetry_lock = threading.Lock()
         self._workers = None
+        self._journal = WorldJournal(config.state) if config.state is not None else None
         self._max_message: int | None = None
         """With the low-latency transport on its router's links: the longest message they carry."""
 
@@ -389,7 +473,9 @@ class WorldServer:
                                        f"low-latency links carry ({self._max_message})")
                 world_pubs[topic].put(data)
 
-            trace = open(cfg.trace, "w", buffering=1) if cfg.trace is not None else None  # noqa: SIM115
+            # A resumed world goes on with its trace (a step it had written but not journaled comes twice, alike).
+            mode = "a" if cfg.resume else "w"
+            trace = open(cfg.trace, mode, buffering=1) if cfg.trace is not None else None  # noqa: SIM115
             self._trace = trace
             try:
                 self._wait_for_agents(n)
@@ -397,6 +483,8 @@ class WorldServer:
                                         "world_config": self.env.config.to_dict(), "server_config": cfg.to_dict()})
                 self._loop(publish_obs, publish_json, intakes)
             finally:
+                if self._journal is not None:
+                    self._journal.close()
                 if trace is not None:
                     trace.close()
                 self.stats.dropped = sum(intake.counts.dropped for intake in intakes)
@@ -506,15 +594,45 @@ class WorldServer:
         cfg, env, stats = self.config, self.env, self.stats
         names = env.possible_agents
         index = {a: i for i, a in enumerate(names)}
-        observations = self._reset(episode_seed(cfg.seed, 0))
-        stats.episode = env.episode
-        self._republish.clear()
-        self.box.open((env.episode, 0))
-        for agent, frame in observations.items():
-            publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
-        self._publish_ground_truth(publish_json)
         episode_rewards = dict.fromkeys(names, 0.0)
         outcomes: dict[str, str] = {}
+
+        def begin(episode: int, first: bool = False) -> None:
+            """Reset for ``episode``, checkpoint its start, publish its first frames."""
+            env.episode = episode - 1  # reset() counts it up
+            observations = self._reset(episode_seed(cfg.seed, episode))
+            if first:
+                self._republish.clear()  # every agent present now gets these frames
+            if self._journal is not None:
+                self._journal.begin(env.episode, {k: getattr(stats, k) for k in CARRIED})
+            self.box.open((env.episode, 0))
+            stats.episode, stats.step = env.episode, 0
+            episode_rewards.update(dict.fromkeys(names, 0.0))
+            outcomes.clear()
+            for agent, frame in observations.items():
+                publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
+            self._publish_ground_truth(publish_json)
+
+        def end_episode() -> bool:
+            """The episode is over: count and announce it; whether the run is over too."""
+            success = all(outcomes.get(a) == "arrived" for a in names)
+            stats.episodes_done += 1
+            stats.successes += int(success)
+            publish_json("events", {"event": "episode_end", "episode": env.episode, "steps": env.step_count,
+                                    "success": success, "outcomes": dict(outcomes),
+                                    "reward": float(sum(episode_rewards.values())),
+                                    "city_seed": int(env.city_seed)})
+            return self._done()
+
+        resumed = self._resume(publish_obs, publish_json, index, episode_rewards, outcomes) if cfg.resume else None
+        if resumed is None:
+            begin(0, first=True)
+        elif resumed == "episode_over":
+            if end_episode():
+                return
+            begin(env.episode + 1)
+        elif resumed == "next":
+            begin(env.episode + 1, first=True)
         last_status = 0.0
         rate_start, rate_steps = time.monotonic(), 0
         run_start = rate_start
@@ -534,12 +652,14 @@ class WorldServer:
             if self._stop.is_set():
                 break
             actions = {}
+            missed = 0
             for i in live:
                 if i in got:
                     actions[names[i]] = got[i]
                 else:
                     actions[names[i]] = HOVER
-                    stats.missed_actions += 1
+                    missed += 1
+            stats.missed_actions += missed
             episode, step = env.episode, env.step_count
             if cfg.pose_source == "telemetry":
                 acted, rewards, terms, truncs, infos = env.advance_to(self._flown_positions(env.agents))
@@ -552,6 +672,8 @@ class WorldServer:
             if self._trace is not None:
                 self._trace.write(json.dumps({"episode": episode, "step": step, "actions": actions, "rewards": rewards,
                                               "terminated": terms, "truncated": truncs}) + "\n")
+            if self._journal is not None:
+                self._journal.step(episode, step, actions, missed)  # before any frame of the step goes out
             # Each frame goes out as soon as it is rendered, so that its agent decides while the next renders.
             for agent, frame in self._frames(acted):
                 # With poses from telemetry the world applies no action itself: it says none.
@@ -569,27 +691,13 @@ class WorldServer:
             rate_steps += 1
             stats.step = env.step_count
             if not env.agents:
-                success = all(outcomes.get(a) == "arrived" for a in names)
-                stats.episodes_done += 1
-                stats.successes += int(success)
-                publish_json("events", {"event": "episode_end", "episode": env.episode, "steps": env.step_count,
-                                        "success": success, "outcomes": dict(outcomes),
-                                        "reward": float(sum(episode_rewards.values())),
-                                        "city_seed": int(env.city_seed)})
-                if self._done():
+                if end_episode():
                     break
                 if cfg.pose_source == "telemetry":
                     if not self._await_return(publish_json, env.episode):
                         break
                     next_tick = time.monotonic()  # the return took its own time: no burst of steps to catch up
-                observations = self._reset(episode_seed(cfg.seed, env.episode + 1))
-                self.box.open((env.episode, 0))
-                stats.episode, stats.step = env.episode, 0
-                episode_rewards = dict.fromkeys(names, 0.0)
-                outcomes = {}
-                for agent, frame in observations.items():
-                    publish_obs(index[agent], env.episode, 0, 0.0, False, False, frame)
-                self._publish_ground_truth(publish_json)
+                begin(env.episode + 1)
             elif cfg.steps is not None and stats.total_steps >= cfg.steps:
                 break
             now = time.monotonic()
@@ -605,6 +713,59 @@ class WorldServer:
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
         stats.late_actions = self.box.late
+
+    def _resume(self, publish_obs, publish_json, index, episode_rewards, outcomes) -> str:
+        """Come back from the checkpoint: the counters, then (``resume='step'``) the episode replayed to the step
+        where the last world died and that step's frames sent again. Returns 'step' (resumed there), 'episode_over'
+        (the replayed episode had ended, its end not yet counted) or 'next' (the next episode is to begin)."""
+        cfg, env, stats = self.config, self.env, self.stats
+        start, steps = WorldJournal.read(cfg.state)
+        for name in CARRIED:
+            setattr(stats, name, int(start.get(name, 0)))
+        stats.world_restarts += 1
+        at_start = {k: getattr(stats, k) for k in CARRIED}
+        stats.total_steps += len(steps)
+        stats.missed_actions += sum(int(r.get("missed", 0)) for r in steps)
+        episode = int(start["episode"])
+        where = {"event": "world_restart", "restarts": stats.world_restarts, "resume": cfg.resume,
+                 "interrupted_episode": episode, "interrupted_step": len(steps)}
+        if cfg.resume == "episode":
+            env.episode = episode  # the next one begins
+            self.announce(f"world restart {stats.world_restarts}: episode {episode} was cut at step {len(steps)}; "
+                          f"starting episode {episode + 1}")
+            publish_json("events", {**where, "episode": episode + 1, "step": 0})
+            return "next"
+        env.episode = episode - 1
+        observations = self._reset(episode_seed(cfg.seed, episode))
+        frames = {agent: (0.0, False, False, None, observations[agent]) for agent in observations}
+        infos: dict[str, Any] = {}
+        for record in steps:
+            actions = {agent: int(a) for agent, a in record["actions"].items()}
+            if self._workers is not None:
+                self._workers.advance(actions)
+            acted, rewards, terms, truncs, infos = env.advance(actions)
+            if self._workers is not None:
+                self._workers.settle(env)
+            for agent in acted:
+                episode_rewards[agent] += rewards[agent]
+                if terms[agent] or truncs[agent]:
+                    outcomes[agent] = infos[agent]["outcome"]
+            frames = {agent: (rewards[agent], terms[agent], truncs[agent], actions[agent], None) for agent in acted}
+        self._journal.begin(env.episode, at_start)
+        for k, record in enumerate(steps):  # the journal goes on as it was, with this restart counted
+            self._journal.step(env.episode, k, record["actions"], int(record.get("missed", 0)))
+        stats.episode, stats.step = env.episode, env.step_count
+        self.box.open((env.episode, env.step_count))
+        self._republish.clear()  # every agent present now gets the frames below
+        self.announce(f"world restart {stats.world_restarts}: resumed episode {env.episode} at step "
+                      f"{env.step_count}")
+        publish_json("events", {**where, "episode": env.episode, "step": env.step_count})
+        # The step's frames again, to every UAV that acted at it (those whose episode ended at it too).
+        for agent, (reward, term, trunc, applied, frame) in frames.items():
+            picture = frame if frame is not None else env.observe(agent)
+            publish_obs(index[agent], env.episode, env.step_count, reward, term, trunc, picture, applied, resent=True)
+        self._publish_ground_truth(publish_json, list(frames) if steps else None)
+        return "step" if env.agents else "episode_over"
 
     def _reset(self, seed: int) -> dict[str, Any]:
         """Reset the env (and its replicas, at the same time) for the next episode; its first frames."""

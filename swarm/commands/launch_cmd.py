@@ -26,7 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "crosses one hop and each role still reaches only its own keys. With --router a separate `swarm "
             "router` process runs instead and the world is one more client of it (two hops, as when the router "
             "must live on another host). Shows one progress line fed by "
-            "the world's status, restarts an agent that dies from its last checkpoint, and stops every process "
+            "the world's status, restarts an agent that dies from its last checkpoint and a world that dies from "
+            "its own (--world-restarts), and stops every process "
             "it started at the end of the run or on Ctrl-C. Each launch writes to a new folder, "
             "runs/RUN-YYYYmmdd-HHMMSS (UTC), with runs/latest pointing at it, unless --out names one; an --out "
             "that already holds files is refused unless --overwrite. Every argument is checked before any "
@@ -73,6 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
+    parser.add_argument("--world-restarts", type=int, default=3, metavar="N",
+                        help="restart a world that dies up to N times (default 3; 0: the session ends with it): "
+                        "train mode resumes at the step it died at, fly mode at the next episode")
     parser.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
                         help="record the whole session to an MCAP file (a recorder process, read-only role); "
                         "fly mode records to OUT/session.mcap unless --no-record")
@@ -156,6 +160,7 @@ def _launch(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=rate,
         checkpoint_every=args.checkpoint_every,
+        world_restarts=args.world_restarts,
         record=record,
         view=args.view,
         hitl=args.hitl,
@@ -171,7 +176,8 @@ def _launch(args: argparse.Namespace) -> int:
     summary = launcher.run()
     print(
         f"launch: {summary['episodes']} episodes, {summary['successes']} successes, "
-        f"{summary['restarts']} agent restarts, {summary['wall_s']} s; logs in {cfg.out / 'logs'}"
+        f"{summary['restarts']} agent restarts, {summary['world_restarts']} world restarts, {summary['wall_s']} s; "
+        f"logs in {cfg.out / 'logs'}"
     )
     if cfg.hitl:
         print(hitl_line(summary))

@@ -101,6 +101,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="with --listen: seconds the router keeps serving after the run (default 2)")
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
     serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
+    serve.add_argument("--state", type=Path, default=None, metavar="FILE",
+                       help="keep the world's checkpoint there (JSON lines: the current episode's start and every "
+                       "step's actions since), for a restart with --resume")
+    serve.add_argument("--resume", choices=("step", "episode"), default=None,
+                       help="come back from --state after a world died: 'step' replays its episode to the step it "
+                       "died at and sends that step's frames again (training), 'episode' starts the next episode "
+                       "(fly); the counters go on and a world_restart event says so")
     serve.add_argument("--pose-source", choices=("world", "telemetry"), default="world",
                        help="telemetry: each UAV is where its MAVLink gateway reports it (HITL; needs --rate)")
     add_tls_argument(serve)
@@ -200,6 +207,8 @@ def _serve(args: argparse.Namespace) -> int:
         trace=args.trace,
         pose_source=args.pose_source,
         render_workers=args.render_workers,
+        state=args.state,
+        resume=args.resume,
     )
     server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(server.stop)

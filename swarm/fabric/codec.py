@@ -379,7 +379,9 @@ class Intake(Generic[M]):
 
     With ``once_per_step``, a message for the same (episode, step) as the last accepted one is a repeat and
     is dropped (counted under ``repeats``), whatever its stream: a world re-sending a frame, or a restarted
-    agent answering a step its previous process already answered, is acted on once.
+    agent answering a step its previous process already answered, is acted on once. The one exception is a
+    frame flagged ``resent`` by a new stream: a restarted world sending again the step it resumed at, which its
+    receiver must answer again (the receiver's own check keeps it from being stored twice).
     """
 
     def __init__(
@@ -411,7 +413,9 @@ class Intake(Generic[M]):
             if same_stream and (msg.seq <= last.seq or (msg.episode, msg.step) < (last.episode, last.step)):
                 self._counts.stale += 1
                 return None
-            if self._once and last is not None and (msg.episode, msg.step) == (last.episode, last.step):
+            if self._once and last is not None and (msg.episode, msg.step) == (last.episode, last.step) and not (
+                getattr(msg, "resent", False) and not same_stream
+            ):
                 self._counts.repeats += 1
                 return None
             if last is not None and msg.stream != last.stream:

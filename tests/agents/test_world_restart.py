@@ -1,0 +1,116 @@
+"""A world SIGKILLed mid-episode in training comes back from its checkpoint: the run goes on, the agents
+re-synchronise, every step is stored once in the replay, and the run is the uninterrupted one's."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import threading
+import time
+
+from swarm.launcher import LaunchConfig, Launcher
+from training.checkpoint import read_learner_file
+from training.config import make_config
+from training.replay import COMPLETE, HAS_ACTION
+from training.trainer import Trainer
+from world import make_env
+
+STEPS = 200
+WAIT_S = 120.0
+# Learning starts early, so that a step stored twice or lost would change the later actions.
+LEARNER = {"learning_starts": 30, "train_every": 2, "batch_size": 8, "target_update_every": 30,
+           "epsilon_decay_steps": 300, "buffer_size": 1000, "log_every": 10_000, "torch_threads": 1}
+
+
+def wait_for(condition, what: str, runner: threading.Thread) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        if time.monotonic() > deadline or not runner.is_alive():
+            raise AssertionError(f"timed out waiting for {what}" if runner.is_alive()
+                                 else f"the session ended before {what}")
+        time.sleep(0.02)
+
+
+def journaled_steps(path) -> int:
+    """Steps of the current episode in the world's checkpoint."""
+    try:
+        return sum('"kind": "step"' in line for line in path.read_text().splitlines())
+    except OSError:
+        return 0
+
+
+def in_process_trace(tmp_path) -> list[dict]:
+    env = make_env("tiny")
+    trace: list[dict] = []
+    step = env.step
+
+    def recorded(actions):
+        episode, at = env.episode, env.step_count
+        out = step(actions)
+        trace.append({"episode": episode, "step": at, "actions": dict(actions), "rewards": out[1],
+                      "terminated": out[2], "truncated": out[3]})
+        return out
+
+    env.step = recorded
+    trainer = Trainer(make_config("c51-duel", "cpu", scenario="tiny", seed=3, steps=STEPS, **LEARNER),
+                      tmp_path / "in_process", env=env)
+    trainer.run(progress=False)
+    trainer.close()
+    env.close()
+    return [json.loads(json.dumps(r, sort_keys=True)) for r in trace]
+
+
+def test_a_world_killed_mid_episode_resumes_and_every_step_is_stored_once(tmp_path):
+    reference = in_process_trace(tmp_path)
+    trace = tmp_path / "trace.jsonl"
+    launch = LaunchConfig(
+        scenario="tiny", agents=1, mode="train", steps=STEPS, seed=3, run="comeback", out=tmp_path / "run",
+        train_overrides=LEARNER, trace=trace, lockstep_timeout_s=60.0, restart_agents=False, world_restarts=2,
+    )
+    launcher = Launcher(launch, say=lambda line: None, progress=False)
+    summary: dict = {}
+    runner = threading.Thread(target=lambda: summary.update(launcher.run()), daemon=True)
+    runner.start()
+    try:
+        for kill, at in enumerate((40, 110)):
+            wait_for(lambda at=at: int(launcher.status.get("total_steps", 0)) >= at, f"{at} steps", runner)
+            # Mid-episode: the world has journaled a few steps of its episode.
+            wait_for(lambda: journaled_steps(launcher.world_state) >= 3, "a few steps into an episode", runner)
+            world = launcher.children["world"]
+            old = world.pid
+            world.signal(signal.SIGKILL)
+            wait_for(lambda k=kill, w=world, o=old: launcher.world_restarts == k + 1 and w.pid != o
+                     and w.ready.is_set(), "the world's restart", runner)
+        runner.join(WAIT_S * 2)
+    finally:
+        launcher.stop()
+        runner.join(WAIT_S)
+    assert not runner.is_alive() and summary, "the session did not end"
+    assert summary["world_restarts"] == 2 and summary["status"]["world_restarts"] == 2
+    assert summary["status"]["total_steps"] == STEPS and summary["status"]["missed_actions"] == 0
+    resumed = re.findall(r"world restart \d+: resumed episode \d+ at step (\d+)",
+                         launcher.children["world"].log_path.read_text())
+    assert len(resumed) == 2 and all(int(step) > 0 for step in resumed), resumed
+
+    # The world's trace: a step it wrote but had not journaled when it died comes twice, the same.
+    steps: dict[tuple[int, int], dict] = {}
+    for line in trace.read_text().splitlines():
+        record = json.loads(line)
+        key = (record["episode"], record["step"])
+        assert steps.setdefault(key, record) == record, f"step {key} differs after the restart"
+    # The uninterrupted run, exactly: the same actions (the learner's, after its updates) and outcomes.
+    assert [json.loads(json.dumps(r, sort_keys=True)) for r in steps.values()] == reference
+
+    # The replay holds every step once, with the action the world applied.
+    arrays = read_learner_file(tmp_path / "run" / "agents" / "uav0" / "learner.pt")["replay_arrays"]
+    origins, flags, actions = arrays["origins"].numpy(), arrays["flags"].numpy(), arrays["actions"].numpy()
+    stored = [(tuple(int(v) for v in origins[s][1:]), int(actions[s]), bool(flags[s] & COMPLETE))
+              for s in range(len(origins)) if origins[s][0] >= 0 and flags[s] & HAS_ACTION]
+    keys = [key for key, _, _ in stored]
+    assert len(keys) == len(set(keys)), "a step stored twice"
+    # Every step the world took has its outcome; only the frame after the last one waits for its own.
+    complete = {key: action for key, action, done in stored if done}
+    assert sorted(complete) == sorted(steps), "a step lost, or one the world never took"
+    assert len(stored) - len(complete) <= 1
+    assert all(action == steps[key]["actions"]["uav_0"] for key, action in complete.items())
