@@ -5,19 +5,25 @@ measures the world's steps/s with no fault (``before``), then while it floods on
 with that agent's credentials, with valid actions for future steps and with garbage (``during``),
 ``--rounds`` times in turn; measures again (``after``); then SIGKILLs agents at random steps (``--kills``
 times; the launcher restarts each from its checkpoint and it rejoins) and kills the recorder once (a
-second recorder, started at once, goes on into a second file). After each restart the driver waits until
-every agent answers again (a restarted agent first catches up on the learner updates due while it was
-away). The world is not restarted: the launcher ends a session whose world exits, and a new world starts
-its run over from episode 0, so a world restart inside one session is not something it supports.
+second recorder, started at once, goes on into a second file); then SIGKILLs the world at random steps
+(``--world-kills`` times): the launcher restarts it from its own checkpoint at the step it died at, every
+client reconnects to it (by default it is the run's router too) and the agents re-synchronise. After each
+restart the driver waits until every agent answers again (a restarted agent first catches up on the learner
+updates due while it was away).
 
 Checked once the session is over, from each agent's final checkpoint, the recordings and the world's trace:
 
-- ``duplicates``: each agent's replay holds each (world stream, episode, step) at most once;
+- ``duplicates``: each agent's replay holds each (episode, step) at most once (a restarted world has a new
+  stream: the same step from two streams is a duplicate too);
+- ``lost_steps``: steps the world took after the agent kills (from just before the first world kill on) that
+  an agent's replay lacks, or holds without their outcome (only the frame after the last step may wait for its
+  own); an agent restarted from its checkpoint loses the steps since, which is why the check starts there;
 - ``wrong_actions``: every stored action whose outcome is known equals the action the world applied, as the
   world's trace says and as the recorded observation of the next step says;
 - ``recording_drops``: sequence numbers of the world's and the agents' messages missing from both
-  recordings, outside the recorder's own downtime (the flood's own messages are not counted: a router may
-  drop a flooder's messages);
+  recordings, outside the recorder's own downtime and the world's (the flood's own messages are not counted: a
+  router may drop a flooder's messages; while the world, which is the router, is down, an agent's action sent
+  then reaches no one, and the agent sends it again to the restarted world);
 - ``crashes``: processes that exited on their own with an error, or tracebacks in their logs.
 
 Goals: 0 violations, 0 crashes, ``flood_ratio`` (the median over rounds of steps/s during the flood over
@@ -51,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flood-rate", type=float, default=2000.0,
                         help="flood messages per second, half valid future actions, half garbage")
     parser.add_argument("--flood-uav", type=int, default=0, help="the agent whose key is flooded")
+    parser.add_argument("--world-kills", type=int, default=2,
+                        help="world SIGKILLs at random steps after the agent kills (default 2); each is restarted by "
+                        "the launcher from its checkpoint")
     parser.add_argument("--lockstep-timeout-s", type=float, default=2.0)
     parser.add_argument("--checkpoint-every", type=int, default=200, help="agent checkpoints, in transitions")
     parser.add_argument("--warmup-steps", type=int, default=300,
@@ -66,8 +75,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    if args.kills < 0 or args.rounds < 1 or args.window_s <= 0 or args.flood_rate <= 0:
-        raise ValueError("--kills must be >= 0, --rounds >= 1, --window-s and --flood-rate > 0")
+    if args.kills < 0 or args.world_kills < 0 or args.rounds < 1 or args.window_s <= 0 or args.flood_rate <= 0:
+        raise ValueError("--kills and --world-kills must be >= 0, --rounds >= 1, --window-s and --flood-rate > 0")
     with tempfile.TemporaryDirectory(prefix="bench-chaos-") as scratch:
         work = Path(args.out or scratch)
         return Chaos(args, work).run()
@@ -91,6 +100,7 @@ class Chaos:
             scenario=args.scenario, agents=self.agents, mode="train", steps=args.max_steps, seed=args.seed,
             run="chaos", out=self.out, lockstep_timeout_s=args.lockstep_timeout_s,
             checkpoint_every=args.checkpoint_every, restart_agents=True, record=self.recordings[0], trace=self.trace,
+            world_restarts=args.world_kills,
             train_overrides={"learning_starts": 50, "buffer_size": args.buffer_size, "torch_threads": 1,
                              **({} if args.train_every is None else {"train_every": args.train_every})},
         )
@@ -100,6 +110,11 @@ class Chaos:
         self.flood_sent = {"valid": 0, "garbage": 0}
         self.killed: list[dict[str, Any]] = []
         self.recorder_kills = 0
+        self.world_killed: list[dict[str, Any]] = []
+        self.world_downtime: list[tuple[int, int]] = []
+        """Unix ns from each world kill to a while after its successor was ready (the clients reconnect)."""
+        self.world_phase_step: int | None = None
+        """The world's step count just before its first kill: from there on no step may be lost."""
 
     # --- the session ---------------------------------------------------------------------------------
 
@@ -143,7 +158,7 @@ class Chaos:
         status = dict(self.launcher.status)
         checks = self._check(failure, status)
         ratios = [d / b for b, d in zip(before, during, strict=False) if b > 0]
-        violations = checks["duplicates"] + checks["wrong_actions"] + checks["recording_drops"]
+        violations = checks["duplicates"] + checks["wrong_actions"] + checks["recording_drops"] + checks["lost_steps"]
         figures = {
             "steps_per_s_before": round(statistics.median(before), 2) if before else None,
             "steps_per_s_during_flood": round(statistics.median(during), 2) if during else None,
@@ -163,8 +178,9 @@ class Chaos:
             "kills": len(self.killed),
             "restarts": self.launcher.restarts,
             "recorder_kills": self.recorder_kills,
-            "world_restarts": 0,
-            "world_restart": "not supported by the launcher: a session ends when its world exits",
+            "world_kills": len(self.world_killed),
+            "world_restarts": self.launcher.world_restarts,
+            "world_killed": self.world_killed,
             "violations": violations,
             **checks,
             "scenario": self.args.scenario,
@@ -174,7 +190,8 @@ class Chaos:
         print(
             f"steps/s before {figures['steps_per_s_before']}, during the flood {figures['steps_per_s_during_flood']}, "
             f"after {figures['steps_per_s_after']}; "
-            f"{len(self.killed)} agent kills, {self.recorder_kills} recorder kill; {violations} violations, "
+            f"{len(self.killed)} agent kills, {self.recorder_kills} recorder kill, "
+            f"{len(self.world_killed)} world kills ({self.launcher.world_restarts} restarts); {violations} violations, "
             f"{checks['crashes']} crashes",
             flush=True,
         )
@@ -282,6 +299,23 @@ class Chaos:
                 self._kill_recorder(thread)
         if self.args.kills < 2:
             self._kill_recorder(thread)
+        for _ in range(self.args.world_kills):
+            self._kill_world(thread)
+
+    def _kill_world(self, thread: threading.Thread) -> None:
+        """SIGKILL the world at a random step; wait for the launcher's restart and every agent answering again."""
+        self._wait_steps(self.rng.randrange(10, 60), thread)
+        if self.world_phase_step is None:
+            self.world_phase_step = self._steps()
+        world = self.launcher.children["world"]
+        old_pid, restarts = world.pid, self.launcher.world_restarts
+        killed_ns = time.time_ns()
+        world.signal(signal.SIGKILL)
+        self.world_killed.append({"pid": old_pid, "step": self._steps()})
+        self._wait(lambda: self.launcher.world_restarts > restarts and world.pid != old_pid and world.ready.is_set(),
+                   120.0, "the world's restart", thread)
+        self._wait_answering(thread)
+        self.world_downtime.append((killed_ns, time.time_ns()))
 
     def _wait_answering(self, thread: threading.Thread) -> None:
         """Until every agent answers again: 10 world steps without a missed action."""
@@ -328,8 +362,10 @@ class Chaos:
                 crash_lines.append(f"{name} exited with status {child.returncode()}: {child.last_lines(3)}")
                 crashes += 1
         applied_wire, seqs, downtime = self._read_recordings()
-        applied_trace = self._read_trace()
-        duplicates = wrong = checked = unverified = 0
+        applied_trace, order = self._read_trace()
+        # The run's last step may wait for its outcome: the session ended as it was sent.
+        after = set(order[self.world_phase_step:-1]) if self.world_phase_step is not None else set()
+        duplicates = wrong = checked = unverified = lost = 0
         stored = {}
         for uav in range(self.agents):
             path = self.out / "agents" / f"uav{uav}" / "learner.pt"
@@ -337,34 +373,38 @@ class Chaos:
                 crash_lines.append(f"uav{uav} left no checkpoint")
                 crashes += 1
                 continue
-            d, w, c, u, n = _check_replay(path, uav, applied_wire, applied_trace)
+            d, w, c, u, n, complete = _check_replay(path, uav, applied_wire, applied_trace)
             duplicates, wrong, checked, unverified = duplicates + d, wrong + w, checked + c, unverified + u
+            acted = {(e, t) for (i, e, t) in applied_trace if i == uav and (e, t) in after}
+            lost += len(acted - complete)
             stored[f"uav{uav}"] = n
-        drops, in_downtime = _drops(seqs, downtime, self.flood_streams)
+        drops, in_downtime, in_world_downtime = _drops(seqs, self.world_downtime, self.flood_streams)
         return {
             "duplicates": duplicates,
+            "lost_steps": lost,
             "wrong_actions": wrong,
             "actions_checked": checked,
             "actions_unverified": unverified,
             "stored_frames": stored,
             "recording_drops": drops,
             "drops_in_recorder_downtime": in_downtime,
+            "drops_in_world_downtime": in_world_downtime,
             "crashes": crashes,
             "crash_details": crash_lines,
         }
 
     def _read_recordings(self):
-        """From both recordings: the applied action of each (uav, stream, episode, step), and the sequence
-        numbers seen per (key, stream) in each file."""
+        """From both recordings: the applied action of each (uav, episode, step), and the sequence numbers seen
+        per (key, stream) in each file, with the time each was recorded."""
         from swarm.fabric import codec
         from swarm.recording.mcap_io import ReadStatus, RecordedMessage, read_messages
         from swarm.recording.schemas import CODEC_ENCODING, parse_key
 
         run = self.cfg.run
-        applied: dict[tuple[int, int, int, int], int] = {}
-        seqs: list[dict[tuple[str, int], set[int]]] = []
+        applied: dict[tuple[int, int, int], int] = {}
+        seqs: list[dict[tuple[str, int], dict[int, int]]] = []
         for path in self.recordings:
-            seen: dict[tuple[str, int], set[int]] = {}
+            seen: dict[tuple[str, int], dict[int, int]] = {}
             seqs.append(seen)
             if not path.exists():
                 continue
@@ -379,7 +419,7 @@ class Chaos:
                     if item.message_encoding == CODEC_ENCODING and name == "obs":
                         msg = codec.decode_observation(item.data)
                         if msg.applied is not None:
-                            applied[(uav, msg.stream, msg.episode, msg.step - 1)] = msg.applied
+                            applied[(uav, msg.episode, msg.step - 1)] = msg.applied
                         stream, seq = msg.stream, msg.seq
                     elif item.message_encoding == CODEC_ENCODING and name == "action":
                         msg = codec.decode_action(item.data)
@@ -391,22 +431,28 @@ class Chaos:
                         continue
                 except (codec.DecodeError, ValueError, KeyError, TypeError):
                     continue
-                seen.setdefault((item.topic, stream), set()).add(seq)
+                seen.setdefault((item.topic, stream), {})[seq] = item.log_time_ns
         return applied, seqs, None
 
-    def _read_trace(self) -> dict[tuple[int, int, int], int]:
-        """The world's own record: the action applied to each UAV at each (episode, step)."""
+    def _read_trace(self) -> tuple[dict[tuple[int, int, int], int], list[tuple[int, int]]]:
+        """The world's own record: the action applied to each UAV at each (episode, step); the (episode, step)
+        of each world step in the run's order (a step a killed world wrote but had not checkpointed is written
+        again by its successor: counted once)."""
         out: dict[tuple[int, int, int], int] = {}
+        order: list[tuple[int, int]] = []
         if not self.trace.exists():
-            return out
+            return out, order
         for line in self.trace.read_text().splitlines():
             try:
                 record = json.loads(line)
             except ValueError:
                 continue  # the last line of a world that was stopped mid-write
+            key = (record["episode"], record["step"])
+            if not order or key > order[-1]:
+                order.append(key)
             for agent, action in record["actions"].items():
-                out[(int(agent.rsplit("_", 1)[1]), record["episode"], record["step"])] = action
-        return out
+                out[(int(agent.rsplit("_", 1)[1]), *key)] = action
+        return out, order
 
 
 def _medians(cpu: dict[str, list[float]]) -> dict[str, float]:
@@ -416,8 +462,12 @@ def _medians(cpu: dict[str, list[float]]) -> dict[str, float]:
     return {name: round(statistics.median(values), 3) for name, values in sorted(by_name.items())}
 
 
-def _check_replay(path: Path, uav: int, applied_wire: dict, applied_trace: dict) -> tuple[int, int, int, int, int]:
-    """(duplicates, wrong actions, actions checked, actions not verifiable, tagged frames) of one replay."""
+def _check_replay(
+    path: Path, uav: int, applied_wire: dict, applied_trace: dict
+) -> tuple[int, int, int, int, int, set[tuple[int, int]]]:
+    """(duplicates, wrong actions, actions checked, actions not verifiable, tagged frames, the (episode, step)
+    of every stored action whose outcome is known) of one replay. A duplicate is an (episode, step) stored
+    twice, from one world stream or two (a world restarted from its checkpoint has a new one)."""
     import numpy as np
 
     from training.checkpoint import read_learner_file
@@ -429,39 +479,54 @@ def _check_replay(path: Path, uav: int, applied_wire: dict, applied_trace: dict)
     actions = arrays["actions"].numpy()
     tagged = np.flatnonzero(origins[:, 0] >= 0)
     keys = [tuple(int(v) for v in origins[s]) for s in tagged]
-    duplicates = len(keys) - len(set(keys))
+    duplicates = len(keys) - len({key[1:] for key in keys})
     wrong = checked = unverified = 0
-    for slot, (stream, episode, step) in zip(tagged, keys, strict=True):
+    complete: set[tuple[int, int]] = set()
+    for slot, (_stream, episode, step) in zip(tagged, keys, strict=True):
         if not (flags[slot] & HAS_ACTION and flags[slot] & COMPLETE):
             continue
+        complete.add((episode, step))
         truths = [t for t in (applied_trace.get((uav, episode, step)),
-                              applied_wire.get((uav, stream, episode, step))) if t is not None]
+                              applied_wire.get((uav, episode, step))) if t is not None]
         if not truths:
             unverified += 1
             continue
         checked += 1
         wrong += any(int(actions[slot]) != t for t in truths)
-    return duplicates, wrong, checked, unverified, len(keys)
+    return duplicates, wrong, checked, unverified, len(keys), complete
 
 
-def _drops(seqs: list[dict[tuple[str, int], set[int]]], _downtime, flood_streams: set[int]) -> tuple[int, int]:
-    """Sequence numbers missing from both files (but the flood's): (outside the downtime, inside it).
+def _drops(
+    seqs: list[dict[tuple[str, int], dict[int, int]]], world_downtime: list[tuple[int, int]], flood_streams: set[int]
+) -> tuple[int, int, int]:
+    """Sequence numbers missing from both files (but the flood's): (outside any downtime, inside the recorder's,
+    inside the world's).
 
     A number missing between a sender's last one in the first file and its first one in the second lies in
     the recorder's downtime, as does one before a sender's first number when that sender first shows in the
-    second file (it started while no recorder ran).
+    second file (it started while no recorder ran). One missing between two numbers recorded on either side of
+    a world's downtime (``world_downtime``: unix ns from its kill to its successor's clients answering again) lies
+    in the world's: the world is the router, and what was sent then reached no one.
     """
     first, second = seqs[0], seqs[1] if len(seqs) > 1 else {}
-    outside = inside = 0
+    outside = inside = in_world = 0
     for key in set(first) | set(second):
         if key[1] in flood_streams:
             continue
-        a, b = first.get(key, set()), second.get(key, set())
-        seen = a | b
-        missing = [s for s in range(1, max(seen) + 1) if s not in seen]
+        a, b = first.get(key, {}), second.get(key, {})
+        seen = {**a, **b}
+        numbers = sorted(seen)
+        missing = [s for s in range(1, numbers[-1] + 1) if s not in seen]
         for s in missing:
             if (a and b and max(a) < s < min(b)) or (not a and s < min(b)):
                 inside += 1
+                continue
+            before = [n for n in numbers if n < s]
+            after = [n for n in numbers if n > s]
+            if before and after and any(
+                seen[before[-1]] <= end and seen[after[0]] >= start for start, end in world_downtime
+            ):
+                in_world += 1
             else:
                 outside += 1
-    return outside, inside
+    return outside, inside, in_world

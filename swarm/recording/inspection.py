@@ -76,6 +76,8 @@ class Inspection:
     """The CRCs found and checked, and where a file cut short ends."""
     started: set[int] = field(default_factory=set)
     """Episodes whose first step is in the recording (a reset observation, or the world's step 1)."""
+    world_restarts: list[dict[str, Any]] = field(default_factory=list)
+    """The world's ``world_restart`` events: where a world died (episode, step) and where the next went on."""
 
     @property
     def whole_episodes(self) -> list[int]:
@@ -121,6 +123,7 @@ class Inspection:
             "whole_episodes": len(self.whole_episodes),
             "whole_episode_ids": self.whole_episodes,
             "integrity": self.integrity.to_dict(),
+            "world_restarts": self.world_restarts,
         }
 
     def text(self) -> str:
@@ -159,6 +162,10 @@ class Inspection:
                 lines.append(f"  episode {episode['episode']}: {verdict} in {episode.get('steps')} steps ({outcomes})")
             else:
                 lines.append(f"  episode {episode['episode']}: not ended in the recording ({episode['steps']} steps)")
+        if self.world_restarts:
+            lines.append(f"world restarts: {len(self.world_restarts)} (a gap where the world was down)")
+        for restart in self.world_restarts:
+            lines.append(f"  {restart_text(restart)}")
         lines.append(
             f"dropped {sum(self.dropped.values())} (sequence numbers never seen), before start "
             f"{sum(self.before_start.values())}, malformed {self.malformed}, not drawn {self.undrawn}"
@@ -221,7 +228,7 @@ def inspect_recording(path: Path) -> Inspection:
         if item.message_encoding == CODEC_ENCODING:
             found.undecodable += not _track_binary(sequences, item, name, found.started)
         elif area == "world":
-            _track_world(sequences, episodes, item, name, found.started)
+            _track_world(sequences, episodes, item, name, found.started, found.world_restarts)
     found.finished = status.finished
     found.stopped_reason = status.reason
     found.stopped_at = status.stopped_at
@@ -267,9 +274,17 @@ def _track_binary(sequences: SequenceTracker, item: RecordedMessage, name: str, 
     return True
 
 
+def restart_text(restart: dict[str, Any]) -> str:
+    """One line on a ``world_restart`` event: where the world died, and where its successor went on."""
+    how = "the same step" if restart.get("resume") == "step" else "the next episode"
+    return (f"restart {restart.get('restarts', '?')}: the world died in episode {restart.get('interrupted_episode')} "
+            f"at step {restart.get('interrupted_step')}; it went on at {how}, episode {restart.get('episode')} "
+            f"step {restart.get('step')}")
+
+
 def _track_world(
     sequences: SequenceTracker, episodes: dict[int, dict[str, Any]], item: RecordedMessage, topic: str,
-    started: set[int],
+    started: set[int], restarts: list[dict[str, Any]],
 ) -> None:
     try:
         body = json.loads(item.data)["body"]
@@ -278,6 +293,9 @@ def _track_world(
     seq, stream = body.get("seq"), body.get("stream")
     if isinstance(seq, int) and isinstance(stream, int):
         sequences.see(item.topic, stream, seq)
+    if topic == "events" and isinstance(body, dict) and body.get("event") == "world_restart":
+        keys = ("restarts", "resume", "interrupted_episode", "interrupted_step", "episode", "step")
+        restarts.append({k: body.get(k) for k in keys} | {"log_time_ns": item.log_time_ns})
     episode = body.get("episode")
     if not isinstance(episode, int):
         return
