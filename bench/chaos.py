@@ -181,6 +181,8 @@ class Chaos:
             "world_kills": len(self.world_killed),
             "world_restarts": self.launcher.world_restarts,
             "world_killed": self.world_killed,
+            # From each kill to every agent answering its successor again (10 steps without a miss).
+            "world_downtime_s": [round((end - start) / 1e9, 2) for start, end in self.world_downtime],
             "violations": violations,
             **checks,
             "scenario": self.args.scenario,

@@ -141,6 +141,8 @@ class ServerConfig:
 RESUME_MODES = ("step", "episode")
 CARRIED = ("total_steps", "episodes_done", "successes", "missed_actions", "world_restarts")
 """The counters a world's checkpoint carries over a restart."""
+TALLIED = ("late_actions", "dropped", "future_actions_dropped", "actions_received")
+"""The message counters it carries too, as they were at its episode's start."""
 
 
 class WorldJournal:
@@ -347,6 +349,8 @@ class WorldServer:
         self._telemetry_lock = threading.Lock()
         self._workers = None
         self._journal = WorldJournal(config.state) if config.state is not None else None
+        self._tallied = dict.fromkeys(TALLIED, 0)
+        """The message counters of the worlds before this one (`_tally`)."""
         self._max_message: int | None = None
         """With the low-latency transport on its router's links: the longest message they carry."""
 
@@ -487,9 +491,7 @@ class WorldServer:
                     self._journal.close()
                 if trace is not None:
                     trace.close()
-                self.stats.dropped = sum(intake.counts.dropped for intake in intakes)
-                self.stats.future_actions_dropped = self.box.future_dropped
-                self.stats.actions_received = sum(intake.counts.received for intake in intakes)
+                self._tally(intakes)
                 publish_json("status", {**self.stats.to_dict(), "state": "stopped"})
                 liveliness.undeclare()
                 for sub in subscribers:
@@ -604,7 +606,8 @@ class WorldServer:
             if first:
                 self._republish.clear()  # every agent present now gets these frames
             if self._journal is not None:
-                self._journal.begin(env.episode, {k: getattr(stats, k) for k in CARRIED})
+                self._tally(intakes)
+                self._journal.begin(env.episode, {k: getattr(stats, k) for k in (*CARRIED, *TALLIED)})
             self.box.open((env.episode, 0))
             stats.episode, stats.step = env.episode, 0
             episode_rewards.update(dict.fromkeys(names, 0.0))
@@ -705,14 +708,20 @@ class WorldServer:
             if now - last_status >= cfg.status_every_s:
                 stats.steps_per_s = rate_steps / max(now - rate_start, 1e-9)
                 rate_start, rate_steps = now, 0
-                stats.late_actions = self.box.late
-                stats.future_actions_dropped = self.box.future_dropped
-                stats.dropped = sum(intake.counts.dropped for intake in intakes)
-                stats.actions_received = sum(intake.counts.received for intake in intakes)
+                self._tally(intakes)
                 stats.present = sorted(self.present())
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
-        stats.late_actions = self.box.late
+        self._tally(intakes)
+
+    def _tally(self, intakes) -> None:
+        """The message counters: this process's, on top of what the worlds before it counted (a restarted world's
+        checkpoint has them as of its episode's start)."""
+        base, stats = self._tallied, self.stats
+        stats.late_actions = base["late_actions"] + self.box.late
+        stats.future_actions_dropped = base["future_actions_dropped"] + self.box.future_dropped
+        stats.dropped = base["dropped"] + sum(intake.counts.dropped for intake in intakes)
+        stats.actions_received = base["actions_received"] + sum(intake.counts.received for intake in intakes)
 
     def _resume(self, publish_obs, publish_json, index, episode_rewards, outcomes) -> str:
         """Come back from the checkpoint: the counters, then (``resume='step'``) the episode replayed to the step
@@ -722,8 +731,9 @@ class WorldServer:
         start, steps = WorldJournal.read(cfg.state)
         for name in CARRIED:
             setattr(stats, name, int(start.get(name, 0)))
+        self._tallied = {name: int(start.get(name, 0)) for name in TALLIED}
         stats.world_restarts += 1
-        at_start = {k: getattr(stats, k) for k in CARRIED}
+        at_start = {k: getattr(stats, k) for k in CARRIED} | self._tallied
         stats.total_steps += len(steps)
         stats.missed_actions += sum(int(r.get("missed", 0)) for r in steps)
         episode = int(start["episode"])
