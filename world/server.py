@@ -149,20 +149,24 @@ class WorldJournal:
     """The world's checkpoint: one JSON-lines file holding the current episode only.
 
     Its first line is the episode's start (its index and the run's counters then); each later line one step's
-    applied actions and the misses counted at it. A new episode replaces the file atomically; a step's line is
-    written (one write, to the OS) before that step's frames are published, so a world killed at any point left
-    a journal that reaches at least every step whose frames it may have sent. A last line cut short is ignored.
+    applied actions and the misses counted at it, and, once the episode is over, its end (before the world
+    announces it, so that a restarted world does not announce it twice). A new episode, or a restarted world
+    going on with the same one, replaces the file atomically; a step's line is written (one write, to the OS)
+    before that step's frames are published, so a world killed at any point left a journal that reaches at least
+    every step whose frames it may have sent. A last line cut short is ignored.
     """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self._file = None
 
-    def begin(self, episode: int, counters: dict[str, int]) -> None:
+    def begin(self, episode: int, counters: dict[str, int], steps: list[dict[str, Any]] = ()) -> None:
+        """A new journal: the episode's start and, for a world going on with it, the ``steps`` it already took."""
         self.close()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         staged = self.path.with_name(f".{self.path.name}.tmp")
-        staged.write_text(json.dumps({"kind": "episode", "episode": episode, **counters}) + "\n")
+        lines = [{"kind": "episode", "episode": episode, **counters}, *steps]
+        staged.write_text("".join(json.dumps(line) + "\n" for line in lines))
         os.replace(staged, self.path)
         self._file = open(self.path, "a", buffering=1)  # noqa: SIM115 - closed by close()
 
@@ -170,14 +174,18 @@ class WorldJournal:
         self._file.write(json.dumps({"kind": "step", "episode": episode, "step": step, "actions": actions,
                                      "missed": missed}) + "\n")
 
+    def end(self, episode: int, success: bool) -> None:
+        self._file.write(json.dumps({"kind": "end", "episode": episode, "success": success}) + "\n")
+
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
             self._file = None
 
     @staticmethod
-    def read(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-        """(the episode's start, its steps in order); ValueError where the file holds no episode start."""
+    def read(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any] | None]:
+        """(the episode's start, its steps in order, its end or None); ValueError where the file holds no episode
+        start."""
         try:
             lines = Path(path).read_text().splitlines()
         except OSError as exc:
@@ -191,11 +199,13 @@ class WorldJournal:
         if not records or records[0].get("kind") != "episode":
             raise ValueError(f"cannot resume the world: {path} holds no episode start")
         start = records[0]
-        steps = [r for r in records[1:] if r.get("kind") == "step" and r.get("episode") == start["episode"]]
+        mine = [r for r in records[1:] if r.get("episode") == start["episode"]]
+        steps = [r for r in mine if r.get("kind") == "step"]
         for k, record in enumerate(steps):
             if record["step"] != k:
                 raise ValueError(f"cannot resume the world: {path} skips from step {k - 1} to {record['step']}")
-        return start, steps
+        ends = [r for r in mine if r.get("kind") == "end"]
+        return start, steps, ends[0] if ends else None
 
 
 @dataclass
@@ -621,6 +631,8 @@ class WorldServer:
             success = all(outcomes.get(a) == "arrived" for a in names)
             stats.episodes_done += 1
             stats.successes += int(success)
+            if self._journal is not None:
+                self._journal.end(env.episode, success)
             publish_json("events", {"event": "episode_end", "episode": env.episode, "steps": env.step_count,
                                     "success": success, "outcomes": dict(outcomes),
                                     "reward": float(sum(episode_rewards.values())),
@@ -635,6 +647,8 @@ class WorldServer:
                 return
             begin(env.episode + 1)
         elif resumed == "next":
+            if self._done():
+                return
             begin(env.episode + 1, first=True)
         last_status = 0.0
         rate_start, rate_steps = time.monotonic(), 0
@@ -728,7 +742,7 @@ class WorldServer:
         where the last world died and that step's frames sent again. Returns 'step' (resumed there), 'episode_over'
         (the replayed episode had ended, its end not yet counted) or 'next' (the next episode is to begin)."""
         cfg, env, stats = self.config, self.env, self.stats
-        start, steps = WorldJournal.read(cfg.state)
+        start, steps, ended = WorldJournal.read(cfg.state)
         for name in CARRIED:
             setattr(stats, name, int(start.get(name, 0)))
         self._tallied = {name: int(start.get(name, 0)) for name in TALLIED}
@@ -737,12 +751,16 @@ class WorldServer:
         stats.total_steps += len(steps)
         stats.missed_actions += sum(int(r.get("missed", 0)) for r in steps)
         episode = int(start["episode"])
+        if ended is not None:  # over and announced: counted, and the next one begins
+            stats.episodes_done += 1
+            stats.successes += int(bool(ended.get("success")))
         where = {"event": "world_restart", "restarts": stats.world_restarts, "resume": cfg.resume,
                  "interrupted_episode": episode, "interrupted_step": len(steps)}
-        if cfg.resume == "episode":
+        if cfg.resume == "episode" or ended is not None:
             env.episode = episode  # the next one begins
-            self.announce(f"world restart {stats.world_restarts}: episode {episode} was cut at step {len(steps)}; "
-                          f"starting episode {episode + 1}")
+            how = "had ended" if ended is not None else f"was cut at step {len(steps)}"
+            self.announce(f"world restart {stats.world_restarts}: episode {episode} {how}; starting episode "
+                          f"{episode + 1}")
             publish_json("events", {**where, "episode": episode + 1, "step": 0})
             return "next"
         env.episode = episode - 1
@@ -761,9 +779,7 @@ class WorldServer:
                 if terms[agent] or truncs[agent]:
                     outcomes[agent] = infos[agent]["outcome"]
             frames = {agent: (rewards[agent], terms[agent], truncs[agent], actions[agent], None) for agent in acted}
-        self._journal.begin(env.episode, at_start)
-        for k, record in enumerate(steps):  # the journal goes on as it was, with this restart counted
-            self._journal.step(env.episode, k, record["actions"], int(record.get("missed", 0)))
+        self._journal.begin(env.episode, at_start, steps)  # the journal goes on as it was, this restart counted
         stats.episode, stats.step = env.episode, env.step_count
         self.box.open((env.episode, env.step_count))
         self._republish.clear()  # every agent present now gets the frames below

@@ -9,12 +9,15 @@ import signal
 import threading
 import time
 
+import pytest
+
 from swarm.launcher import LaunchConfig, Launcher
 from training.checkpoint import read_learner_file
 from training.config import make_config
 from training.replay import COMPLETE, HAS_ACTION
 from training.trainer import Trainer
 from world import make_env
+from world.server import ServerConfig, WorldJournal
 
 STEPS = 200
 WAIT_S = 120.0
@@ -114,3 +117,31 @@ def test_a_world_killed_mid_episode_resumes_and_every_step_is_stored_once(tmp_pa
     assert sorted(complete) == sorted(steps), "a step lost, or one the world never took"
     assert len(stored) - len(complete) <= 1
     assert all(action == steps[key]["actions"]["uav_0"] for key, action in complete.items())
+
+
+def test_the_world_checkpoint_keeps_one_episode_and_reads_back_what_was_whole(tmp_path):
+    path = tmp_path / "world" / "state.jsonl"
+    journal = WorldJournal(path)
+    journal.begin(4, {"total_steps": 100})
+    journal.step(4, 0, {"uav_0": 1}, 0)
+    journal.step(4, 1, {"uav_0": 6}, 1)
+    journal.close()
+    with open(path, "a") as cut:
+        cut.write('{"kind": "step", "episode": 4, "st')  # killed while writing a line
+    start, steps, ended = WorldJournal.read(path)
+    assert start["episode"] == 4 and start["total_steps"] == 100 and ended is None
+    assert [r["actions"]["uav_0"] for r in steps] == [1, 6] and steps[1]["missed"] == 1
+    journal.begin(4, {"total_steps": 100}, steps)  # a restarted world going on with the same episode
+    journal.end(4, True)
+    journal.close()
+    assert WorldJournal.read(path)[1] == steps and WorldJournal.read(path)[2]["success"] is True
+    journal.begin(5, {"total_steps": 102})  # the next episode replaces the file
+    journal.close()
+    assert WorldJournal.read(path)[:2] == ({"kind": "episode", "episode": 5, "total_steps": 102}, [])
+    path.write_text('{"kind": "step", "episode": 5, "step": 0}\n')
+    with pytest.raises(ValueError, match="holds no episode start"):
+        WorldJournal.read(path)
+    with pytest.raises(ValueError, match="resume needs state"):
+        ServerConfig(resume="step")
+    with pytest.raises(ValueError, match="resume='later' is unknown"):
+        ServerConfig(resume="later", state=path)
