@@ -30,6 +30,10 @@ _LOWLATENCY = {"lowlatency": True, "qos": {"enabled": False}}
 no batching task between (it needs QoS off; no key of the run uses priorities). Both ends must ask for it."""
 
 
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+"""How a client session retries its router's endpoints once its link is lost."""
+
+
 def _endpoints(endpoints: Sequence[str]) -> list[str]:
     if isinstance(endpoints, str) or not endpoints:
         raise ValueError(f"expected a non-empty list of endpoints, got {endpoints!r}")
@@ -86,7 +90,9 @@ def client_config(*, connect: Sequence[str], credentials: Credentials, tls: TlsF
     """
     settings = {
         "mode": "client",
-        "connect": {"endpoints": _endpoints(connect)},
+        # A session that lost its router tries its endpoints again, at most a second apart (Zenoh's default is up
+        # to 4 s): a restarted world, the run's router, has its clients back within about a second.
+        "connect": {"endpoints": _endpoints(connect), "retry": dict(RECONNECT)},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "auth": {"usrpwd": {"user": credentials.user, "password": credentials.password}},

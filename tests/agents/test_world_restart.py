@@ -145,3 +145,36 @@ def test_the_world_checkpoint_keeps_one_episode_and_reads_back_what_was_whole(tm
         ServerConfig(resume="step")
     with pytest.raises(ValueError, match="resume='later' is unknown"):
         ServerConfig(resume="later", state=path)
+
+
+def test_in_fly_mode_a_restarted_world_starts_the_next_episode_and_the_recording_marks_the_gap(tmp_path):
+    from swarm.recording.inspection import inspect_recording
+
+    trained = tmp_path / "trained"
+    Trainer(make_config("c51-duel", "cpu", scenario="tiny", seed=1, steps=20, **LEARNER), trained).run(progress=False)
+    policies = tmp_path / "policies"
+    policies.mkdir()
+    (policies / "uav0.pt").write_bytes(sorted((trained / "checkpoints").glob("learner_0-*.pt"))[-1].read_bytes())
+    recording = tmp_path / "run" / "session.mcap"
+    launch = LaunchConfig(scenario="tiny", agents=1, mode="fly", episodes=3, seed=2, run="comeback-fly",
+                          out=tmp_path / "run", policy_dir=policies, record=recording, restart_agents=False,
+                          world_restarts=1)
+    launcher = Launcher(launch, say=lambda line: None, progress=False)
+    summary: dict = {}
+    runner = threading.Thread(target=lambda: summary.update(launcher.run()), daemon=True)
+    runner.start()
+    try:
+        wait_for(lambda: journaled_steps(launcher.world_state) >= 3, "a few steps into the first episode", runner)
+        launcher.children["world"].signal(signal.SIGKILL)
+        runner.join(WAIT_S * 2)
+    finally:
+        launcher.stop()
+        runner.join(WAIT_S)
+    assert not runner.is_alive() and summary, "the session did not end"
+    assert summary["world_restarts"] == 1 and summary["episodes"] == 3
+    found = inspect_recording(recording)
+    [restart] = found.world_restarts
+    assert restart["resume"] == "episode" and restart["interrupted_episode"] == 0 and restart["interrupted_step"] >= 3
+    assert (restart["episode"], restart["step"]) == (1, 0)
+    assert [e["episode"] for e in found.ended_episodes] == [1, 2, 3]  # episode 0 was cut: it never ended
+    assert "world restarts: 1" in found.text() and "went on at the next episode, episode 1" in found.text()
