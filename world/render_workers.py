@@ -31,17 +31,22 @@ def _state(env: Any) -> tuple[int, int, list[str], bytes, bytes]:
 
 
 def _serve(conn: Any, scenario: str, overrides: dict[str, Any], slot: int, slots: int) -> None:
-    """A worker's loop: ('reset', seed), ('advance', actions) or ('stop',) in; frames and reports out."""
+    """A worker's loop: ('reset', seed, episode), ('advance', actions) or ('stop',) in; frames and reports out."""
     from world.env import make_env
 
     env = make_env(scenario, **overrides)
     try:
         conn.send(("up",))
         while True:
-            command = conn.recv()
+            try:
+                command = conn.recv()
+            except (EOFError, OSError):
+                return  # the server is gone (killed): nothing left to render for
             if command[0] == "stop":
                 return
             if command[0] == "reset":
+                if command[2] is not None:
+                    env.episode = command[2] - 1  # the server's index (a restarted world goes on from its own)
                 env.reset(seed=command[1])
             else:
                 acted = env.advance(command[1])[0]
@@ -91,9 +96,10 @@ class RenderWorkers:
         for conn in self._conns:
             conn.send(command)
 
-    def reset(self, seed: int) -> None:
-        """Reset every replica; call before the server's own ``env.reset(seed=seed)`` (they run meanwhile)."""
-        self._send(("reset", seed))
+    def reset(self, seed: int, episode: int | None = None) -> None:
+        """Reset every replica (for episode ``episode``, else their next); call before the server's own
+        ``env.reset(seed=seed)`` (they run meanwhile)."""
+        self._send(("reset", seed, episode))
 
     def advance(self, actions: dict[str, int]) -> None:
         """Step every replica; call before the server's own ``env.advance(actions)`` (they run meanwhile)."""

@@ -796,7 +796,7 @@ class WorldServer:
     def _reset(self, seed: int) -> dict[str, Any]:
         """Reset the env (and its replicas, at the same time) for the next episode; its first frames."""
         if self._workers is not None:
-            self._workers.reset(seed)
+            self._workers.reset(seed, self.env.episode + 1)
         observations, _ = self.env.reset(seed=seed)
         if self._workers is not None:
             self._workers.settle(self.env)
