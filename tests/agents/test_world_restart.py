@@ -92,9 +92,11 @@ def test_a_world_killed_mid_episode_resumes_and_every_step_is_stored_once(tmp_pa
     assert not runner.is_alive() and summary, "the session did not end"
     assert summary["world_restarts"] == 2 and summary["status"]["world_restarts"] == 2
     assert summary["status"]["total_steps"] == STEPS and summary["status"]["missed_actions"] == 0
-    resumed = re.findall(r"world restart \d+: resumed episode \d+ at step (\d+)",
-                         launcher.children["world"].log_path.read_text())
-    assert len(resumed) == 2 and all(int(step) > 0 for step in resumed), resumed
+    log = launcher.children["world"].log_path.read_text()
+    assert len(re.findall(r"^world restart \d+: ", log, re.MULTILINE)) == 2
+    # Mid-episode (an episode may also end in the instant between the look at the journal and the kill).
+    resumed = re.findall(r"world restart \d+: resumed episode \d+ at step (\d+)", log)
+    assert any(int(step) > 0 for step in resumed), resumed
 
     # The world's trace: a step it wrote but had not journaled when it died comes twice, the same.
     steps: dict[tuple[int, int], dict] = {}
