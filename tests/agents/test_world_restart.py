@@ -180,3 +180,23 @@ def test_in_fly_mode_a_restarted_world_starts_the_next_episode_and_the_recording
     assert (restart["episode"], restart["step"]) == (1, 0)
     assert [e["episode"] for e in found.ended_episodes] == [1, 2, 3]  # episode 0 was cut: it never ended
     assert "world restarts: 1" in found.text() and "went on at the next episode, episode 1" in found.text()
+
+
+def test_an_agent_takes_a_restarted_worlds_resent_frame_of_the_step_it_last_took_but_no_other_repeat():
+    import numpy as np
+
+    from swarm.fabric import codec
+
+    frame = np.zeros(codec.OBSERVATION_SHAPE, dtype=np.uint8)
+    intake = codec.observation_intake("comeback", once_per_step=True)
+
+    def observation(stream, seq, resent=False):
+        return codec.encode_observation(codec.Observation("comeback", stream, 3, 7, seq, 0.0, False, False, frame,
+                                                          run_step=40, applied=2, resent=resent))
+
+    assert intake.accept(observation(11, 5)) is not None
+    assert intake.accept(observation(11, 6, resent=True)) is None  # the same world re-sending: a repeat
+    assert intake.accept(observation(12, 1)) is None  # a new world's frame of that step, not re-sent: a repeat
+    taken = intake.accept(observation(13, 1, resent=True))  # a restarted world sending it again
+    assert taken is not None and taken.resent and taken.stream == 13
+    assert intake.counts.repeats == 2 and intake.counts.restarts == 1
