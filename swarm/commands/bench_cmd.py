@@ -16,6 +16,7 @@ BENCHES = {
     "flood": "bench.flood",
     "view": "bench.view",
     "train": "bench.train",
+    "scale": "bench.scale",
 }
 
 
