@@ -23,8 +23,8 @@ For each scenario (default `s1`, `s1-n6`, `s1-n12`: s1's city with 3, 6 and 12 U
   `--router`, a separate `swarm router` process routes (two hops) and that process is measured; the world's CPU
   is then `world_cpu`.
 
-Repeats run the scenarios in alternating order (3, 6, 12, then 12, 6, 3, ...), so that a drift in the machine's
-speed favours none; figures are medians with the spread (min-max) over repeats. `cpu_busy` is the fraction of
+Repeats run the scenarios in alternating order (3, 6, 12, then 12, 6, 3, ...), the in-process worlds back to back
+and then the sessions, so that a drift in the machine's speed favours none; figures are medians with the spread (min-max) over repeats. `cpu_busy` is the fraction of
 all cores busy (from /proc/stat) during the lockstep windows and `load_avg` the 1-minute load before and after:
 on a shared machine every rate moves with them. Progress goes to stderr, the table to stdout, and with --json
 one JSON object last; `--plot FILE.png` draws the four figures against N.
@@ -100,12 +100,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         try:
             for repeat in range(args.repeats):
                 order = scenarios if repeat % 2 == 0 else scenarios[::-1]
+                # The in-process worlds back to back, then the sessions, each in this repeat's order: the paired
+                # ratio compares figures taken within a minute or so of each other.
+                figures = {name: {"world_frames_per_s": envs.frames_per_s(name, args.world_steps)} for name in order}
                 for name in order:
-                    figures = {"world_frames_per_s": envs.frames_per_s(name, args.world_steps)}
                     if not args.no_lockstep:
-                        figures |= lockstep(work / f"{name}-{repeat}", name, sizes[name], policies[name], args)
-                    measured[name].append(figures)
-                    _say(f"repeat {repeat} {name} ({sizes[name]} UAVs): " + _progress(figures))
+                        figures[name] |= lockstep(work / f"{name}-{repeat}", name, sizes[name], policies[name], args)
+                    measured[name].append(figures[name])
+                    _say(f"repeat {repeat} {name} ({sizes[name]} UAVs): " + _progress(figures[name]))
         finally:
             envs.close()
     figures = summarise(measured, sizes, args)
