@@ -139,7 +139,7 @@ class Policy:
             resumed_at = self.learner.clock + 1 if self.resumed else None
             self.board = LearnerBoard(self._checkpoint.parent, purge_step=resumed_at)
         else:
-            configure_torch(1)
+            _configure_torch_to_fly(configure_torch)
             self._greedy = load_greedy_policy(cfg.policy)
             self.resumed = False
         self._last_key: list[tuple[int, int, int] | None] = [None] * max(1, len(self.streams))
@@ -243,6 +243,27 @@ class Policy:
             self._writer.close()
         if self.learner is not None:
             self.learner.close()
+
+
+def _configure_torch_to_fly(configure_torch: Callable[[int], None]) -> None:
+    """``configure_torch(1)`` for a greedy policy, with deterministic algorithms set at ATen's level.
+
+    ``torch.use_deterministic_algorithms`` also sets the flag of torch.compile's compiler (inductor), and importing
+    inductor's config to do so loads about 800 modules, some 70 MB of an agent's memory; nothing compiled runs in
+    fly mode, so the ops run as they would with it. Where this torch lacks the ATen call, ``configure_torch``."""
+    import torch
+    import torch.utils.deterministic
+
+    from training.runtime import _keep_large_blocks_in_heap
+
+    set_deterministic = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if set_deterministic is None:
+        configure_torch(1)
+        return
+    torch.set_num_threads(1)
+    set_deterministic(True, warn_only=False)
+    torch.utils.deterministic.fill_uninitialized_memory = False
+    _keep_large_blocks_in_heap()
 
 
 def load_greedy_policy(path: Path) -> Callable[..., int]:
