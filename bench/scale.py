@@ -2,32 +2,33 @@
 
 For each scenario (default `s1`, `s1-n6`, `s1-n12`: s1's city with 3, 6 and 12 UAVs), every repeat measures:
 
-- `world_frames_per_s`: camera frames per second of whole world steps under random actions in this process
+1. `world_frames_per_s`: camera frames per second of whole world steps under random actions in this process
   (`bench world`'s measurement: motion, collisions, reward and rendering; each frame is one UAV's 84x84 camera
   image). It is the camera path's throughput, one over the cost of a camera frame: the goal is that this cost
   does not grow with N, `world_frames_ratio` (12 UAVs over 3, median of the repeats' paired ratios) >= 0.8.
   `world_steps_per_s` is the rate each camera gets (one frame a step), which falls as 1/N where the cost of a
   frame stays the same.
-- `lockstep_steps_per_s`: the world server and one fly-mode agent process per UAV over a real Zenoh router
+2. `lockstep_steps_per_s`: the world server and one fly-mode agent process per UAV over a real Zenoh router
   (`swarm launch --mode fly`, untrained networks: the fabric's cost does not depend on the weights), world steps
   over the time from its first observation to its last step (the world's own summary line);
   `lockstep_frames_per_s` the frames it published in that time (from its trace: the UAVs still flying each step).
-- `agent_pss_mb`: each agent process's proportional set size (the `Pss:` line of /proc/PID/smaps_rollup), read
+3. `agent_pss_mb`: each agent process's proportional set size (the `Pss:` line of /proc/PID/smaps_rollup), read
   while the world steps, after `--warmup-steps`; the shared libraries' pages (torch's, Zenoh's) are split among
   the processes that map them, so PSS is what one more agent costs the host, where RSS counts them whole in each.
   Goal: <= 200 MB. `agent_rss_mb` and `agent_uss_mb` (private pages only) are beside it, and the world's PSS.
-- `router_cpu`: CPU time of the router process over the same window (utime + stime of /proc/PID/stat), in cores
+4. `router_cpu`: CPU time of the router process over the same window (utime + stime of /proc/PID/stat), in cores
   (1.0: one core busy), and per world step. By default the world is the run's router (one hop, as `swarm launch`
   runs), so the router process is the world process and its figure includes rendering; `router_zenoh_cpu` is the
   share of its Zenoh runtime threads (the routing the world does besides putting its own frames). With
   `--router`, a separate `swarm router` process routes (two hops) and that process is measured; the world's CPU
   is then `world_cpu`.
 
-Repeats run the scenarios in alternating order (3, 6, 12, then 12, 6, 3, ...), the in-process worlds back to back
-and then the sessions, so that a drift in the machine's speed favours none; figures are medians with the spread (min-max) over repeats. `cpu_busy` is the fraction of
-all cores busy (from /proc/stat) during the lockstep windows and `load_avg` the 1-minute load before and after:
-on a shared machine every rate moves with them. Progress goes to stderr, the table to stdout, and with --json
-one JSON object last; `--plot FILE.png` draws the four figures against N.
+Repeats run the scenarios in alternating order (3, 6, 12, then 12, 6, 3, ...), the in-process worlds back to
+back and then the sessions, so that a drift in the machine's speed favours none; figures are medians with the
+spread (min-max) over repeats (for the agents' memory, over every agent of every repeat). `cpu_busy` is the
+fraction of all cores busy (from /proc/stat) during the lockstep windows and `load_avg` the 1-minute load before
+and after: on a shared machine every rate moves with them. Progress goes to stderr, the table to stdout, and with
+--json one JSON object last; `--plot FILE.png` draws the four figures against N.
 """
 
 from __future__ import annotations
@@ -338,7 +339,7 @@ def summarise(measured: dict[str, list[dict[str, Any]]], sizes: dict[str, int], 
         "world_steps": args.world_steps,
         "router_process": None if args.no_lockstep else (
             "a separate swarm router (two hops)" if args.router else "the world process, its own router (one hop)"),
-        "rows": rows,
+        "rows": _Rows(rows),
     }
     if not args.no_lockstep:
         worst = max(r["agent_pss_mb"]["max"] for r in rows)
@@ -350,8 +351,18 @@ def summarise(measured: dict[str, list[dict[str, Any]]], sizes: dict[str, int], 
 
 
 def _spread(values: list[float]) -> dict[str, float]:
-    return {"median": round(statistics.median(values), 3 if max(map(abs, values), default=0) < 10 else 1),
-            "min": round(min(values), 3), "max": round(max(values), 3)}
+    return {"median": round(statistics.median(values), 3), "min": round(min(values), 3),
+            "max": round(max(values), 3)}
+
+
+class _Rows(list):
+    """The figures by scenario: a list in the JSON object, and a pointer to the table where figures are printed one
+    a line (`swarm bench scale` without --json)."""
+
+    def __str__(self) -> str:
+        return f"{', '.join(row['scenario'] for row in self)}: in the table above (--json: every figure)"
+
+    __format__ = lambda self, spec: format(str(self), spec)  # noqa: E731
 
 
 def table(figures: dict[str, Any]) -> str:
