@@ -6,8 +6,9 @@ For each scenario (default `s1`, `s1-n6`, `s1-n12`: s1's city with 3, 6 and 12 U
   (`bench world`'s measurement: motion, collisions, reward and rendering; each frame is one UAV's 84x84 camera
   image). It is the camera path's throughput, one over the cost of a camera frame: the goal is that this cost
   does not grow with N, `world_frames_ratio` (12 UAVs over 3, median of the repeats' paired ratios) >= 0.8.
-  `world_steps_per_s` is the rate each camera gets (one frame a step), which falls as 1/N where the cost of a
-  frame stays the same.
+  `world_frames_per_cpu_s` counts the same frames over the CPU time this process spent on them, which other work
+  on the machine blurs less than wall-clock time (`world_frames_cpu_ratio`). `world_steps_per_s` is the rate each
+  camera gets (one frame a step), which falls as 1/N where the cost of a frame stays the same.
 2. `lockstep_steps_per_s`: the world server and one fly-mode agent process per UAV over a real Zenoh router
   (`swarm launch --mode fly`, untrained networks: the fabric's cost does not depend on the weights), world steps
   over the time from its first observation to its last step (the world's own summary line);
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 order = scenarios if repeat % 2 == 0 else scenarios[::-1]
                 # The in-process worlds back to back, then the sessions, each in this repeat's order: the paired
                 # ratio compares figures taken within a minute or so of each other.
-                figures = {name: {"world_frames_per_s": envs.frames_per_s(name, args.world_steps)} for name in order}
+                figures = {name: envs.frames_per_s(name, args.world_steps) for name in order}
                 for name in order:
                     if not args.no_lockstep:
                         figures[name] |= lockstep(work / f"{name}-{repeat}", name, sizes[name], policies[name], args)
@@ -128,7 +129,9 @@ class _Envs:
         self.envs: dict[str, Any] = {}
         self.rngs: dict[str, Any] = {}
 
-    def frames_per_s(self, name: str, steps: int) -> float:
+    def frames_per_s(self, name: str, steps: int) -> dict[str, float]:
+        """``world_frames_per_s`` (bench world's figure, frames a wall-clock second) and ``world_frames_per_cpu_s``
+        (the same frames over this process's CPU time meanwhile: what other work on the machine blurs less)."""
         import numpy as np
 
         from bench.world import _frames_per_s
@@ -139,7 +142,10 @@ class _Envs:
             env.reset(seed=self.seed)
             self.envs[name], self.rngs[name] = env, np.random.default_rng(self.seed)
             _frames_per_s(env, self.rngs[name], min(steps, 20))  # warm: the first renders are slower
-        return _frames_per_s(self.envs[name], self.rngs[name], steps)
+        cpu, wall = time.process_time(), time.perf_counter()
+        fps = _frames_per_s(self.envs[name], self.rngs[name], steps)
+        cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+        return {"world_frames_per_s": fps, "world_frames_per_cpu_s": fps * wall / cpu}
 
     def close(self) -> None:
         for env in self.envs.values():
@@ -326,12 +332,16 @@ def summarise(measured: dict[str, list[dict[str, Any]]], sizes: dict[str, int], 
         rows.append(row)
     small, large = rows[0], rows[-1]
     small_runs, large_runs = measured[small["scenario"]], measured[large["scenario"]]
-    ratios = [b["world_frames_per_s"] / a["world_frames_per_s"] for a, b in zip(small_runs, large_runs, strict=True)]
+    pairs = list(zip(small_runs, large_runs, strict=True))
+    ratios = [b["world_frames_per_s"] / a["world_frames_per_s"] for a, b in pairs]
+    cpu_ratios = [b["world_frames_per_cpu_s"] / a["world_frames_per_cpu_s"] for a, b in pairs]
     figures: dict[str, Any] = {
         "scenarios": [r["scenario"] for r in rows],
         "uavs": [r["uavs"] for r in rows],
         "world_frames_ratio": round(statistics.median(ratios), 3),
         "world_frames_ratios": [round(r, 3) for r in ratios],
+        "world_frames_cpu_ratio": round(statistics.median(cpu_ratios), 3),
+        "world_frames_cpu_ratios": [round(r, 3) for r in cpu_ratios],
         "world_frames_ratio_of": f"{large['uavs']} UAVs over {small['uavs']}",
         "goal_world_frames_ratio": GOAL_FRAMES_RATIO,
         "repeats": args.repeats,
@@ -346,7 +356,7 @@ def summarise(measured: dict[str, list[dict[str, Any]]], sizes: dict[str, int], 
         figures |= {"agent_pss_mb_max": worst, "goal_agent_pss_mb": GOAL_AGENT_PSS_MB,
                     "lockstep_steps_ratio": round(statistics.median(
                         b["lockstep_steps_per_s"] / a["lockstep_steps_per_s"]
-                        for a, b in zip(small_runs, large_runs, strict=True)), 3)}
+                        for a, b in pairs), 3)}
     return figures
 
 
@@ -367,7 +377,8 @@ class _Rows(list):
 
 def table(figures: dict[str, Any]) -> str:
     """The figures by swarm size, one line each: medians, and (min-max) over repeats."""
-    columns = [("world_frames_per_s", "world frames/s", "{:.0f}"), ("world_steps_per_s", "world steps/s", "{:.1f}"),
+    columns = [("world_frames_per_s", "world frames/s", "{:.0f}"),
+               ("world_frames_per_cpu_s", "frames/CPU s", "{:.0f}"), ("world_steps_per_s", "world steps/s", "{:.1f}"),
                ("lockstep_steps_per_s", "lockstep steps/s", "{:.1f}"),
                ("lockstep_frames_per_s", "lockstep frames/s", "{:.0f}"),
                ("agent_pss_mb", "agent PSS MB", "{:.1f}"), ("agent_rss_mb", "agent RSS MB", "{:.0f}"),
@@ -388,7 +399,8 @@ def table(figures: dict[str, Any]) -> str:
     out += ["  ".join(c.rjust(w) for c, w in zip(line, widths, strict=True)) for line in lines]
     out.append(f"medians (min-max) over {figures['repeats']} repeat(s). world frames/s: camera frames of whole world "
                f"steps in one process, all cameras; world_frames_ratio {figures['world_frames_ratio']} "
-               f"({figures['world_frames_ratio_of']}, goal >= {GOAL_FRAMES_RATIO})")
+               f"({figures['world_frames_ratio_of']}, goal >= {GOAL_FRAMES_RATIO}); per CPU second "
+               f"{figures['world_frames_cpu_ratio']}")
     if "agent_pss_mb_max" in figures:
         out.append(f"agent PSS: largest {figures['agent_pss_mb_max']} MB (goal <= {GOAL_AGENT_PSS_MB:g}); router CPU "
                    f"measured on {figures['router_process']}")
@@ -404,15 +416,16 @@ def plot(figures: dict[str, Any], path: Path) -> Path:
 
     rows = figures["rows"]
     n = [r["uavs"] for r in rows]
+    router = "the world, its own router" if "one hop" in str(figures.get("router_process")) else "swarm router"
     panels = [
         ("camera frames/s (all cameras)", [("world_frames_per_s", "world, in process"),
+                                           ("world_frames_per_cpu_s", "world, per CPU second"),
                                            ("lockstep_frames_per_s", "lockstep over Zenoh")], None),
         ("lockstep steps/s", [("lockstep_steps_per_s", "world + N agent processes"),
                               ("world_steps_per_s", "world alone, in process")], None),
         ("PSS per agent process (MB)", [("agent_pss_mb", "PSS"), ("agent_uss_mb", "private (USS)")],
          GOAL_AGENT_PSS_MB),
-        ("router process CPU (cores)", [("router_cpu", "router process"), ("router_zenoh_cpu", "its Zenoh threads")],
-         None),
+        ("router process CPU (cores)", [("router_cpu", router), ("router_zenoh_cpu", "its Zenoh threads")], None),
     ]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.5), dpi=100)
     for ax, (title, series, goal) in zip(axes.flat, panels, strict=True):

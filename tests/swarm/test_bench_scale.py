@@ -58,10 +58,11 @@ def test_a_short_scale_run_measures_every_size_and_prints_a_table_json_figures_a
     assert figures["scenarios"] == ["tiny", "s1"] and figures["uavs"] == [1, 3]  # sorted by the swarm's size
     assert figures["router_process"] == "the world process, its own router (one hop)"
     assert figures["world_frames_ratio_of"] == "3 UAVs over 1" and figures["world_frames_ratio"] > 0
+    assert figures["world_frames_cpu_ratio"] > 0 and len(figures["world_frames_cpu_ratios"]) == 1
     for row in figures["rows"]:
         assert row["repeats"] == 1
-        for key in ("world_frames_per_s", "world_steps_per_s", "lockstep_steps_per_s", "lockstep_frames_per_s",
-                    "router_cpu", "world_cpu"):
+        for key in ("world_frames_per_s", "world_frames_per_cpu_s", "world_steps_per_s", "lockstep_steps_per_s",
+                    "lockstep_frames_per_s", "router_cpu", "world_cpu"):
             assert set(row[key]) == {"median", "min", "max"} and row[key]["median"] > 0, key
         pss, rss = row["agent_pss_mb"], row["agent_rss_mb"]
         assert 0 < pss["min"] <= pss["max"] < rss["min"]  # every agent's PSS, each below its RSS
