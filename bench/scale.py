@@ -408,7 +408,8 @@ def table(figures: dict[str, Any]) -> str:
 
 
 def plot(figures: dict[str, Any], path: Path) -> Path:
-    """Four panels against N: camera frames/s, lockstep steps/s, agent PSS and router CPU (medians, min-max)."""
+    """Four panels against N: camera frames/s, lockstep steps/s (with the rate a cost linear in N would give), agent
+    PSS and router CPU (medians, min-max)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -421,8 +422,7 @@ def plot(figures: dict[str, Any], path: Path) -> Path:
         ("camera frames/s (all cameras)", [("world_frames_per_s", "world, in process"),
                                            ("world_frames_per_cpu_s", "world, per CPU second"),
                                            ("lockstep_frames_per_s", "lockstep over Zenoh")], None),
-        ("lockstep steps/s", [("lockstep_steps_per_s", "world + N agent processes"),
-                              ("world_steps_per_s", "world alone, in process")], None),
+        ("lockstep steps/s", [("lockstep_steps_per_s", "world + N agent processes")], None),
         ("PSS per agent process (MB)", [("agent_pss_mb", "PSS"), ("agent_uss_mb", "private (USS)")],
          GOAL_AGENT_PSS_MB),
         ("router process CPU (cores)", [("router_cpu", router), ("router_zenoh_cpu", "its Zenoh threads")], None),
@@ -442,6 +442,10 @@ def plot(figures: dict[str, Any], path: Path) -> Path:
             base = rows[0]["world_frames_per_s"]["median"]
             ax.axhline(GOAL_FRAMES_RATIO * base, color="tab:red", linestyle="--", linewidth=1,
                        label=f"goal: {GOAL_FRAMES_RATIO:g} x world at {n[0]}")
+        if title.startswith("lockstep") and "lockstep_steps_per_s" in rows[0]:
+            base = rows[0]["lockstep_steps_per_s"]["median"] * n[0]
+            ax.plot(n, [base / k for k in n], color="grey", linestyle=":", label=f"{n[0]}-UAV rate x {n[0]}/N "
+                    "(cost linear in N)")
         ax.set_title(title)
         ax.set_xlabel("UAVs (N)")
         ax.set_xticks(n)
