@@ -153,13 +153,21 @@ class _Envs:
 
 
 def _policies(folder: Path, scenarios: list[str], sizes: dict[str, int], seed: int) -> dict[str, Path]:
-    """Untrained learner checkpoints as fly mode loads them (uav<i>.pt), one folder per scenario."""
-    from bench.transport import _policies as untrained
+    """Untrained learner checkpoints as fly mode loads them (uav<i>.pt), one folder per scenario (`bench transport`'s),
+    written by a child process: this one never maps torch, which would take a share of the agents' shared pages and
+    lower their PSS."""
+    import subprocess
 
     out = {}
     for name in scenarios:
         _say(f"policies: {sizes[name]} untrained networks for {name}")
-        out[name] = untrained(folder / name, name, seed)
+        out[name] = folder / name
+        code = "import sys; from pathlib import Path; from bench.transport import _policies; " \
+               "_policies(Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]))"
+        done = subprocess.run([sys.executable, "-c", code, str(out[name]), name, str(seed)], capture_output=True,
+                              text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"writing the policies for {name} failed: {done.stderr.strip()[-1000:]}")
     return out
 
 
