@@ -158,16 +158,14 @@ def _policies(folder: Path, scenarios: list[str], sizes: dict[str, int], seed: i
     lower their PSS."""
     import subprocess
 
-    out = {}
-    for name in scenarios:
-        _say(f"policies: {sizes[name]} untrained networks for {name}")
-        out[name] = folder / name
-        code = "import sys; from pathlib import Path; from bench.transport import _policies; " \
-               "_policies(Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]))"
-        done = subprocess.run([sys.executable, "-c", code, str(out[name]), name, str(seed)], capture_output=True,
-                              text=True)
-        if done.returncode != 0:
-            raise RuntimeError(f"writing the policies for {name} failed: {done.stderr.strip()[-1000:]}")
+    out = {name: folder / name for name in scenarios}
+    _say(f"policies: untrained networks for {', '.join(f'{sizes[n]} UAVs' for n in scenarios)}")
+    code = ("import sys; from pathlib import Path; from bench.transport import _policies\n"
+            "for name, path in zip(sys.argv[2::2], sys.argv[3::2]): _policies(Path(path), name, int(sys.argv[1]))")
+    pairs = [str(v) for name in scenarios for v in (name, out[name])]
+    done = subprocess.run([sys.executable, "-c", code, str(seed), *pairs], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"writing the untrained policies failed: {done.stderr.strip()[-1000:]}")
     return out
 
 
