@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 figures = {name: envs.frames_per_s(name, args.world_steps) for name in order}
                 for name in order:
                     if not args.no_lockstep:
-                        figures[name] |= lockstep(work / f"{name}-{repeat}", name, sizes[name], policies[name], args)
+                        figures[name] |= lockstep(work / f"{_folder_name(scenarios, name)}-{repeat}", name, sizes[name],
+                                                  policies[name], args)
                     measured[name].append(figures[name])
                     _say(f"repeat {repeat} {name} ({sizes[name]} UAVs): " + _progress(figures[name]))
         finally:
@@ -119,6 +120,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         plot(figures, args.plot)
         _say(f"plot: {args.plot}")
     return figures
+
+
+def _folder_name(scenarios: list[str], name: str) -> str:
+    """A folder name for a scenario: its name, or for a TOML file its file name's stem after its place in the list
+    (two files of one name in different folders stay apart)."""
+    if name.endswith(".toml"):
+        return f"{scenarios.index(name)}-{Path(name).stem}"
+    return name
 
 
 class _Envs:
@@ -158,7 +167,7 @@ def _policies(folder: Path, scenarios: list[str], sizes: dict[str, int], seed: i
     lower their PSS."""
     import subprocess
 
-    out = {name: folder / name for name in scenarios}
+    out = {name: folder / _folder_name(scenarios, name) for name in scenarios}
     _say(f"policies: untrained networks for {', '.join(f'{sizes[n]} UAVs' for n in scenarios)}")
     code = ("import sys; from pathlib import Path; from bench.transport import _policies\n"
             "for name, path in zip(sys.argv[2::2], sys.argv[3::2]): _policies(Path(path), name, int(sys.argv[1]))")
@@ -330,7 +339,6 @@ def summarise(measured: dict[str, list[dict[str, Any]]], sizes: dict[str, int], 
             if key.startswith("agent_") and key.endswith("_mb"):
                 every = [v for per_repeat in values for v in per_repeat]  # each agent of each repeat
                 row[key] = _spread(every)
-                row[key]["max"] = round(max(every), 1)
             elif all(isinstance(v, int | float) for v in values):
                 row[key] = _spread(values)
         fps = row["world_frames_per_s"]

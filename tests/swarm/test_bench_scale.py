@@ -6,12 +6,17 @@ import argparse
 import itertools
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bench import scale
 from world import load_scenario, make_env
+
+
+def scale_root() -> Path:
+    return Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize(("name", "uavs"), [("s1-n6", 6), ("s1-n12", 12)])
@@ -51,13 +56,18 @@ def test_memory_is_read_from_proc_and_pss_is_below_rss():
 
 
 def test_a_short_scale_run_measures_every_size_and_prints_a_table_json_figures_and_a_plot(tmp_path, capsys):
-    args = argparse.Namespace(scenarios="s1,tiny", repeats=1, steps=300, world_steps=20, warmup_steps=5, seed=0,
+    # s1's city with two UAVs, from a file as a user would write one; s1 itself has three.
+    two = tmp_path / "s1-n2.toml"
+    two.write_text((scale_root() / "world" / "scenarios" / "s1.toml").read_text().replace(
+        'scenario = "s1"', 'scenario = "s1-n2"').replace(", [8.0, 180.0, 10.0]]", "]"))
+    assert load_scenario(str(two)).n_uavs == 2
+    args = argparse.Namespace(scenarios=f"s1,{two}", repeats=1, steps=300, world_steps=20, warmup_steps=5, seed=0,
                               router=False, lockstep_timeout_s=10.0, no_lockstep=False,
                               plot=tmp_path / "scaling.png", out=tmp_path / "runs")
     figures = scale.run(args)
-    assert figures["scenarios"] == ["tiny", "s1"] and figures["uavs"] == [1, 3]  # sorted by the swarm's size
+    assert figures["scenarios"] == [str(two), "s1"] and figures["uavs"] == [2, 3]  # sorted by the swarm's size
     assert figures["router_process"] == "the world process, its own router (one hop)"
-    assert figures["world_frames_ratio_of"] == "3 UAVs over 1" and figures["world_frames_ratio"] > 0
+    assert figures["world_frames_ratio_of"] == "3 UAVs over 2" and figures["world_frames_ratio"] > 0
     assert figures["world_frames_cpu_ratio"] > 0 and len(figures["world_frames_cpu_ratios"]) == 1
     for row in figures["rows"]:
         assert row["repeats"] == 1
@@ -72,6 +82,7 @@ def test_a_short_scale_run_measures_every_size_and_prints_a_table_json_figures_a
     assert (tmp_path / "scaling.png").stat().st_size > 0
     printed = capsys.readouterr()
     assert "lockstep steps/s" in printed.out and "s1" in printed.out
-    assert "repeat 0 s1 (3 UAVs)" in printed.err and "repeat 0 tiny (1 UAVs)" in printed.err
+    assert "repeat 0 s1 (3 UAVs)" in printed.err and f"repeat 0 {two} (2 UAVs)" in printed.err
     # The session logs are kept under --out, one folder per scenario and repeat.
     assert (tmp_path / "runs" / "s1-0" / "logs" / "world.log").exists()
+    assert (tmp_path / "runs" / "0-s1-n2-0" / "logs" / "world.log").exists()
