@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import itertools
@@ -177,17 +178,8 @@ class UavCityEnv(ParallelEnv):
         rewards, terminations, truncations, infos = {}, {}, {}, {}
         for k, agent in enumerate(live):
             i = idx[k]
-            contact = contacts[k]
-            outcome, detail = None, None
-            if contact is not None:
-                outcome = "out_of_bounds" if contact.what == "out_of_bounds" else "collision"
-                detail = contact
-                reward = self.config.reward_collision
-            elif segment_point_distance_xy(starts[k], ends[k], target_xy) <= self.config.arrival_radius_m:
-                outcome = "arrived"
-                reward = self.config.reward_arrival
-            else:
-                reward = float(before[i] - self.distances[i])
+            reward, outcome, detail = self._score(contacts[k], starts[k], ends[k], target_xy, before[i],
+                                                  self.distances[i])
             terminated = outcome is not None
             truncated = not terminated and self.step_count >= self.config.max_steps
             if truncated:
@@ -211,6 +203,57 @@ class UavCityEnv(ParallelEnv):
                 self._scene.place_uav(self._index[agent], self.positions[self._index[agent]])
         self._scene.place_target(target_xy)
         return live, rewards, terminations, truncations, infos
+
+    def _score(
+        self, contact: Any, start: np.ndarray, end: np.ndarray, target_xy: np.ndarray, before: float, after: float
+    ) -> tuple[float, str | None, Any]:
+        """A UAV's reward for a move, and its outcome (None: it flies on) and contact."""
+        if contact is not None:
+            outcome = "out_of_bounds" if contact.what == "out_of_bounds" else "collision"
+            return self.config.reward_collision, outcome, contact
+        if segment_point_distance_xy(start, end, target_xy) <= self.config.arrival_radius_m:
+            return self.config.reward_arrival, "arrived", None
+        return float(before - after), None, None
+
+    def move_alone(self, agent: str, action: Any) -> tuple[np.ndarray, float, bool, bool]:
+        """Where ``action`` takes live ``agent`` at the next step were no other UAV in its way: its position, reward,
+        termination and truncation. The world is left as it is.
+
+        Where no other UAV can come within contact of it during the step, `advance` gives the agent these very
+        values (the same arithmetic on the same numbers), whatever the others do.
+        """
+        if agent not in self.agents:
+            raise ValueError(f"{agent!r} is not live: live agents are {self.agents}")
+        i = self._index[agent]
+        start = self.positions[[i]]
+        delta = self._deltas[[check_action(action, agent)]]
+        ends, contacts, _ = resolve_moves(start, delta, [agent], self.city, self.config.uav_radius_m)
+        target_xy = self.target_ahead()
+        positions = self.positions.copy()
+        positions[i] = ends[0]
+        after = self._distances(positions, target_xy)
+        reward, outcome, _ = self._score(contacts[0], start[0], ends[0], target_xy, self.distances[i], after[i])
+        terminated = outcome is not None
+        truncated = not terminated and self.step_count + 1 >= self.config.max_steps
+        return ends[0], float(reward), terminated, truncated
+
+    def target_ahead(self) -> np.ndarray:
+        """Where the target will be at the next step."""
+        ahead = copy.copy(self._target)
+        ahead.advance()
+        return ahead.position_xy
+
+    def observe_ahead(self, agent: str, position: np.ndarray, ended: bool) -> np.ndarray:
+        """The frame ``agent`` sees at the next step from ``position``, rendered now: the beacon and the agent's own
+        body go to their places of the next step (its body hidden if it ``ended``), every other body stays where it
+        is. `advance` then puts every body where this leaves it, or moves it on."""
+        i = self._index[agent]
+        self._scene.place_target(self.target_ahead())
+        if ended:
+            self._scene.hide_uav(i)
+        else:
+            self._scene.place_uav(i, position)
+        return self._scene.render_first_person(position)
 
     def observe(self, agent: str) -> np.ndarray:
         """The forward camera frame of one UAV at its current position."""
@@ -253,8 +296,10 @@ class UavCityEnv(ParallelEnv):
     def target_xy(self) -> np.ndarray:
         return self._target.position_xy
 
-    def _distances(self) -> np.ndarray:
-        return np.linalg.norm(self.positions[:, :2] - self._target.position_xy[None, :], axis=1)
+    def _distances(self, positions: np.ndarray | None = None, target_xy: np.ndarray | None = None) -> np.ndarray:
+        positions = self.positions if positions is None else positions
+        target_xy = self._target.position_xy if target_xy is None else target_xy
+        return np.linalg.norm(positions[:, :2] - target_xy[None, :], axis=1)
 
     def _info(self, agent: str) -> dict[str, Any]:
         i = self._index[agent]

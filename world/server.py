@@ -23,6 +23,7 @@ same sequence as the in-process trainer, so the same seeds give the same run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import threading
 import time
@@ -85,6 +86,10 @@ class ServerConfig:
     render_workers: int = 0
     """Processes that hold a replica of the env and render some of each step's cameras while the server renders
     the others (`world.render_workers`); 0: the server renders every camera. Needs pose_source 'world'."""
+    early_release: bool = True
+    """Lockstep: publish a UAV's next frame as soon as its own action is in, where no other UAV can reach its
+    camera's view or its contact distance within the step (`world.release`); the frames and outcomes are those of
+    strict lockstep. False, or with render workers, real time or telemetry: every frame waits for the whole step."""
 
     def __post_init__(self) -> None:
         if not self.linger_s >= 0:
@@ -138,10 +143,16 @@ class ServerStats:
     elapsed_s: float = 0.0
     """Time since the first observation was published."""
     present: list[int] = field(default_factory=list)
+    early_frames: int = 0
+    """Frames published before every action of their step had arrived (early release)."""
+    lockstep_frames: int = 0
+    """Frames of a step published once its every action was in (strict lockstep's way), resets excluded."""
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out["success_rate"] = self.successes / self.episodes_done if self.episodes_done else None
+        frames = self.early_frames + self.lockstep_frames
+        out["early_fraction"] = self.early_frames / frames if frames else None
         return out
 
 
@@ -200,12 +211,29 @@ class ActionBox:
         with self._cond:
             return sum(len(by_uav) for by_uav in self._by_step.values())
 
-    def wait(self, key: tuple[int, int], uavs: Callable[[], set[int]], timeout_s: float) -> dict[int, int]:
-        """Actions for step ``key`` from every UAV in ``uavs()`` (re-read on each wake), or what came in time."""
+    def wait(
+        self, key: tuple[int, int], uavs: Callable[[], set[int]], timeout_s: float,
+        arrived: Callable[[dict[int, int]], None] | None = None,
+    ) -> dict[int, int]:
+        """Actions for step ``key`` from every UAV in ``uavs()`` (re-read on each wake), or what came in time.
+
+        ``arrived``, if given, is called (with the box unlocked) with each action as soon as it is in, and that
+        action is the one returned for its UAV, whatever else it sends for the step meanwhile.
+        """
         deadline = time.monotonic() + timeout_s
+        handed: dict[int, int] = {}
         with self._cond:
             while True:
                 got = self._by_step.get(key, {})
+                new = {uav: action for uav, action in got.items() if uav not in handed}
+                if arrived is not None and new:
+                    handed.update(new)
+                    self._cond.release()
+                    try:
+                        arrived(new)
+                    finally:
+                        self._cond.acquire()
+                    continue
                 if uavs() <= set(got):
                     break
                 left = deadline - time.monotonic()
@@ -213,7 +241,7 @@ class ActionBox:
                     break
                 self._cond.wait(min(left, 0.05))
             self._finish(key)
-            return dict(got)
+            return {**got, **handed}
 
     def _finish(self, key: tuple[int, int]) -> None:
         """Forget this step and every earlier one: an action for them from now on is late."""
@@ -370,12 +398,13 @@ class WorldServer:
 
             def publish_obs(
                 i: int, episode: int, step: int, reward: float, term: bool, trunc: bool, frame,
-                applied: int | None = None, resent: bool = False,
+                applied: int | None = None, resent: bool = False, run_step: int | None = None,
             ) -> None:
                 # One sequence per key, so that a recorder can count what it never saw on each channel.
                 seq = self._obs_seq[i] = self._obs_seq.get(i, 0) + 1
                 msg = codec.Observation(
-                    cfg.run, stream, episode, step, seq, reward, term, trunc, frame, run_step=self.stats.total_steps,
+                    cfg.run, stream, episode, step, seq, reward, term, trunc, frame,
+                    run_step=self.stats.total_steps if run_step is None else run_step,
                     applied=applied if step > 0 else None, resent=resent,
                 )
                 self._last_obs[i] = msg
@@ -520,12 +549,14 @@ class WorldServer:
         run_start = rate_start
         period = 1.0 / cfg.rate_hz if cfg.rate_hz else None
         next_tick = time.monotonic()
+        release = self._early_release()
         while not self._stop.is_set():
             live = [index[a] for a in env.agents]
             self._republish_rejoined(publish_obs, live)
             if period is None:
                 got = self.box.wait(
-                    (env.episode, env.step_count), lambda live=live: self.present() & set(live), cfg.lockstep_timeout_s
+                    (env.episode, env.step_count), lambda live=live: self.present() & set(live), cfg.lockstep_timeout_s,
+                    None if release is None else functools.partial(self._release_early, release, publish_obs),
                 )
             else:
                 next_tick += period
@@ -552,8 +583,10 @@ class WorldServer:
             if self._trace is not None:
                 self._trace.write(json.dumps({"episode": episode, "step": step, "actions": actions, "rewards": rewards,
                                               "terminated": terms, "truncated": truncs}) + "\n")
+            pending = acted if release is None else release.check((episode, step), acted, rewards, terms, truncs)
             # Each frame goes out as soon as it is rendered, so that its agent decides while the next renders.
-            for agent, frame in self._frames(acted):
+            stats.lockstep_frames += len(pending)
+            for agent, frame in self._frames(pending):
                 # With poses from telemetry the world applies no action itself: it says none.
                 applied = actions[agent] if cfg.pose_source == "world" else None
                 publish_obs(index[agent], env.episode, env.step_count, rewards[agent], terms[agent], truncs[agent],
@@ -602,9 +635,39 @@ class WorldServer:
                 stats.dropped = sum(intake.counts.dropped for intake in intakes)
                 stats.actions_received = sum(intake.counts.received for intake in intakes)
                 stats.present = sorted(self.present())
+                self._count_release(release)
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
         stats.late_actions = self.box.late
+        self._count_release(release)
+
+    def _early_release(self):
+        """The early release of this world's lockstep (`world.release`), or None where frames wait for the step."""
+        cfg = self.config
+        if not cfg.early_release or cfg.rate_hz is not None or cfg.pose_source != "world" or cfg.render_workers:
+            return None
+        from world.release import EarlyRelease
+
+        return EarlyRelease(self.env)
+
+    def _release_early(self, release, publish_obs, arrived: dict[int, int]) -> None:
+        """Actions of the awaited step came in: publish the next frame of each UAV that can have it now."""
+        env = self.env
+        key = (env.episode, env.step_count)
+        for i, action in sorted(arrived.items()):
+            agent = env.possible_agents[i]
+            try:
+                out = release.offer(key, agent, action)
+            except ValueError:
+                out = None  # not an action the env takes: the step itself says so
+            if out is not None:
+                frame, reward, terminated, truncated = out
+                publish_obs(i, key[0], key[1] + 1, reward, terminated, truncated, frame, action,
+                            run_step=self.stats.total_steps + 1)
+
+    def _count_release(self, release) -> None:
+        if release is not None:
+            self.stats.early_frames = release.early
 
     def _reset(self, seed: int) -> dict[str, Any]:
         """Reset the env (and its replicas, at the same time) for the next episode; its first frames."""
