@@ -79,6 +79,9 @@ class LaunchConfig:
     """Processes of the world that render some of each step's cameras while it renders the others (replicas of
     its env, so the frames are the same bytes); 0: the world renders them all. HITL renders in the world alone.
     They pay only where a core is free while the world renders (not on a busy 2-core machine)."""
+    early_release: bool = True
+    """Lockstep: the world publishes a UAV's next frame as soon as its own action is in where no other UAV can
+    change it (`world.release`); False: strict lockstep. The frames and outcomes are the same either way."""
     lockstep_timeout_s: float = 5.0
     """Longest wait of the world for one agent's action."""
     rate_hz: float | None = None
@@ -420,6 +423,8 @@ class Launcher:
             args += ["--render-workers", str(cfg.render_workers)]
         if cfg.rate_hz is not None:
             args += ["--rate", str(cfg.rate_hz)]
+        if not cfg.early_release:
+            args.append("--no-early-release")
         if cfg.trace is not None:
             args += ["--trace", str(cfg.trace)]
         if cfg.hitl:

@@ -70,6 +70,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--render-workers", type=int, default=0, metavar="N",
                         help="processes of the world that render some cameras of each step while it renders the "
                         "others (exact replicas of its world), for hosts with cores to spare; default 0")
+    parser.add_argument("--early-release", action=argparse.BooleanOptionalAction, default=True,
+                        help="lockstep: the world publishes a UAV's next frame as soon as its own action is in, "
+                        "wherever no other UAV can reach its camera's view or contact distance within the step "
+                        "(the same frames and outcomes as --no-early-release, strict lockstep); default on")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")
@@ -153,6 +157,7 @@ def _launch(args: argparse.Namespace) -> int:
         tls=args.tls,
         router=args.router,
         render_workers=args.render_workers,
+        early_release=args.early_release,
         lockstep_timeout_s=args.lockstep_timeout_s,
         rate_hz=rate,
         checkpoint_every=args.checkpoint_every,

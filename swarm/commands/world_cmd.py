@@ -97,6 +97,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--render-workers", type=int, default=0, metavar="N",
                        help="processes that hold an exact replica of the world and render some of each step's "
                        "cameras while the world renders the others (default 0: the world renders them all)")
+    serve.add_argument("--early-release", action=argparse.BooleanOptionalAction, default=True,
+                       help="lockstep: publish a UAV's next frame as soon as its own action is in, wherever no "
+                       "other UAV can reach its camera's view or its contact distance within the step; the frames, "
+                       "rewards and outcomes are those of --no-early-release (strict lockstep: every frame waits "
+                       "for the whole step), byte for byte. Default on; not with --render-workers or --rate")
     serve.add_argument("--linger-s", type=float, default=2.0,
                        help="with --listen: seconds the router keeps serving after the run (default 2)")
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
@@ -200,6 +205,7 @@ def _serve(args: argparse.Namespace) -> int:
         trace=args.trace,
         pose_source=args.pose_source,
         render_workers=args.render_workers,
+        early_release=args.early_release,
     )
     server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(server.stop)
@@ -207,7 +213,9 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         server.run(finished=lambda stats: print(
             f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
-            f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, {stats.elapsed_s:.3f} s",
+            f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, "
+            f"{stats.early_frames} of {stats.early_frames + stats.lockstep_frames} frames early, "
+            f"{stats.elapsed_s:.3f} s",
             flush=True,
         ))
     except FileNotFoundError:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from world import episode_seed, make_env
@@ -18,6 +20,8 @@ CLOSE = {
 }
 WEIGHTS = np.array([1, 1, 6, 0.5, 2, 2, 1], dtype=np.float64)
 """Mostly forward (the city lies east of the starts), often sideways: UAVs meet and part."""
+SEED = 6
+"""A run seed of the world server test whose actions bring uav_2 and uav_3 into contact three times."""
 
 
 def biased_actions(rng: np.random.Generator, agents: list[str]) -> dict[str, int]:
@@ -110,3 +114,90 @@ def test_a_uav_within_reach_of_another_waits_and_one_far_from_all_goes_early():
         assert release.early == 1
     finally:
         env.close()
+
+
+def _serve_close_run(tmp_path, early_release: bool, steps: int) -> tuple[dict, list[str], list[dict], object]:
+    """A one-hop world server on 127.0.0.1 (a thread of this process) in the CLOSE world, and one client per UAV
+    that answers each frame with an action drawn from (uav, episode, step): what each UAV saw, the world's trace,
+    its events and its stats."""
+    import queue
+    import threading
+    import time
+
+    import zenoh
+
+    from swarm.fabric import codec, keyspace, open_session
+    from tests.fabric.router_harness import free_port
+    from world.server import ServerConfig, WorldServer
+
+    run, folder = "release", tmp_path / ("early" if early_release else "strict")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    n = len(CLOSE["starts"])
+    config = ServerConfig(run=run, scenario="s1", seed=SEED, steps=steps, listen=(endpoint,), linger_s=0.0,
+                          creds_dir=folder / "creds", world_overrides=CLOSE, trace=folder / "trace.jsonl",
+                          wait_agents_s=30.0, lockstep_timeout_s=30.0, early_release=early_release)
+    lines: queue.Queue[str] = queue.Queue()
+    server = WorldServer(config, announce=lines.put)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    seen: dict[int, list[tuple]] = {i: [] for i in range(n)}
+    events: list[dict] = []
+    sessions, handles = [], []  # a declared subscriber or token lives as long as its handle
+    try:
+        while not lines.get(timeout=30.0).startswith("ready: world router"):
+            pass
+        reliable = {"congestion_control": zenoh.CongestionControl.BLOCK}
+        recorder = open_session("recorder", run, [endpoint], config.creds_dir)
+        sessions.append(recorder)
+        handles.append(recorder.declare_subscriber(keyspace.world_key(run, "events"), lambda s: events.append(
+            codec.decode_json_message(s.payload.to_bytes(), run=run).body)))
+        for i in range(n):
+            session = open_session(f"uav{i}", run, [endpoint], config.creds_dir)
+            sessions.append(session)
+            publisher = session.declare_publisher(keyspace.action_key(run, i), **reliable)
+            seq = itertools.count(1)
+
+            def answer(sample, i=i, publisher=publisher, seq=seq) -> None:
+                msg = codec.decode_observation(sample.payload.to_bytes())
+                seen[i].append((msg.episode, msg.step, msg.run_step, msg.reward, msg.terminated, msg.truncated,
+                                msg.applied, msg.frame.tobytes()))
+                if not (msg.terminated or msg.truncated):
+                    rng = np.random.default_rng([SEED, i, msg.episode, msg.step])
+                    action = int(rng.choice(N_ACTIONS, p=WEIGHTS / WEIGHTS.sum()))
+                    publisher.put(codec.encode_action(codec.Action(run, 1, msg.episode, msg.step, next(seq), action)))
+
+            handles.append(session.declare_subscriber(keyspace.obs_key(run, i), answer))
+            handles.append(session.liveliness().declare_token(keyspace.presence_key(run, i)))
+        thread.join(60.0)
+        assert not thread.is_alive(), "the world did not finish its steps"
+        deadline = time.monotonic() + 30.0  # every frame the world put reaches its client
+        while any(len(seen[i]) < server._obs_seq.get(i, 0) for i in range(n)) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        server.stop()
+        thread.join(30.0)
+        for session in sessions:
+            session.close()
+    trace = (folder / "trace.jsonl").read_text().splitlines()
+    # Each server's stream id is its own draw; everything else must match.
+    events = [{k: v for k, v in e.items() if k != "stream"} for e in events if e.get("event") != "world_start"]
+    return seen, trace, events, server.stats
+
+
+def test_a_world_with_early_release_publishes_what_strict_lockstep_does(tmp_path):
+    """Over Zenoh, step by step: the same frames, rewards, end flags and applied actions on every UAV's key, the
+    same trace of actions and rewards and the same events (outcomes, collisions, episode ends); some frames went
+    out early and some waited."""
+    steps = 100
+    early = _serve_close_run(tmp_path, True, steps)
+    strict = _serve_close_run(tmp_path, False, steps)
+    for i in early[0]:
+        assert len(early[0][i]) == len(strict[0][i]) > 0
+        for got, want in zip(early[0][i], strict[0][i], strict=True):
+            assert got == want, (i, got[:7], want[:7])
+    assert early[1] == strict[1] and len(early[1]) == steps
+    assert early[2] == strict[2] and any(e.get("collided_with") == "uav" for e in early[2])
+    stats, strict_stats = early[3], strict[3]
+    assert stats.early_frames > 0 and stats.lockstep_frames > 0, (stats.early_frames, stats.lockstep_frames)
+    assert stats.early_frames + stats.lockstep_frames == strict_stats.lockstep_frames
+    assert strict_stats.early_frames == 0 and stats.missed_actions == strict_stats.missed_actions == 0
