@@ -12,6 +12,12 @@ divided by steps/s of the same scenario and the same policies stepped in one pro
 (untrained networks: the fabric's cost does not depend on the weights); `lockstep_two_hop_ratio` the same
 with the separate router.
 
+Early release (`world.release`, on by default): in every repeat the one-hop session also runs in strict lockstep
+(``--no-early-release``), the two taking turns at going first. `lockstep_strict_ratio` is that arm's lockstep
+ratio, `early_release_gain` the median of the repeats' paired ratios (early release over strict, steps/s), and
+`early_fraction` the share of the world's frames that went out before their step was complete (from its summary
+line), beside `lockstep_ratio`.
+
 With `--tls`: the cost of mutual TLS on every link instead. Each repeat runs the same fly session (one hop, the
 world the router) over plain TCP and over TLS with client certificates (`swarm launch --tls`), which one goes
 first alternating between repeats; `tls_steps_per_s` and `plain_steps_per_s` are the medians, `tls_ratio` the
@@ -44,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-two-hop", action="store_true", help="measure the one-hop figures only")
     parser.add_argument("--render-workers", type=int, default=None, metavar="N",
                         help="the world's render workers (default: as swarm launch starts it)")
+    parser.add_argument("--no-strict-arm", action="store_true",
+                        help="skip the strict-lockstep arm (the one-hop session without early release)")
     parser.add_argument("--tls", action="store_true",
                         help="measure mutual TLS against plain TCP instead (paired repeats, alternating order)")
 
@@ -56,14 +64,24 @@ def run(args: argparse.Namespace) -> dict:
         root = Path(tmp)
         rtts = {hop: sorted(_round_trips(root / f"rtt-{hop}", args.pings, hop)) for hop in hops}
         policies = _policies(root / "policies", args.scenario, args.seed)
-        rates: dict[str, list[float]] = {"single": [], **{hop: [] for hop in hops}}
+        arms = ("one", "strict") if not args.no_strict_arm else ("one",)
+        rates: dict[str, list[float]] = {"single": [], **{arm: [] for arm in (*arms, *hops[1:])}}
+        early: list[float] = []
         for repeat in range(args.repeats):
             rates["single"].append(_in_process(args.scenario, policies, args.steps, args.seed))
-            for hop in hops:
+            for arm in arms if repeat % 2 == 0 else arms[::-1]:
+                rate, fraction = _lockstep_run(root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps,
+                                               args.seed, separate_router=False, workers=args.render_workers,
+                                               early_release=arm == "one")
+                rates[arm].append(rate)
+                if arm == "one" and fraction is not None:
+                    early.append(fraction)
+            for hop in hops[1:]:
                 rates[hop].append(_over_zenoh(root / f"launch{repeat}-{hop}", args.scenario, policies, args.steps,
                                               args.seed, separate_router=hop == "two", workers=args.render_workers))
+            said = f", early fraction {early[-1]:.3f}" if early else ""
             print(f"repeat {repeat}: " + ", ".join(f"{name} {values[-1]:.1f} steps/s" for name, values in
-                                                   rates.items()), file=sys.stderr, flush=True)
+                                                   rates.items()) + said, file=sys.stderr, flush=True)
     single = statistics.median(rates["single"])
     one = statistics.median(rates["one"])
     figures = {
@@ -74,11 +92,23 @@ def run(args: argparse.Namespace) -> dict:
         "in_process_steps_per_s": round(single, 1),
         "lockstep_ratio": round(one / single, 3),
         "lockstep_ratios": [round(a / b, 3) for a, b in zip(rates["one"], rates["single"], strict=True)],
+        "early_fraction": round(statistics.median(early), 3) if early else None,
+        "early_fractions": [round(f, 3) for f in early],
         "scenario": args.scenario,
         "render_workers": args.render_workers,
         "goal_rtt_p50_us": 200,
         "goal_lockstep_ratio": 1.2,
     }
+    if "strict" in rates:
+        gains = [a / b for a, b in zip(rates["one"], rates["strict"], strict=True)]
+        figures |= {
+            "lockstep_strict_steps_per_s": round(statistics.median(rates["strict"]), 1),
+            "lockstep_strict_ratio": round(statistics.median(rates["strict"]) / single, 3),
+            "lockstep_strict_ratios": [round(a / b, 3) for a, b in zip(rates["strict"], rates["single"],
+                                                                       strict=True)],
+            "early_release_gain": round(statistics.median(gains), 3),
+            "early_release_gains": [round(g, 3) for g in gains],
+        }
     if "two" in rtts:
         two = statistics.median(rates["two"])
         figures |= {
@@ -240,17 +270,27 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> float:
 
 def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
                 workers: int | None = None, tls: bool = False) -> float:
+    return _lockstep_run(folder, scenario, policies, steps, seed, separate_router, workers, tls)[0]
+
+
+def _lockstep_run(
+    folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
+    workers: int | None = None, tls: bool = False, early_release: bool = True,
+) -> tuple[float, float | None]:
+    """Steps/s of a fly session, and the share of its frames the world released early (None: it did not say)."""
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
     extra = {} if workers is None else {"render_workers": workers}
     cfg = LaunchConfig(scenario=scenario, agents=load_scenario(scenario).n_uavs, mode="fly", steps=steps, seed=seed,
                        run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False,
-                       router=separate_router, tls=tls, **extra)
+                       router=separate_router, tls=tls, early_release=early_release, **extra)
     Launcher(cfg, say=lambda line: None, progress=False).run()
     text = (folder / "logs" / "world.log").read_text()
     found = re.findall(r"world: (\d+) steps, .* ([\d.]+) s$", text, flags=re.MULTILINE)
     if not found:
         raise RuntimeError(f"the world printed no summary: see {folder / 'logs' / 'world.log'}")
     total, elapsed = found[-1]
-    return int(total) / float(elapsed)
+    frames = re.findall(r"world: .* (\d+) of (\d+) frames early, ", text, flags=re.MULTILINE)
+    fraction = int(frames[-1][0]) / int(frames[-1][1]) if frames and int(frames[-1][1]) else None
+    return int(total) / float(elapsed), fraction
