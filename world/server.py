@@ -172,6 +172,7 @@ class ActionBox:
         self._done: tuple[int, int] | None = None
         self._current: tuple[int, int] | None = None
         self._latest: dict[int, int] = {}
+        self._awaited: tuple[int, int] | None = None
         self.late = 0
         self.future_dropped = 0
 
@@ -204,7 +205,8 @@ class ActionBox:
                 return
             self._latest[uav] = action
             self._by_step.setdefault(key, {})[uav] = action
-            self._cond.notify_all()
+            if self._awaited is None or key == self._awaited:  # an action for a later step wakes no one
+                self._cond.notify_all()
 
     def size(self) -> int:
         """Actions held now, over every step and UAV."""
@@ -223,6 +225,7 @@ class ActionBox:
         deadline = time.monotonic() + timeout_s
         handed: dict[int, int] = {}
         with self._cond:
+            self._awaited = key
             while True:
                 got = self._by_step.get(key, {})
                 new = {uav: action for uav, action in got.items() if uav not in handed}
@@ -240,6 +243,7 @@ class ActionBox:
                 if left <= 0:
                     break
                 self._cond.wait(min(left, 0.05))
+            self._awaited = None
             self._finish(key)
             return {**got, **handed}
 
