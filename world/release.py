@@ -80,7 +80,7 @@ class EarlyRelease:
         """Agents whose frame of the coming step is already out."""
         return set(self._released)
 
-    def _in_view(self, eye: np.ndarray, centre: np.ndarray, radius: float) -> bool:
+    def in_view(self, eye: np.ndarray, centre: np.ndarray, radius: float) -> bool:
         """Whether a ball may meet the widened view frustum of a camera at ``eye`` looking along +x."""
         v = centre - eye
         if v[0] + radius < NEAR_M or v[0] - radius > FAR_M:
@@ -99,7 +99,7 @@ class EarlyRelease:
             if j == i:
                 continue
             there = env.positions[j]
-            if np.linalg.norm(there - here) <= self.contact_m or self._in_view(eye, there, self.ball_m):
+            if np.linalg.norm(there - here) <= self.contact_m or self.in_view(eye, there, self.ball_m):
                 return False
         return True
 

@@ -44,7 +44,7 @@ def test_a_body_outside_the_widened_frustum_leaves_a_frame_unchanged():
             # Around the camera, most of them near the frustum's sides, behind it or just beyond its near plane.
             centre = eye + rng.uniform([-6.0, -14.0, -8.0], [14.0, 14.0, 8.0])
             frame = env.observe_as_if(viewer, {**hidden, 1: centre})
-            if not release._in_view(eye, centre, BODY_RADIUS_M):
+            if not release.in_view(eye, centre, BODY_RADIUS_M):
                 outside += 1
                 assert np.array_equal(frame, alone), centre
             elif not np.array_equal(frame, alone):
@@ -201,3 +201,24 @@ def test_a_world_with_early_release_publishes_what_strict_lockstep_does(tmp_path
     assert stats.early_frames > 0 and stats.lockstep_frames > 0, (stats.early_frames, stats.lockstep_frames)
     assert stats.early_frames + stats.lockstep_frames == strict_stats.lockstep_frames
     assert strict_stats.early_frames == 0 and stats.missed_actions == strict_stats.missed_actions == 0
+
+
+def test_a_uavs_body_lies_within_the_radius_the_test_allows_for_it():
+    from world.bullet import pb
+
+    env = make_env("tiny")
+    try:
+        scene = env._scene
+        farthest = 0.0
+        for shape in pb.getVisualShapeData(scene.uavs[0], physicsClientId=scene.client):
+            kind, dims, at = shape[2], np.array(shape[3]), np.abs(np.array(shape[5]))
+            if kind == pb.GEOM_BOX:  # full extents
+                reach = np.linalg.norm(at + dims / 2.0)
+            else:
+                assert kind == pb.GEOM_CYLINDER  # length, radius (its axis is z)
+                length, radius = dims[0], dims[1]
+                reach = np.hypot(np.hypot(at[0], at[1]) + radius, at[2] + length / 2.0)
+            farthest = max(farthest, float(reach))
+        assert 0.5 < farthest <= BODY_RADIUS_M
+    finally:
+        env.close()
