@@ -16,7 +16,8 @@ Early release (`world.release`, on by default): in every repeat the one-hop sess
 (``--no-early-release``), the two taking turns at going first. `lockstep_strict_ratio` is that arm's lockstep
 ratio, `early_release_gain` the median of the repeats' paired ratios (early release over strict, steps/s), and
 `early_fraction` the share of the world's frames that went out before their step was complete (from its summary
-line), beside `lockstep_ratio`.
+line), beside `lockstep_ratio`; `action_wait_ms_per_step` and `strict_action_wait_ms_per_step` the time a step the
+world was blocked waiting for actions in each arm (medians).
 
 With `--tls`: the cost of mutual TLS on every link instead. Each repeat runs the same fly session (one hop, the
 world the router) over plain TCP and over TLS with client certificates (`swarm launch --tls`), which one goes
@@ -67,19 +68,24 @@ def run(args: argparse.Namespace) -> dict:
         arms = ("one", "strict") if not args.no_strict_arm else ("one",)
         rates: dict[str, list[float]] = {"single": [], **{arm: [] for arm in (*arms, *hops[1:])}}
         early: list[float] = []
+        waits: dict[str, list[float]] = {arm: [] for arm in arms}
         for repeat in range(args.repeats):
             rates["single"].append(_in_process(args.scenario, policies, args.steps, args.seed))
             for arm in arms if repeat % 2 == 0 else arms[::-1]:
-                rate, fraction = _lockstep_run(root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps,
-                                               args.seed, separate_router=False, workers=args.render_workers,
-                                               early_release=arm == "one")
+                rate, fraction, wait_ms = _lockstep_run(
+                    root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps, args.seed,
+                    separate_router=False, workers=args.render_workers, early_release=arm == "one",
+                )
                 rates[arm].append(rate)
+                if wait_ms is not None:
+                    waits[arm].append(wait_ms)
                 if arm == "one" and fraction is not None:
                     early.append(fraction)
             for hop in hops[1:]:
                 rates[hop].append(_over_zenoh(root / f"launch{repeat}-{hop}", args.scenario, policies, args.steps,
                                               args.seed, separate_router=hop == "two", workers=args.render_workers))
             said = f", early fraction {early[-1]:.3f}" if early else ""
+            said += "".join(f", {arm} waits {values[-1]:.2f} ms a step" for arm, values in waits.items() if values)
             print(f"repeat {repeat}: " + ", ".join(f"{name} {values[-1]:.1f} steps/s" for name, values in
                                                    rates.items()) + said, file=sys.stderr, flush=True)
     single = statistics.median(rates["single"])
@@ -94,6 +100,7 @@ def run(args: argparse.Namespace) -> dict:
         "lockstep_ratios": [round(a / b, 3) for a, b in zip(rates["one"], rates["single"], strict=True)],
         "early_fraction": round(statistics.median(early), 3) if early else None,
         "early_fractions": [round(f, 3) for f in early],
+        "action_wait_ms_per_step": round(statistics.median(waits["one"]), 3) if waits["one"] else None,
         "scenario": args.scenario,
         "render_workers": args.render_workers,
         "goal_rtt_p50_us": 200,
@@ -108,6 +115,8 @@ def run(args: argparse.Namespace) -> dict:
                                                                        strict=True)],
             "early_release_gain": round(statistics.median(gains), 3),
             "early_release_gains": [round(g, 3) for g in gains],
+            "strict_action_wait_ms_per_step": (round(statistics.median(waits["strict"]), 3) if waits["strict"]
+                                               else None),
         }
     if "two" in rtts:
         two = statistics.median(rates["two"])
@@ -276,8 +285,9 @@ def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: i
 def _lockstep_run(
     folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
     workers: int | None = None, tls: bool = False, early_release: bool = True,
-) -> tuple[float, float | None]:
-    """Steps/s of a fly session, and the share of its frames the world released early (None: it did not say)."""
+) -> tuple[float, float | None, float | None]:
+    """Steps/s of a fly session, the share of its frames the world released early and the milliseconds a step it
+    was blocked waiting for actions (None: it did not say)."""
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
 
@@ -293,4 +303,5 @@ def _lockstep_run(
     total, elapsed = found[-1]
     frames = re.findall(r"world: .* (\d+) of (\d+) frames early, ", text, flags=re.MULTILINE)
     fraction = int(frames[-1][0]) / int(frames[-1][1]) if frames and int(frames[-1][1]) else None
-    return int(total) / float(elapsed), fraction
+    waits = re.findall(r"world: .* ([\d.]+) ms a step waiting for actions, ", text, flags=re.MULTILINE)
+    return int(total) / float(elapsed), fraction, float(waits[-1]) if waits else None

@@ -147,6 +147,8 @@ class ServerStats:
     """Frames published before every action of their step had arrived (early release)."""
     lockstep_frames: int = 0
     """Frames of a step published once its every action was in (strict lockstep's way), resets excluded."""
+    action_wait_s: float = 0.0
+    """Time the world spent blocked waiting for actions (early frames rendered meanwhile not included)."""
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -173,6 +175,8 @@ class ActionBox:
         self._current: tuple[int, int] | None = None
         self._latest: dict[int, int] = {}
         self._awaited: tuple[int, int] | None = None
+        self.blocked_s = 0.0
+        """Time `wait` spent blocked, with no action to hand on (lockstep's idle wait)."""
         self.late = 0
         self.future_dropped = 0
 
@@ -239,10 +243,12 @@ class ActionBox:
                     continue
                 if uavs() <= set(got):
                     break
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0:
                     break
                 self._cond.wait(min(left, 0.05))
+                self.blocked_s += time.monotonic() - now
             self._awaited = None
             self._finish(key)
             return {**got, **handed}
@@ -640,9 +646,11 @@ class WorldServer:
                 stats.actions_received = sum(intake.counts.received for intake in intakes)
                 stats.present = sorted(self.present())
                 self._count_release(release)
+                stats.action_wait_s = self.box.blocked_s
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
         stats.late_actions = self.box.late
+        stats.action_wait_s = self.box.blocked_s
         self._count_release(release)
 
     def _early_release(self):

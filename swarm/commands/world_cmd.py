@@ -215,6 +215,7 @@ def _serve(args: argparse.Namespace) -> int:
             f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
             f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, "
             f"{stats.early_frames} of {stats.early_frames + stats.lockstep_frames} frames early, "
+            f"{1e3 * stats.action_wait_s / max(stats.total_steps, 1):.2f} ms a step waiting for actions, "
             f"{stats.elapsed_s:.3f} s",
             flush=True,
         ))
