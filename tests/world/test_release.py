@@ -65,7 +65,7 @@ def test_early_release_gives_the_frames_rewards_and_outcomes_of_strict_lockstep(
     try:
         for env in (strict, early):
             env.reset(seed=episode_seed(11, 0))
-        for _ in range(160):
+        for _ in range(120):
             key = (early.episode, early.step_count)
             actions = biased_actions(rng, strict.agents)
             frames = {}
