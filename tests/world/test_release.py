@@ -222,3 +222,21 @@ def test_a_uavs_body_lies_within_the_radius_the_test_allows_for_it():
         assert 0.5 < farthest <= BODY_RADIUS_M
     finally:
         env.close()
+
+
+def test_the_action_box_hands_each_action_on_once_and_applies_that_one():
+    from world.server import ActionBox
+
+    box = ActionBox()
+    box.open((0, 3))
+    box.offer(0, 0, 3, 2)
+    calls = []
+
+    def arrived(new: dict[int, int]) -> None:
+        calls.append(dict(new))
+        if len(calls) == 1:
+            box.offer(0, 0, 3, 5)  # a second answer for the step, after the first went on
+            box.offer(1, 0, 3, 4)
+
+    assert box.wait((0, 3), lambda: {0, 1}, 5.0, arrived) == {0: 2, 1: 4}
+    assert calls == [{0: 2}, {1: 4}]
