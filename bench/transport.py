@@ -11,9 +11,17 @@ world a client of it (`swarm launch --router`).
 divided by steps/s of the same scenario and the same policies stepped in one process (untrained networks: the
 fabric's cost does not depend on the weights): the median over repeats of each repeat's paired ratio, with its
 spread (`lockstep_ratio_min`, `_max`) and every repeat's (`lockstep_ratios`); `lockstep_two_hop_ratio` the same
-with the separate router. The arms of a repeat (in process, one hop, two hops) run in that order in even
-repeats and the reverse in odd ones. `cpu_busy` is the busy fraction of each core (from /proc/stat, every
-process on the machine) over each arm's timed window, per repeat; `cpu_busy_median` its median per arm.
+with the separate router. The arms of a repeat (in process, one hop, one hop in strict lockstep, two hops) run
+in that order in even repeats and the reverse in odd ones. `cpu_busy` is the busy fraction of each core (from
+/proc/stat, every process on the machine) over each arm's timed window, per repeat; `cpu_busy_median` its median
+per arm.
+
+Early release (`world.release`, on by default): in every repeat the one-hop session also runs in strict lockstep
+(``--no-early-release``). `lockstep_strict_ratio` is that arm's lockstep ratio, `early_release_gain` the median
+of the repeats' paired ratios (early release over strict, steps/s, with its min and max), and
+`early_fraction` the share of the world's frames that went out before their step was complete (from its summary
+line), beside `lockstep_ratio`; `action_wait_ms_per_step` and `strict_action_wait_ms_per_step` the time a step the
+world was blocked waiting for actions in each arm (medians).
 
 With `--tls`: the cost of mutual TLS on every link instead. Each repeat runs the same fly session (one hop, the
 world the router) over plain TCP and over TLS with client certificates (`swarm launch --tls`), which one goes
@@ -51,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-two-hop", action="store_true", help="measure the one-hop figures only")
     parser.add_argument("--render-workers", type=int, default=None, metavar="N",
                         help="the world's render workers (default: as swarm launch starts it)")
+    parser.add_argument("--no-strict-arm", action="store_true",
+                        help="skip the strict-lockstep arm (the one-hop session without early release)")
     parser.add_argument("--tls", action="store_true",
                         help="measure mutual TLS against plain TCP instead (paired repeats, alternating order)")
 
@@ -63,30 +73,43 @@ def run(args: argparse.Namespace) -> dict:
     if note := repeats_note(args.repeats):
         print(note, file=sys.stderr, flush=True)
     hops = ("one", "two") if not args.no_two_hop else ("one",)
-    arms = ("single", *hops)
+    lockstep = ("one", "strict") if not args.no_strict_arm else ("one",)
+    arms = ("single", *lockstep, *hops[1:])
     with tempfile.TemporaryDirectory(prefix="swarm-bench-transport-") as tmp:
         root = Path(tmp)
         rtts = {hop: sorted(_round_trips(root / f"rtt-{hop}", args.pings, hop)) for hop in hops}
         policies = _policies(root / "policies", args.scenario, args.seed)
         rates: dict[str, list[float]] = {arm: [] for arm in arms}
         busy: dict[str, list[list[float] | None]] = {arm: [] for arm in arms}
+        early: list[float] = []
+        waits: dict[str, list[float]] = {arm: [] for arm in lockstep}
         for repeat in range(args.repeats):
-            for arm in arm_order(arms, repeat):
+            order = arm_order(arms, repeat)
+            for arm in order:
                 if arm == "single":
                     rate, cores = _in_process(args.scenario, policies, args.steps, args.seed)
                 else:
-                    rate, cores = _over_zenoh(root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps,
-                                              args.seed, separate_router=arm == "two", workers=args.render_workers)
+                    rate, cores, fraction, wait_ms = _lockstep_run(
+                        root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps, args.seed,
+                        separate_router=arm == "two", workers=args.render_workers, early_release=arm != "strict",
+                    )
+                    if arm in waits and wait_ms is not None:
+                        waits[arm].append(wait_ms)
+                    if arm == "one" and fraction is not None:
+                        early.append(fraction)
                 rates[arm].append(rate)
                 busy[arm].append(cores)
-            print(f"repeat {repeat} ({'-'.join(arm_order(arms, repeat))}): "
+            said = f", early fraction {early[-1]:.3f}" if early else ""
+            said += "".join(f", {arm} waits {values[-1]:.2f} ms a step" for arm, values in waits.items() if values)
+            print(f"repeat {repeat} ({'-'.join(order)}): "
                   + ", ".join(f"{arm} {rates[arm][-1]:.1f} steps/s ({format_busy(busy[arm][-1])})" for arm in arms)
-                  + "; ratios " + ", ".join(f"{hop} hop {rates[hop][-1] / rates['single'][-1]:.3f}" for hop in hops),
-                  file=sys.stderr, flush=True)
-    ratios = {hop: paired(rates[hop], rates["single"]) for hop in hops}
-    for hop in hops:
-        print(f"lockstep ratio, {hop} hop: median {ratios[hop]['median']} (min {ratios[hop]['min']}, max "
-              f"{ratios[hop]['max']}, {args.repeats} repeats); {format_busy(median_busy(busy[hop]))}",
+                  + "; ratios " + ", ".join(f"{arm} {rates[arm][-1] / rates['single'][-1]:.3f}" for arm in arms[1:])
+                  + said, file=sys.stderr, flush=True)
+    ratios = {arm: paired(rates[arm], rates["single"]) for arm in arms[1:]}
+    names = {"one": "one hop", "strict": "one hop, strict lockstep", "two": "two hops"}
+    for arm in arms[1:]:
+        print(f"lockstep ratio, {names[arm]}: median {ratios[arm]['median']} (min {ratios[arm]['min']}, max "
+              f"{ratios[arm]['max']}, {args.repeats} repeats); {format_busy(median_busy(busy[arm]))}",
               file=sys.stderr, flush=True)
     figures = {
         "rtt_p50_us": _percentile_us(rtts["one"], 0.5),
@@ -98,6 +121,9 @@ def run(args: argparse.Namespace) -> dict:
         "lockstep_ratio_min": ratios["one"]["min"],
         "lockstep_ratio_max": ratios["one"]["max"],
         "lockstep_ratios": ratios["one"]["ratios"],
+        "early_fraction": round(statistics.median(early), 3) if early else None,
+        "early_fractions": [round(f, 3) for f in early],
+        "action_wait_ms_per_step": round(statistics.median(waits["one"]), 3) if waits["one"] else None,
         "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in arms},
         "cpu_busy": busy,
         "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in arms},
@@ -109,6 +135,19 @@ def run(args: argparse.Namespace) -> dict:
         "goal_rtt_p50_us": 200,
         "goal_lockstep_ratio": 1.2,
     }
+    if "strict" in rates:
+        gain = paired(rates["one"], rates["strict"])
+        figures |= {
+            "lockstep_strict_steps_per_s": round(statistics.median(rates["strict"]), 1),
+            "lockstep_strict_ratio": ratios["strict"]["median"],
+            "lockstep_strict_ratios": ratios["strict"]["ratios"],
+            "early_release_gain": gain["median"],
+            "early_release_gain_min": gain["min"],
+            "early_release_gain_max": gain["max"],
+            "early_release_gains": gain["ratios"],
+            "strict_action_wait_ms_per_step": (round(statistics.median(waits["strict"]), 3) if waits["strict"]
+                                               else None),
+        }
     if "two" in rtts:
         figures |= {
             "rtt_two_hop_p50_us": _percentile_us(rtts["two"], 0.5),
@@ -290,6 +329,16 @@ def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: i
                 workers: int | None = None, tls: bool = False) -> tuple[float, list[float] | None]:
     """Steps/s of a fly session (from the world's own summary), and the cores' busy fractions while it stepped
     (between the first and the last of its status messages that report steps)."""
+    rate, cores, _, _ = _lockstep_run(folder, scenario, policies, steps, seed, separate_router, workers, tls)
+    return rate, cores
+
+
+def _lockstep_run(
+    folder: Path, scenario: str, policies: Path, steps: int, seed: int, separate_router: bool,
+    workers: int | None = None, tls: bool = False, early_release: bool = True,
+) -> tuple[float, list[float] | None, float | None, float | None]:
+    """Steps/s of a fly session, the cores' busy fractions while it stepped, the share of its frames the world
+    released early and the milliseconds a step it was blocked waiting for actions (None: it did not say)."""
     from bench.session import follow
     from swarm.launcher import LaunchConfig, Launcher
     from world import load_scenario
@@ -297,7 +346,7 @@ def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: i
     extra = {} if workers is None else {"render_workers": workers}
     cfg = LaunchConfig(scenario=scenario, agents=load_scenario(scenario).n_uavs, mode="fly", steps=steps, seed=seed,
                        run="bench-lockstep", out=folder, policy_dir=policies, restart_agents=False,
-                       router=separate_router, tls=tls, **extra)
+                       router=separate_router, tls=tls, early_release=early_release, **extra)
     meter = WindowMeter()
     follow(Launcher(cfg, say=lambda line: None, progress=False), folder, meter)
     text = (folder / "logs" / "world.log").read_text()
@@ -305,4 +354,7 @@ def _over_zenoh(folder: Path, scenario: str, policies: Path, steps: int, seed: i
     if not found:
         raise RuntimeError(f"the world printed no summary: see {folder / 'logs' / 'world.log'}")
     total, elapsed = found[-1]
-    return int(total) / float(elapsed), meter.cores
+    frames = re.findall(r"world: .* (\d+) of (\d+) frames early, ", text, flags=re.MULTILINE)
+    fraction = int(frames[-1][0]) / int(frames[-1][1]) if frames and int(frames[-1][1]) else None
+    waits = re.findall(r"world: .* ([\d.]+) ms a step waiting for actions, ", text, flags=re.MULTILINE)
+    return int(total) / float(elapsed), meter.cores, fraction, float(waits[-1]) if waits else None

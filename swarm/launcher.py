@@ -86,6 +86,9 @@ class LaunchConfig:
     """Processes of the world that render some of each step's cameras while it renders the others (replicas of
     its env, so the frames are the same bytes); 0: the world renders them all. HITL renders in the world alone.
     They pay only where a core is free while the world renders (not on a busy 2-core machine)."""
+    early_release: bool = True
+    """Lockstep: the world publishes a UAV's next frame as soon as its own action is in where no other UAV can
+    change it (`world.release`); False: strict lockstep. The frames and outcomes are the same either way."""
     lockstep_timeout_s: float = 5.0
     """Longest wait of the world for one agent's action."""
     rate_hz: float | None = None
@@ -436,6 +439,10 @@ class Launcher:
             args += ["--render-workers", str(cfg.render_workers)]
         if cfg.rate_hz is not None:
             args += ["--rate", str(cfg.rate_hz)]
+        # A training world that may be restarted resumes at the last step its checkpoint holds: a frame released
+        # early, before its step was complete (and so written), would reach its agent twice, from both worlds.
+        if not cfg.early_release or (cfg.mode == "train" and cfg.world_restarts and not cfg.hitl):
+            args.append("--no-early-release")
         if cfg.trace is not None:
             args += ["--trace", str(cfg.trace)]
         if cfg.hitl:

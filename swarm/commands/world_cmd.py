@@ -97,13 +97,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--render-workers", type=int, default=0, metavar="N",
                        help="processes that hold an exact replica of the world and render some of each step's "
                        "cameras while the world renders the others (default 0: the world renders them all)")
+    serve.add_argument("--early-release", action=argparse.BooleanOptionalAction, default=True,
+                       help="lockstep: publish a UAV's next frame as soon as its own action is in, wherever no "
+                       "other UAV can reach its camera's view or its contact distance within the step; the frames, "
+                       "rewards and outcomes are those of --no-early-release (strict lockstep: every frame waits "
+                       "for the whole step), byte for byte. Default on; not with --render-workers or --rate")
     serve.add_argument("--linger-s", type=float, default=2.0,
                        help="with --listen: seconds the router keeps serving after the run (default 2)")
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")
     serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
     serve.add_argument("--state", type=Path, default=None, metavar="FILE",
                        help="keep the world's checkpoint there (JSON lines: the current episode's start and every "
-                       "step's actions since), for a restart with --resume")
+                       "step's actions since), for a restart with --resume; a world that may be resumed at the same "
+                       "step (--resume step, training) should run with --no-early-release: an early frame of a step "
+                       "its checkpoint does not hold yet would be sent twice")
     serve.add_argument("--resume", choices=("step", "episode"), default=None,
                        help="come back from --state after a world died: 'step' replays its episode to the step it "
                        "died at and sends that step's frames again (training), 'episode' starts the next episode "
@@ -209,6 +216,7 @@ def _serve(args: argparse.Namespace) -> int:
         render_workers=args.render_workers,
         state=args.state,
         resume=args.resume,
+        early_release=args.early_release,
     )
     server = WorldServer(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(server.stop)
@@ -216,7 +224,10 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         server.run(finished=lambda stats: print(
             f"world: {stats.total_steps} steps, {stats.episodes_done} episodes, {stats.successes} successes, "
-            f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, {stats.elapsed_s:.3f} s",
+            f"{stats.missed_actions} missed actions, {stats.dropped} dropped messages, "
+            f"{stats.early_frames} of {stats.early_frames + stats.lockstep_frames} frames early, "
+            f"{1e3 * stats.action_wait_s / max(stats.total_steps, 1):.2f} ms a step waiting for actions, "
+            f"{stats.elapsed_s:.3f} s",
             flush=True,
         ))
     except FileNotFoundError:

@@ -1,0 +1,242 @@
+"""Early release: frames released before their step is complete are those of strict lockstep, byte for byte."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from world import episode_seed, make_env
+from world.motion import ACTION_NAMES, N_ACTIONS
+from world.release import BODY_RADIUS_M, EarlyRelease
+from world.scene import CAMERA_AHEAD_M
+
+CLOSE = {
+    # uav_1 flies 12 m ahead of uav_0 (in its view), uav_2 and uav_3 side by side 2.5 m apart (within contact),
+    # the s1 city otherwise: both the early and the waiting path are taken.
+    "starts": ((8.0, 40.0, 10.0), (20.0, 42.0, 10.0), (8.0, 100.0, 10.0), (8.0, 102.5, 10.0)),
+    "start_jitter_m": 0.0,
+    "max_steps": 40,
+}
+WEIGHTS = np.array([1, 1, 6, 0.5, 2, 2, 1], dtype=np.float64)
+"""Mostly forward (the city lies east of the starts), often sideways: UAVs meet and part."""
+SEED = 6
+"""A run seed of the world server test whose actions bring uav_2 and uav_3 into contact three times."""
+
+
+def biased_actions(rng: np.random.Generator, agents: list[str]) -> dict[str, int]:
+    return {agent: int(rng.choice(N_ACTIONS, p=WEIGHTS / WEIGHTS.sum())) for agent in agents}
+
+
+def test_a_body_outside_the_widened_frustum_leaves_a_frame_unchanged():
+    env = make_env("s1")
+    try:
+        env.reset(seed=3)
+        release = EarlyRelease(env)
+        viewer = env.possible_agents[0]
+        here = env.positions[0].copy()
+        eye = here + np.array([CAMERA_AHEAD_M, 0.0, 0.0])
+        hidden = {k: (0.0, 0.0, -1000.0) for k in range(1, env.config.n_uavs)}
+        alone = env.observe_as_if(viewer, hidden)
+        rng = np.random.default_rng(1)
+        outside = inside_changed = 0
+        for _ in range(160):
+            # Around the camera, most of them near the frustum's sides, behind it or just beyond its near plane.
+            centre = eye + rng.uniform([-6.0, -14.0, -8.0], [14.0, 14.0, 8.0])
+            frame = env.observe_as_if(viewer, {**hidden, 1: centre})
+            if not release.in_view(eye, centre, BODY_RADIUS_M):
+                outside += 1
+                assert np.array_equal(frame, alone), centre
+            elif not np.array_equal(frame, alone):
+                inside_changed += 1
+        assert outside >= 40 and inside_changed >= 20  # the test can fail both ways
+    finally:
+        env.close()
+
+
+def test_early_release_gives_the_frames_rewards_and_outcomes_of_strict_lockstep():
+    """Two worlds on the same seeds and actions: one in strict lockstep, one releasing each UAV's frame as its own
+    action arrives (arrival orders drawn at random) where the dependency test allows, the rest after the step."""
+    strict, early = make_env("s1", **CLOSE), make_env("s1", **CLOSE)
+    release = EarlyRelease(early)
+    rng, order_rng = np.random.default_rng(7), np.random.default_rng(8)
+    outcomes: set[str] = set()
+    waited = episodes = 0
+    try:
+        for env in (strict, early):
+            env.reset(seed=episode_seed(11, 0))
+        for _ in range(120):
+            key = (early.episode, early.step_count)
+            actions = biased_actions(rng, strict.agents)
+            frames = {}
+            for agent in order_rng.permutation(early.agents):
+                out = release.offer(key, str(agent), actions[str(agent)])
+                if out is not None:
+                    frames[str(agent)] = out
+            observations, rewards, terms, truncs, infos = strict.step(actions)
+            acted, e_rewards, e_terms, e_truncs, e_infos = early.advance(actions)
+            pending = release.check(key, acted, e_rewards, e_terms, e_truncs)
+            waited += len(pending)
+            for agent in pending:
+                frames[agent] = (early.observe(agent), e_rewards[agent], e_terms[agent], e_truncs[agent])
+            assert sorted(frames) == sorted(observations)
+            for agent, (frame, reward, term, trunc) in frames.items():
+                assert np.array_equal(frame, observations[agent]), (key, agent)
+                assert (reward, term, trunc) == (rewards[agent], terms[agent], truncs[agent]), (key, agent)
+                assert e_infos[agent] == infos[agent]
+                outcomes.add(infos[agent].get("outcome", ""))
+                if "collided_with" in infos[agent]:
+                    outcomes.add(infos[agent]["collided_with"])
+            assert strict.positions.tobytes() == early.positions.tobytes()
+            if not strict.agents:
+                episodes += 1
+                for env in (strict, early):
+                    env.reset()
+                assert np.array_equal(strict.observe("uav_0"), early.observe("uav_0"))
+        assert release.early >= 50 and waited >= 50, (release.early, waited)
+        assert episodes >= 2 and "uav" in outcomes, outcomes
+    finally:
+        strict.close()
+        early.close()
+
+
+def test_a_uav_within_reach_of_another_waits_and_one_far_from_all_goes_early():
+    env = make_env("s1", **CLOSE)
+    try:
+        env.reset(seed=0)
+        release = EarlyRelease(env)
+        key = (env.episode, env.step_count)
+        front = ACTION_NAMES.index("front")
+        assert release.offer(key, "uav_0", front) is None  # uav_1 is 12 m ahead of its camera
+        assert release.offer(key, "uav_1", front) is not None  # uav_0 is behind it, out of contact
+        assert release.offer(key, "uav_2", front) is None  # uav_3 is 2.5 m away
+        assert release.offer(key, "uav_1", front) is None  # once a step
+        assert release.early == 1
+    finally:
+        env.close()
+
+
+def _serve_close_run(tmp_path, early_release: bool, steps: int) -> tuple[dict, list[str], list[dict], object]:
+    """A one-hop world server on 127.0.0.1 (a thread of this process) in the CLOSE world, and one client per UAV
+    that answers each frame with an action drawn from (uav, episode, step): what each UAV saw, the world's trace,
+    its events and its stats."""
+    import queue
+    import threading
+    import time
+
+    import zenoh
+
+    from swarm.fabric import codec, keyspace, open_session
+    from tests.fabric.router_harness import free_port
+    from world.server import ServerConfig, WorldServer
+
+    run, folder = "release", tmp_path / ("early" if early_release else "strict")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    n = len(CLOSE["starts"])
+    config = ServerConfig(run=run, scenario="s1", seed=SEED, steps=steps, listen=(endpoint,), linger_s=0.0,
+                          creds_dir=folder / "creds", world_overrides=CLOSE, trace=folder / "trace.jsonl",
+                          wait_agents_s=30.0, lockstep_timeout_s=30.0, early_release=early_release)
+    lines: queue.Queue[str] = queue.Queue()
+    server = WorldServer(config, announce=lines.put)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    seen: dict[int, list[tuple]] = {i: [] for i in range(n)}
+    events: list[dict] = []
+    sessions, handles = [], []  # a declared subscriber or token lives as long as its handle
+    try:
+        while not lines.get(timeout=30.0).startswith("ready: world router"):
+            pass
+        reliable = {"congestion_control": zenoh.CongestionControl.BLOCK}
+        recorder = open_session("recorder", run, [endpoint], config.creds_dir)
+        sessions.append(recorder)
+        handles.append(recorder.declare_subscriber(keyspace.world_key(run, "events"), lambda s: events.append(
+            codec.decode_json_message(s.payload.to_bytes(), run=run).body)))
+        for i in range(n):
+            session = open_session(f"uav{i}", run, [endpoint], config.creds_dir)
+            sessions.append(session)
+            publisher = session.declare_publisher(keyspace.action_key(run, i), **reliable)
+            seq = itertools.count(1)
+
+            def answer(sample, i=i, publisher=publisher, seq=seq) -> None:
+                msg = codec.decode_observation(sample.payload.to_bytes())
+                seen[i].append((msg.episode, msg.step, msg.run_step, msg.reward, msg.terminated, msg.truncated,
+                                msg.applied, msg.frame.tobytes()))
+                if not (msg.terminated or msg.truncated):
+                    rng = np.random.default_rng([SEED, i, msg.episode, msg.step])
+                    action = int(rng.choice(N_ACTIONS, p=WEIGHTS / WEIGHTS.sum()))
+                    publisher.put(codec.encode_action(codec.Action(run, 1, msg.episode, msg.step, next(seq), action)))
+
+            handles.append(session.declare_subscriber(keyspace.obs_key(run, i), answer))
+            handles.append(session.liveliness().declare_token(keyspace.presence_key(run, i)))
+        thread.join(60.0)
+        assert not thread.is_alive(), "the world did not finish its steps"
+        deadline = time.monotonic() + 30.0  # every frame the world put reaches its client
+        while any(len(seen[i]) < server._obs_seq.get(i, 0) for i in range(n)) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        server.stop()
+        thread.join(30.0)
+        for session in sessions:
+            session.close()
+    trace = (folder / "trace.jsonl").read_text().splitlines()
+    # Each server's stream id is its own draw; everything else must match.
+    events = [{k: v for k, v in e.items() if k != "stream"} for e in events if e.get("event") != "world_start"]
+    return seen, trace, events, server.stats
+
+
+def test_a_world_with_early_release_publishes_what_strict_lockstep_does(tmp_path):
+    """Over Zenoh, step by step: the same frames, rewards, end flags and applied actions on every UAV's key, the
+    same trace of actions and rewards and the same events (outcomes, collisions, episode ends); some frames went
+    out early and some waited."""
+    steps = 100
+    early = _serve_close_run(tmp_path, True, steps)
+    strict = _serve_close_run(tmp_path, False, steps)
+    for i in early[0]:
+        assert len(early[0][i]) == len(strict[0][i]) > 0
+        for got, want in zip(early[0][i], strict[0][i], strict=True):
+            assert got == want, (i, got[:7], want[:7])
+    assert early[1] == strict[1] and len(early[1]) == steps
+    assert early[2] == strict[2] and any(e.get("collided_with") == "uav" for e in early[2])
+    stats, strict_stats = early[3], strict[3]
+    assert stats.early_frames > 0 and stats.lockstep_frames > 0, (stats.early_frames, stats.lockstep_frames)
+    assert stats.early_frames + stats.lockstep_frames == strict_stats.lockstep_frames
+    assert strict_stats.early_frames == 0 and stats.missed_actions == strict_stats.missed_actions == 0
+
+
+def test_a_uavs_body_lies_within_the_radius_the_test_allows_for_it():
+    from world.bullet import pb
+
+    env = make_env("tiny")
+    try:
+        scene = env._scene
+        farthest = 0.0
+        for shape in pb.getVisualShapeData(scene.uavs[0], physicsClientId=scene.client):
+            kind, dims, at = shape[2], np.array(shape[3]), np.abs(np.array(shape[5]))
+            if kind == pb.GEOM_BOX:  # full extents
+                reach = np.linalg.norm(at + dims / 2.0)
+            else:
+                assert kind == pb.GEOM_CYLINDER  # length, radius (its axis is z)
+                length, radius = dims[0], dims[1]
+                reach = np.hypot(np.hypot(at[0], at[1]) + radius, at[2] + length / 2.0)
+            farthest = max(farthest, float(reach))
+        assert 0.5 < farthest <= BODY_RADIUS_M
+    finally:
+        env.close()
+
+
+def test_the_action_box_hands_each_action_on_once_and_applies_that_one():
+    from world.server import ActionBox
+
+    box = ActionBox()
+    box.open((0, 3))
+    box.offer(0, 0, 3, 2)
+    calls = []
+
+    def arrived(new: dict[int, int]) -> None:
+        calls.append(dict(new))
+        if len(calls) == 1:
+            box.offer(0, 0, 3, 5)  # a second answer for the step, after the first went on
+            box.offer(1, 0, 3, 4)
+
+    assert box.wait((0, 3), lambda: {0, 1}, 5.0, arrived) == {0: 2, 1: 4}
+    assert calls == [{0: 2}, {1: 4}]
