@@ -43,6 +43,14 @@ def journaled_steps(path) -> int:
         return 0
 
 
+def traced_steps(path) -> int:
+    """Lines of the world's trace so far (a step a line; a step taken again after a restart counts twice)."""
+    try:
+        return path.read_text().count("\n")
+    except OSError:
+        return 0
+
+
 def in_process_trace(tmp_path) -> list[dict]:
     env = make_env("tiny")
     trace: list[dict] = []
@@ -77,7 +85,9 @@ def test_a_world_killed_mid_episode_resumes_and_every_step_is_stored_once(tmp_pa
     runner.start()
     try:
         for kill, at in enumerate((40, 110)):
-            wait_for(lambda at=at: int(launcher.status.get("total_steps", 0)) >= at, f"{at} steps", runner)
+            # The world's trace (a line a step, written as it steps), not its status: a status comes every half
+            # second, and a quiet machine takes the whole run in about that time.
+            wait_for(lambda at=at: traced_steps(trace) >= at, f"{at} steps", runner)
             # Mid-episode: the world has journaled a few steps of its episode.
             wait_for(lambda: journaled_steps(launcher.world_state) >= 3, "a few steps into an episode", runner)
             world = launcher.children["world"]
