@@ -145,6 +145,25 @@ def paired(numerators: Sequence[float], denominators: Sequence[float], digits: i
     }
 
 
+def ratio_figures(name: str, pairs: dict[str, Any]) -> dict[str, Any]:
+    """A `paired` result as a benchmark's figures: ``NAME_ratio`` (the median), ``NAME_ratio_min``,
+    ``NAME_ratio_max`` and ``NAME_ratios`` (every repeat's)."""
+    return {f"{name}_ratio": pairs["median"], f"{name}_ratio_min": pairs["min"], f"{name}_ratio_max": pairs["max"],
+            f"{name}_ratios": pairs["ratios"]}
+
+
+def arm_figures(rates: dict[str, list[float]], busy: dict[str, list[list[float] | None]],
+                arms: Sequence[str], repeats: int) -> dict[str, Any]:
+    """Every arm's rate per repeat, its cores' busy fractions (per repeat and their median) and the order the
+    arms ran in each repeat (`arm_order`)."""
+    return {
+        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in arms},
+        "cpu_busy": busy,
+        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in arms},
+        "order": [list(arm_order(arms, repeat)) for repeat in range(repeats)],
+    }
+
+
 def format_busy(cores: list[float] | None) -> str:
     """``cores busy 97%/91%``, or ``cores busy unknown``."""
     if cores is None:

@@ -156,57 +156,52 @@ class Flood:
         os.environ[RATE_ENV] = str(self.args.action_rate_hz)
         thread = threading.Thread(target=self.launcher.run, daemon=True, name="launcher")
         thread.start()
-        quiet19, during19, quiet0, during0, received19, received0 = [], [], [], [], [], []
-        sent19: list[float | None] = []
-        sent0: list[float | None] = []
-        cpu: dict[str, list[dict[str, float]]] = {"quiet": [], "nice19": [], "nice0": []}
+        nices = (19, 0)
+        # Per sender priority: the quiet window before its flood, the flood's own window, what reached the world
+        # and what the sender put a second.
+        quiet: dict[int, list[float]] = {nice: [] for nice in nices}
+        during: dict[int, list[float]] = {nice: [] for nice in nices}
+        received: dict[int, list[int]] = {nice: [] for nice in nices}
+        sent: dict[int, list[float | None]] = {nice: [] for nice in nices}
+        cpu: dict[str, list[dict[str, float]]] = {"quiet": [], **{f"nice{nice}": [] for nice in nices}}
         try:
             warmup = self.args.warmup_steps
             self._wait(lambda: self._steps() >= warmup, 600.0, f"the session's first {warmup} steps", thread)
             for _ in range(self.args.rounds):
-                rate, shares = self._quiet(thread)
-                quiet19.append(rate)
-                cpu["quiet"].append(shares)
-                rate, received, shares, sent = self._flooded(19, thread)
-                during19.append(rate)
-                received19.append(received)
-                cpu["nice19"].append(shares)
-                sent19.append(sent)
-                rate, shares = self._quiet(thread)
-                quiet0.append(rate)
-                cpu["quiet"].append(shares)
-                rate, received, shares, sent = self._flooded(0, thread)
-                during0.append(rate)
-                received0.append(received)
-                cpu["nice0"].append(shares)
-                sent0.append(sent)
+                for nice in nices:
+                    rate, shares = self._quiet(thread)
+                    quiet[nice].append(rate)
+                    cpu["quiet"].append(shares)
+                    rate, count, shares, puts = self._flooded(nice, thread)
+                    during[nice].append(rate)
+                    received[nice].append(count)
+                    cpu[f"nice{nice}"].append(shares)
+                    sent[nice].append(puts)
             after = self._rate_over(self.args.window_s, thread)
         finally:
             self.launcher.stop()
             thread.join(120.0)
         status = dict(self.launcher.status)
 
-        def ratio(quiet: list[float], during: list[float]) -> float | None:
-            ratios = [d / q for q, d in zip(quiet, during, strict=True) if q > 0]
+        def ratio(nice: int) -> float | None:
+            ratios = [d / q for q, d in zip(quiet[nice], during[nice], strict=True) if q > 0]
             return round(statistics.median(ratios), 3) if ratios else None
 
+        quiet_all = [rate for nice in nices for rate in quiet[nice]]
         figures = {
-            "steps_per_s_quiet": round(statistics.median(quiet19 + quiet0), 2),
-            "steps_per_s_flood_nice19": round(statistics.median(during19), 2),
-            "steps_per_s_flood_nice0": round(statistics.median(during0), 2),
+            "steps_per_s_quiet": round(statistics.median(quiet_all), 2),
+            **{f"steps_per_s_flood_nice{nice}": round(statistics.median(during[nice]), 2) for nice in nices},
             "steps_per_s_after": round(after, 2),
-            "ratio_nice19": ratio(quiet19, during19),
-            "ratio_nice0": ratio(quiet0, during0),
-            "windows": {"quiet": [round(r, 2) for r in quiet19 + quiet0],
-                        "nice19": [round(r, 2) for r in during19], "nice0": [round(r, 2) for r in during0]},
+            **{f"ratio_nice{nice}": ratio(nice) for nice in nices},
+            "windows": {"quiet": [round(r, 2) for r in quiet_all],
+                        **{f"nice{nice}": [round(r, 2) for r in during[nice]] for nice in nices}},
             # Action messages that reached the world during each flood window (its status period's resolution),
             # all UAVs: the router lets at most action_rate_hz a second through per UAV.
-            "actions_received_flood_nice19": received19,
-            "actions_received_flood_nice0": received0,
+            **{f"actions_received_flood_nice{nice}": received[nice] for nice in nices},
             # What the sender put a second (from its own count), and each process's CPU (cores, median over
             # windows) in the quiet windows and during each flood: where the flood's cost lands.
-            "sender_puts_per_s_nice19": [None if r is None else round(r) for r in sent19],
-            "sender_puts_per_s_nice0": [None if r is None else round(r) for r in sent0],
+            **{f"sender_puts_per_s_nice{nice}": [None if r is None else round(r) for r in sent[nice]]
+               for nice in nices},
             "cpu_cores": {window: median_shares(rows) for window, rows in cpu.items()},
             "action_rate_hz": self.args.action_rate_hz,
             "missed_actions": status.get("missed_actions"),

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.cpu import MIN_REPEATS, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
+from bench.cpu import MIN_REPEATS, WindowMeter, arm_order, format_busy, median_busy, paired, ratio_figures, repeats_note
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,10 +87,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     print(f"record ratio: median {pairs['median']} (min {pairs['min']}, max {pairs['max']}, {args.repeats} repeats); "
           f"recorded {format_busy(median_busy(busy['record']))}", flush=True)
     return {
-        "record_ratio": pairs["median"],
-        "record_ratio_min": pairs["min"],
-        "record_ratio_max": pairs["max"],
-        "record_ratios": pairs["ratios"],
+        **ratio_figures("record", pairs),
         "cpu_busy": busy,
         "cpu_busy_median": {kind: median_busy(cores) for kind, cores in busy.items()},
         "steps_per_s_plain": round(statistics.median(plain), 2),

@@ -34,7 +34,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.cpu import MIN_REPEATS, CpuMeter, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
+from bench.cpu import (
+    MIN_REPEATS,
+    CpuMeter,
+    WindowMeter,
+    arm_figures,
+    arm_order,
+    format_busy,
+    median_busy,
+    paired,
+    ratio_figures,
+    repeats_note,
+)
 from training.config import UPDATE_PRIORITIES
 
 KINDS = ("pipelined", "distributed")
@@ -106,14 +117,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
               f"{args.repeats} repeats); {arm} {format_busy(median_busy(busy[arm]))}", file=sys.stderr, flush=True)
     return {
         **{f"{arm}_steps_per_s": round(statistics.median(rates[arm]), 1) for arm in names},
-        **{f"{arm}_ratio": ratios[arm]["median"] for arm in names[1:]},
-        **{f"{arm}_ratio_min": ratios[arm]["min"] for arm in names[1:]},
-        **{f"{arm}_ratio_max": ratios[arm]["max"] for arm in names[1:]},
-        **{f"{arm}_ratios": ratios[arm]["ratios"] for arm in names[1:]},
-        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in names},
-        "cpu_busy": busy,
-        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in names},
-        "order": [list(arm_order(names, repeat)) for repeat in range(args.repeats)],
+        **{key: value for arm in names[1:] for key, value in ratio_figures(arm, ratios[arm]).items()},
+        **arm_figures(rates, busy, names, args.repeats),
         "scenario": args.scenario,
         "steps": args.steps,
         "update_lag": args.update_lag,

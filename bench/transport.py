@@ -43,7 +43,18 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from bench.cpu import MIN_REPEATS, CpuMeter, WindowMeter, arm_order, format_busy, median_busy, paired, repeats_note
+from bench.cpu import (
+    MIN_REPEATS,
+    CpuMeter,
+    WindowMeter,
+    arm_figures,
+    arm_order,
+    format_busy,
+    median_busy,
+    paired,
+    ratio_figures,
+    repeats_note,
+)
 
 RUN = "bench-rtt"
 FRAME_SHAPE = (84, 84, 3)
@@ -117,17 +128,11 @@ def run(args: argparse.Namespace) -> dict:
         "rtt_samples": len(rtts["one"]),
         "lockstep_steps_per_s": round(statistics.median(rates["one"]), 1),
         "in_process_steps_per_s": round(statistics.median(rates["single"]), 1),
-        "lockstep_ratio": ratios["one"]["median"],
-        "lockstep_ratio_min": ratios["one"]["min"],
-        "lockstep_ratio_max": ratios["one"]["max"],
-        "lockstep_ratios": ratios["one"]["ratios"],
+        **ratio_figures("lockstep", ratios["one"]),
         "early_fraction": round(statistics.median(early), 3) if early else None,
         "early_fractions": [round(f, 3) for f in early],
         "action_wait_ms_per_step": round(statistics.median(waits["one"]), 3) if waits["one"] else None,
-        "rates": {arm: [round(r, 1) for r in rates[arm]] for arm in arms},
-        "cpu_busy": busy,
-        "cpu_busy_median": {arm: median_busy(busy[arm]) for arm in arms},
-        "order": [list(arm_order(arms, repeat)) for repeat in range(args.repeats)],
+        **arm_figures(rates, busy, arms, args.repeats),
         "repeats": args.repeats,
         "steps": args.steps,
         "scenario": args.scenario,
@@ -139,8 +144,7 @@ def run(args: argparse.Namespace) -> dict:
         gain = paired(rates["one"], rates["strict"])
         figures |= {
             "lockstep_strict_steps_per_s": round(statistics.median(rates["strict"]), 1),
-            "lockstep_strict_ratio": ratios["strict"]["median"],
-            "lockstep_strict_ratios": ratios["strict"]["ratios"],
+            **ratio_figures("lockstep_strict", ratios["strict"]),
             "early_release_gain": gain["median"],
             "early_release_gain_min": gain["min"],
             "early_release_gain_max": gain["max"],
@@ -153,10 +157,7 @@ def run(args: argparse.Namespace) -> dict:
             "rtt_two_hop_p50_us": _percentile_us(rtts["two"], 0.5),
             "rtt_two_hop_p99_us": _percentile_us(rtts["two"], 0.99),
             "lockstep_two_hop_steps_per_s": round(statistics.median(rates["two"]), 1),
-            "lockstep_two_hop_ratio": ratios["two"]["median"],
-            "lockstep_two_hop_ratio_min": ratios["two"]["min"],
-            "lockstep_two_hop_ratio_max": ratios["two"]["max"],
-            "lockstep_two_hop_ratios": ratios["two"]["ratios"],
+            **ratio_figures("lockstep_two_hop", ratios["two"]),
         }
     return figures
 
@@ -191,10 +192,7 @@ def _tls_run(args: argparse.Namespace) -> dict:
     figures = {
         "tls_steps_per_s": round(statistics.median(rates["tls"]), 1),
         "plain_steps_per_s": round(statistics.median(rates["plain"]), 1),
-        "tls_ratio": ratios["median"],
-        "tls_ratio_min": ratios["min"],
-        "tls_ratio_max": ratios["max"],
-        "tls_ratios": ratios["ratios"],
+        **ratio_figures("tls", ratios),
         "tls_rates": [round(r, 1) for r in rates["tls"]],
         "plain_rates": [round(r, 1) for r in rates["plain"]],
         "cpu_busy": busy,
