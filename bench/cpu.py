@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 PROC_STAT = Path("/proc/stat")
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+"""Jiffies a second, the unit of /proc's CPU times."""
 MIN_REPEATS = 5
 """Fewer repeats than this give a smoke figure: the spread of one repeat on a shared machine is larger than
 the gaps the benchmarks judge."""
@@ -59,6 +62,21 @@ def read_cpu(path: Path = PROC_STAT) -> CpuTimes | None:
     try:
         return parse_proc_stat(path.read_text())
     except (OSError, ValueError, IndexError):
+        return None
+
+
+def stat_cpu_s(path: Path) -> float:
+    """User + system CPU seconds from a process's or a thread's stat file (/proc/PID/stat,
+    /proc/PID/task/TID/stat); OSError where it cannot be read."""
+    fields = path.read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS  # fields 14 and 15 of proc(5), after pid and comm
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` (all its threads), None once it is gone."""
+    try:
+        return stat_cpu_s(Path(f"/proc/{pid}/stat"))
+    except (OSError, IndexError, ValueError):
         return None
 
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import tempfile
@@ -44,10 +43,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.cpu import busy_total, read_cpu, stat_cpu_s
+
 DEFAULT_SCENARIOS = "s1,s1-n6,s1-n12"
 GOAL_FRAMES_RATIO = 0.8
 GOAL_AGENT_PSS_MB = 200.0
-_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -203,8 +203,8 @@ def lockstep(folder: Path, scenario: str, uavs: int, policies: Path, args: argpa
         try:
             pids = {"hub": children[hub].pid, "world": children["world"].pid,
                     **{f"uav{i}": children[f"uav{i}"].pid for i in range(uavs)}}
-            reading = {"t": time.monotonic(), "steps": samples[-1][1], "system": _system_ticks(),
-                       "cpu": {key: _cpu_s(pid) for key, pid in pids.items()},
+            reading = {"t": time.monotonic(), "steps": samples[-1][1], "system": read_cpu(),
+                       "cpu": {key: stat_cpu_s(Path(f"/proc/{pid}/stat")) for key, pid in pids.items()},
                        "zenoh": _zenoh_cpu_s(pids["hub"]),
                        "memory": {key: memory(pid) for key, pid in pids.items() if key != "hub"}}
         except (KeyError, OSError, TypeError):
@@ -224,7 +224,7 @@ def lockstep(folder: Path, scenario: str, uavs: int, policies: Path, args: argpa
     wall = last["t"] - first["t"]
     steps = max(last["steps"] - first["steps"], 1)
     agents = [last["memory"][f"uav{i}"] for i in range(uavs)]
-    busy = _busy_fraction(first["system"], last["system"])
+    busy = busy_total(first["system"], last["system"])
     out |= {
         "agent_pss_mb": [a["pss_mb"] for a in agents],
         "agent_rss_mb": [a["rss_mb"] for a in agents],
@@ -258,13 +258,6 @@ def memory(pid: int) -> dict[str, float]:
     return {"pss_mb": fields["Pss"] / 1024.0, "rss_mb": fields["Rss"] / 1024.0, "uss_mb": private / 1024.0}
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of /proc/PID/stat, in seconds."""
-    with open(f"/proc/{pid}/stat") as stat:
-        fields = stat.read().rpartition(")")[2].split()
-    return (int(fields[11]) + int(fields[12])) / _TICKS  # fields 14 and 15 of proc(5), after pid and comm
-
-
 def _zenoh_cpu_s(pid: int) -> float | None:
     """CPU seconds of the process's Zenoh runtime threads (those not named after the Python program), or None where
     the threads cannot be read."""
@@ -275,31 +268,12 @@ def _zenoh_cpu_s(pid: int) -> float | None:
             try:
                 name = (task / "comm").read_text().strip()
                 if name != program and not name.startswith("python"):
-                    total += _cpu_s_of(task / "stat")
+                    total += stat_cpu_s(task / "stat")
             except OSError:
                 continue  # a thread that ended meanwhile
     except OSError:
         return None
     return total
-
-
-def _cpu_s_of(stat_path: Path) -> float:
-    fields = stat_path.read_text().rpartition(")")[2].split()
-    return (int(fields[11]) + int(fields[12])) / _TICKS
-
-
-def _system_ticks() -> tuple[int, int]:
-    """(busy, total) jiffies of all cores together, from the first line of /proc/stat."""
-    with open("/proc/stat") as stat:
-        values = [int(v) for v in stat.readline().split()[1:]]
-    idle = values[3] + (values[4] if len(values) > 4 else 0)  # idle + iowait
-    total = sum(values[:8])  # guest time is already counted in user time
-    return total - idle, total
-
-
-def _busy_fraction(first: tuple[int, int], last: tuple[int, int]) -> float | None:
-    total = last[1] - first[1]
-    return (last[0] - first[0]) / total if total > 0 else None
 
 
 def _load_avg() -> float | None:
