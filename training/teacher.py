@@ -319,6 +319,9 @@ class CorridorTeacher:
     slides = False
     """Whether it slides north (or south) along a clear column to the next corridor everywhere, not only in the
     take-off strip (``SlideTeacher``)."""
+    either = False
+    """Whether a slide's label holds both ways where a corridor lies north and another south, and east too where
+    that does not take the UAV further from a corridor (``EitherTeacher``)."""
 
     def __init__(self, config, city, start: np.ndarray, approach_m: float = 24.0) -> None:
         self.routes = RouteTeacher(config, city, start)
@@ -397,7 +400,11 @@ class CorridorTeacher:
             north = [jj for jj in range(j + 1, ny) if self._corridor[i, jj] and r.free[i, j:jj + 1].all()]
             south = [jj for jj in range(j - 1, -1, -1) if self._corridor[i, jj] and r.free[i, jj:j + 1].all()]
             if north or south:
-                return (LEFT,) if north else (RIGHT,)
+                if not self.either:
+                    return (LEFT,) if north else (RIGHT,)
+                moves = ((LEFT,) if north else ()) + ((RIGHT,) if south else ())
+                east = i + 1 < nx and r.edges[0][i, j] and self._to_corridor[i + 1, j] <= self._to_corridor[i, j]
+                return moves + ((FRONT,) if east else ())
         options = []
         for k, (action, di, dj) in enumerate(MOVES):
             ni, nj = i + di, j + dj
@@ -417,6 +424,21 @@ class SlideTeacher(CorridorTeacher):
     """
 
     slides = True
+
+
+class EitherTeacher(SlideTeacher):
+    """``SlideTeacher`` whose labels off a corridor hold every move a camera cannot be asked to choose between:
+    north where a corridor lies north along a clear column, south where one lies south, and east where the cell
+    east is no further from a corridor. Its own move (the first) is the slide teacher's, so it flies as that one
+    does; a student may take any of them.
+
+    The slide teacher's north-else-south turns on what lies beyond the frame (is there a corridor north at
+    all?), and so does whether east is a corridor or a row that a block closes further on. A student that holds
+    to any of these moves from frame to frame still reaches a corridor: sliding either way ends on one, and east
+    keeps the distance to one.
+    """
+
+    either = True
 
 
 class GiveWay:
@@ -465,8 +487,9 @@ class GiveWay:
         return ((HOVER,) if waits and moves[0] != HOVER else moves), waits
 
 
-TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher, "slide": SlideTeacher}
-LAYERED = ("street", "corridor", "slide")
+TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher, "slide": SlideTeacher,
+            "either": EitherTeacher}
+LAYERED = ("street", "corridor", "slide", "either")
 """The teachers that fly a layer per UAV (``layer_steps``)."""
 
 
@@ -518,7 +541,7 @@ def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float
     if name == "street":
         teacher = StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
                                 layer_steps=layer_steps, index=index)
-    elif name in ("corridor", "slide"):
+    elif name in ("corridor", "slide", "either"):
         teacher = TEACHERS[name](config, city, layer_start(config, start, layer_steps, index))
     else:
         teacher = TEACHERS[name](config, city, start)

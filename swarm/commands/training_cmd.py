@@ -10,6 +10,11 @@ from pathlib import Path
 
 from training.config import ALGOS, AUGMENTS, POLICIES, PRESETS
 
+TEACHER_NAMES = ("route", "street", "corridor", "slide", "either")
+"""``training.teacher.TEACHERS``' names (kept here so that ``swarm --help`` does not import the world)."""
+LAYERED = ("street", "corridor", "slide", "either")
+"""``training.teacher.LAYERED``: the teachers that fly a layer per UAV."""
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser(
@@ -88,7 +93,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("run", type=Path, metavar="SOURCE", nargs="?", default=None,
                           help="run folder, policy folder or snapshot folder (or none, with --teacher)")
-    evaluate.add_argument("--teacher", choices=("route", "street", "corridor", "slide"), default=None,
+    evaluate.add_argument("--teacher", choices=TEACHER_NAMES, default=None,
                           help="fly the privileged teacher that swarm distill learns from instead of a SOURCE "
                           "(it sees the city map, its own pose and the target): what a distilled policy can "
                           "reach at best; needs --scenario")
@@ -97,7 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                          help="with --teacher street, corridor or slide: as swarm distill --layer-steps (default 0)")
+                          help="with a layered --teacher (street, corridor, slide, either): as swarm distill "
+                          "--layer-steps (default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
@@ -152,13 +158,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     teach.add_argument("--max-steps", type=int, default=300, help="time limit of a collection episode (default 300)")
     teach.add_argument("--max-frames", type=int, default=60_000,
                        help="frames kept per UAV, the oldest dropped first; 21 KB each (default 60000)")
-    teach.add_argument("--teacher", choices=("route", "street", "corridor", "slide"), default="route",
+    teach.add_argument("--teacher", choices=TEACHER_NAMES, default="route",
                        help="route: every move that starts a shortest route; street: along the east-west streets, "
                        "then sideways to the target once the blocks are behind, moves a wide camera can tell; "
                        "corridor: east along rows that run clear to the target, north or south to the nearest "
                        "one, for cities of any plan and real districts; slide: the corridor teacher sliding north "
                        "(else south) along a clear column to the next corridor wherever it is off one, not only "
-                       "in the take-off strip (default route)")
+                       "in the take-off strip; either: the slide teacher's moves, labelled with both slides "
+                       "where corridors lie north and south, and east where that keeps as close to one "
+                       "(default route)")
     teach.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
                        help="street teacher: past the blocks, fly on east until the beacon is DEG off the nose, "
                        "then sideways to it (default 0: sideways at once, onto the beacon's line, where UAVs "
@@ -350,8 +358,8 @@ def _eval(args: argparse.Namespace) -> int:
         raise ValueError("give a SOURCE (run, policy or snapshot folder) or --teacher NAME, one of them")
     if (args.close_in_deg or args.turn_margin_m) and args.teacher != "street":
         raise ValueError("--close-in-deg and --turn-margin-m go with --teacher street")
-    if args.layer_steps and args.teacher not in ("street", "corridor", "slide"):
-        raise ValueError("--layer-steps goes with --teacher street, corridor or slide")
+    if args.layer_steps and args.teacher not in LAYERED:
+        raise ValueError(f"--layer-steps goes with --teacher {', '.join(LAYERED[:-1])} or {LAYERED[-1]}")
     if args.teacher is not None and not args.scenario:
         raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
     if args.give_way and args.teacher is None:

@@ -133,3 +133,43 @@ def test_the_slide_teacher_slides_north_to_the_next_corridor_where_the_corridor_
     finally:
         env.close()
     assert differ > 0  # somewhere the nearest corridor lies south, or west around a block, and the slide goes north
+
+
+def test_the_either_teacher_flies_as_the_slide_teacher_and_labels_both_slides_and_east_where_they_hold():
+    from swarm.commands.training_cmd import LAYERED as CLI_LAYERED
+    from swarm.commands.training_cmd import TEACHER_NAMES
+    from training.teacher import LAYERED, TEACHERS, EitherTeacher, SlideTeacher
+
+    assert TEACHER_NAMES == tuple(TEACHERS) and CLI_LAYERED == LAYERED  # the CLI's choices are the teachers
+    env = make_env("plans-held-out")
+    both = east = 0
+    try:
+        for k in range(3):
+            env.reset(seed=episode_seed(6, k))
+            start, target = env.positions[0].copy(), np.asarray(env.target_xy)
+            slide, either = SlideTeacher(env.config, env.city, start), EitherTeacher(env.config, env.city, start)
+            slide.actions(start, target)
+            either.actions(start, target)
+            r = either.routes
+            for i in range(r.free.shape[0]):
+                for j in range(r.free.shape[1]):
+                    if not r.free[i, j]:
+                        continue
+                    position = np.array([r.xs[i], r.ys[j], start[2]])
+                    moves, own = either.actions(position, target), slide.actions(position, target)
+                    assert moves[0] == own[0], (k, i, j, moves, own)  # it flies as the slide teacher
+                    assert set(own) <= set(moves)
+                    if set(moves) - set(own):  # only off a corridor, by its two rules
+                        assert not either._corridor[i, j] and set(moves) - set(own) <= {LEFT, RIGHT, FRONT}
+                        if FRONT in moves:
+                            assert either._to_corridor[i + 1, j] <= either._to_corridor[i, j] < np.inf
+                        if {LEFT, RIGHT} <= set(moves):
+                            assert any(either._corridor[i, jj] and r.free[i, j:jj + 1].all()
+                                       for jj in range(j + 1, len(r.ys)))
+                            assert any(either._corridor[i, jj] and r.free[i, jj:j + 1].all() for jj in range(j))
+                        both += {LEFT, RIGHT} <= set(moves)
+                        east += FRONT in moves and FRONT not in own
+                    slide.approaching = either.approaching = False
+    finally:
+        env.close()
+    assert both > 0 and east > 0  # both rules label somewhere
