@@ -106,6 +106,16 @@ class EarlyRelease:
     def offer(self, key: tuple[int, int], agent: str, action: int) -> tuple[np.ndarray, float, bool, bool] | None:
         """UAV ``agent``'s action of step ``key`` is in: its frame of the next step and that step's reward and end
         flags if it can go out now, else None (it waits for the whole step)."""
+        early = self.decide(key, agent, action)
+        if early is None:
+            return None
+        frame = self.env.observe_ahead(agent, early.position, early.terminated or early.truncated)
+        return frame, early.reward, early.terminated, early.truncated
+
+    def decide(self, key: tuple[int, int], agent: str, action: int) -> Early | None:
+        """`offer` without the frame: where UAV ``agent``'s frame of the next step can go out now, where it will
+        be and what the step says of it (counted as released; whoever renders it draws it with
+        `UavCityEnv.observe_ahead` before the step is taken), else None."""
         env = self.env
         if key != self._key:
             self._key, self._released = key, {}
@@ -114,10 +124,13 @@ class EarlyRelease:
         position, reward, terminated, truncated = env.move_alone(agent, action)
         if not self.alone(agent, position):
             return None
-        frame = env.observe_ahead(agent, position, terminated or truncated)
-        self._released[agent] = Early(position, reward, terminated, truncated)
+        early = self._released[agent] = Early(position, reward, terminated, truncated)
         self.early += 1
-        return frame, reward, terminated, truncated
+        return early
+
+    def released_at(self, key: tuple[int, int]) -> set[str]:
+        """Agents whose frame of the step after ``key`` is out already."""
+        return set(self._released) if key == self._key else set()
 
     def check(self, key: tuple[int, int], acted: list[str], rewards: dict, terms: dict, truncs: dict) -> list[str]:
         """After the step ``key``: the agents whose frame is still to be rendered. Raises if an early frame said

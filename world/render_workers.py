@@ -7,13 +7,22 @@ state: its frames are the bytes the server would have rendered. Of the UAVs that
 rendered by renderer ``k % (workers + 1)``, renderer 0 being the server itself; the server publishes each
 frame as soon as it has it. After each step a worker reports where its UAVs are and which acted, and the
 server checks that against its own env: a replica that ever differed would stop the run, not change it.
+
+With early release (`world.release`) a UAV's frame of the next step may be rendered before its step is
+complete: the server asks the renderer of UAV number i (``i % (workers + 1)``) for it with `ahead`, at once
+when the UAV's action is in, and that renderer draws it from its replica as the step left it, as the server's
+own `UavCityEnv.observe_ahead` would. A thread per worker reads what the worker sends, hands such a frame to the
+server's callback as soon as it is in, and keeps the rest for `frames`. The step's own frames are then rendered
+only for the UAVs whose frame is not out yet (``skip`` of `advance`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing
-from collections.abc import Iterator
+import queue
+import threading
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -31,7 +40,8 @@ def _state(env: Any) -> tuple[int, int, list[str], bytes, bytes]:
 
 
 def _serve(conn: Any, scenario: str, overrides: dict[str, Any], slot: int, slots: int) -> None:
-    """A worker's loop: ('reset', seed, episode), ('advance', actions) or ('stop',) in; frames and reports out."""
+    """A worker's loop: ('reset', seed, episode), ('advance', actions, skip), ('ahead', agent, position, ended)
+    or ('stop',) in; frames and reports out."""
     from world.env import make_env
 
     env = make_env(scenario, **overrides)
@@ -44,13 +54,18 @@ def _serve(conn: Any, scenario: str, overrides: dict[str, Any], slot: int, slots
                 return  # the server is gone (killed): nothing left to render for
             if command[0] == "stop":
                 return
+            if command[0] == "ahead":  # a frame of the coming step, the replica still at this one
+                _, agent, position, ended = command
+                conn.send(("ahead", agent, env.observe_ahead(agent, np.asarray(position), ended)))
+                continue
             if command[0] == "reset":
                 if command[2] is not None:
                     env.episode = command[2] - 1  # the server's index (a restarted world goes on from its own)
                 env.reset(seed=command[1])
             else:
                 acted = env.advance(command[1])[0]
-                for k, agent in enumerate(acted):
+                todo = [agent for agent in acted if agent not in command[2]]
+                for k, agent in enumerate(todo):
                     if k % slots == slot:
                         conn.send(("frame", agent, env.observe(agent)))
             conn.send(("state", _state(env)))
@@ -61,7 +76,10 @@ def _serve(conn: Any, scenario: str, overrides: dict[str, Any], slot: int, slots
 class RenderWorkers:
     """``count`` replica processes of the server's env; `reset` and `advance` mirror the server's own calls."""
 
-    def __init__(self, scenario: str, overrides: dict[str, Any], count: int) -> None:
+    def __init__(self, scenario: str, overrides: dict[str, Any], count: int,
+                 on_ahead: Callable[[str, np.ndarray], None] | None = None) -> None:
+        """``on_ahead(agent, frame)`` gets each frame asked for with `ahead`, from a reader thread, as soon as it
+        is in."""
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise ValueError(f"render workers must be an integer >= 1, got {count!r}")
         # Spawned, not forked: the server may already run Zenoh's threads, which a fork would not carry over.
@@ -77,44 +95,87 @@ class RenderWorkers:
             child.close()
             self._conns.append(parent)
             self._procs.append(process)
+        self.on_ahead = on_ahead
+        self.ahead_frames = 0
+        """Frames asked for with `ahead` so far."""
+        self._inbox: list[queue.Queue] = [queue.Queue() for _ in self._conns]
+        self._readers = [threading.Thread(target=self._read, args=(w,), name=f"render-reader-{w + 1}", daemon=True)
+                         for w in range(len(self._conns))]
+        for reader in self._readers:
+            reader.start()
         self._started = False
 
-    def _recv(self, conn: Any, timeout_s: float) -> tuple:
-        if not conn.poll(timeout_s):
-            raise RuntimeError(f"a render worker did not answer within {timeout_s:g} s")
-        try:
-            return conn.recv()
-        except EOFError:
-            raise RuntimeError("a render worker exited") from None
+    def _read(self, w: int) -> None:
+        """Worker ``w``'s messages: a frame asked for with `ahead` to ``on_ahead`` at once, the rest to its inbox."""
+        conn, inbox = self._conns[w], self._inbox[w]
+        while True:
+            try:
+                message = conn.recv()
+            except (EOFError, OSError):
+                inbox.put(("exited",))
+                return
+            if message[0] == "ahead" and self.on_ahead is not None:
+                self.on_ahead(message[1], message[2])
+            else:
+                inbox.put(message)
 
-    def _send(self, command: tuple) -> None:
+    def _recv(self, w: int, timeout_s: float, block: bool = True) -> tuple | None:
+        try:
+            message = self._inbox[w].get(timeout=timeout_s) if block else self._inbox[w].get_nowait()
+        except queue.Empty:
+            if not block:
+                return None
+            raise RuntimeError(f"a render worker did not answer within {timeout_s:g} s") from None
+        if message[0] == "exited":
+            self._inbox[w].put(message)  # it stays gone
+            raise RuntimeError("a render worker exited")
+        return message
+
+    def _send(self, command: tuple, to: list[int] | None = None) -> None:
         if not self._started:
-            for conn in self._conns:
-                if self._recv(conn, _START_S)[0] != "up":
+            for w in range(len(self._conns)):
+                if self._recv(w, _START_S)[0] != "up":
                     raise RuntimeError("a render worker did not start")
             self._started = True
-        for conn in self._conns:
-            conn.send(command)
+        for w in range(len(self._conns)) if to is None else to:
+            self._conns[w].send(command)
+
+    def renderer(self, index: int) -> int:
+        """Which renderer draws UAV number ``index``'s frames asked for with `ahead`: 0 the server, k worker k."""
+        return index % self.slots
+
+    def ahead(self, index: int, agent: str, position: np.ndarray, ended: bool) -> None:
+        """Ask UAV ``agent``'s renderer (``renderer(index)``, a worker) for its frame of the coming step, its body
+        at ``position`` (hidden if ``ended``): `on_ahead` gets it. Call before the step's `advance`."""
+        slot = self.renderer(index)
+        if slot == 0:
+            raise ValueError(f"UAV {index}'s frames ahead are the server's own to render")
+        self._send(("ahead", agent, np.asarray(position, dtype=np.float64), bool(ended)), to=[slot - 1])
+        self.ahead_frames += 1
 
     def reset(self, seed: int, episode: int | None = None) -> None:
         """Reset every replica (for episode ``episode``, else their next); call before the server's own
         ``env.reset(seed=seed)`` (they run meanwhile)."""
         self._send(("reset", seed, episode))
 
-    def advance(self, actions: dict[str, int]) -> None:
-        """Step every replica; call before the server's own ``env.advance(actions)`` (they run meanwhile)."""
-        self._send(("advance", dict(actions)))
+    def advance(self, actions: dict[str, int], skip: frozenset[str] | set[str] = frozenset()) -> None:
+        """Step every replica; call before the server's own ``env.advance(actions)`` (they run meanwhile). The
+        UAVs in ``skip`` have their frame of the coming step out already: none is rendered for them."""
+        self._send(("advance", dict(actions), frozenset(skip)))
 
     def frames(self, env: Any, acted: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         """Each acted UAV's frame, in the order they are ready: the server's own renders, and the workers' as they
-        come in between; then the check that every replica is where the server's env is."""
+        come in between; then the check that every replica is where the server's env is. ``acted``: the UAVs that
+        acted, less the ``skip`` of the step's `advance`."""
         ready: dict[str, np.ndarray] = {}
         states: dict[int, tuple] = {}
 
         def collect(block: bool) -> None:
-            for w, conn in enumerate(self._conns):
-                while w not in states and (block or conn.poll()):
-                    message = self._recv(conn, _ANSWER_S)
+            for w in range(len(self._conns)):
+                while w not in states:
+                    message = self._recv(w, _ANSWER_S, block)
+                    if message is None:
+                        break
                     if message[0] == "frame":
                         ready[message[1]] = message[2]
                     else:
@@ -149,5 +210,7 @@ class RenderWorkers:
             if process.is_alive():
                 process.terminate()
                 process.join(timeout=5.0)
+        for reader in self._readers:
+            reader.join(timeout=5.0)  # a worker gone closes its end: the reader sees EOF
         for conn in self._conns:
             conn.close()

@@ -105,7 +105,8 @@ class ServerConfig:
     early_release: bool = True
     """Lockstep: publish a UAV's next frame as soon as its own action is in, where no other UAV can reach its
     camera's view or its contact distance within the step (`world.release`); the frames and outcomes are those of
-    strict lockstep. False, or with render workers, real time or telemetry: every frame waits for the whole step."""
+    strict lockstep; with render workers, UAV i's such frame is drawn by renderer ``i % (render_workers + 1)``.
+    False, or with real time or telemetry: every frame waits for the whole step."""
 
     def __post_init__(self) -> None:
         if self.resume is not None and self.resume not in RESUME_MODES:
@@ -396,6 +397,8 @@ class WorldServer:
         self._telemetry: dict[int, dict[str, Any]] = {}
         self._telemetry_lock = threading.Lock()
         self._workers = None
+        self._ahead: dict[str, tuple] = {}
+        """Frames of the coming step a render worker is drawing: how each is to be published."""
         self._journal = WorldJournal(config.state) if config.state is not None else None
         self._tallied = dict.fromkeys(TALLIED, 0)
         """The message counters of the worlds before this one (`_tally`)."""
@@ -471,7 +474,7 @@ class WorldServer:
             from world.render_workers import RenderWorkers
 
             # Started first: they build their replicas while the world waits for its agents.
-            self._workers = RenderWorkers(cfg.scenario, self._overrides, cfg.render_workers)
+            self._workers = RenderWorkers(cfg.scenario, self._overrides, cfg.render_workers, self._on_ahead)
         try:
             return self._serve(zenoh, codec, keyspace, n, stream, finished)
         finally:
@@ -722,8 +725,8 @@ class WorldServer:
             if cfg.pose_source == "telemetry":
                 acted, rewards, terms, truncs, infos = env.advance_to(self._flown_positions(env.agents))
             else:
-                if self._workers is not None:
-                    self._workers.advance(actions)  # the replicas step (and render) meanwhile
+                if self._workers is not None:  # the replicas step (and render) meanwhile
+                    self._workers.advance(actions, () if release is None else release.released_at((episode, step)))
                 acted, rewards, terms, truncs, infos = env.advance(actions)
             stats.total_steps += 1
             self.box.open((env.episode, env.step_count))
@@ -843,7 +846,7 @@ class WorldServer:
     def _early_release(self):
         """The early release of this world's lockstep (`world.release`), or None where frames wait for the step."""
         cfg = self.config
-        if not cfg.early_release or cfg.rate_hz is not None or cfg.pose_source != "world" or cfg.render_workers:
+        if not cfg.early_release or cfg.rate_hz is not None or cfg.pose_source != "world":
             return None
         if cfg.resume == "step":
             return None  # resumed at a step: its checkpoint holds only whole steps (see swarm world serve --state)
@@ -858,13 +861,26 @@ class WorldServer:
         for i, action in sorted(arrived.items()):
             agent = env.possible_agents[i]
             try:
-                out = release.offer(key, agent, action)
+                early = release.decide(key, agent, action)
             except ValueError:
-                out = None  # not an action the env takes: the step itself says so
-            if out is not None:
-                frame, reward, terminated, truncated = out
-                publish_obs(i, key[0], key[1] + 1, reward, terminated, truncated, frame, action,
-                            run_step=self.stats.total_steps + 1)
+                early = None  # not an action the env takes: the step itself says so
+            if early is None:
+                continue
+            ended = early.terminated or early.truncated
+            said = (i, key[0], key[1] + 1, early.reward, early.terminated, early.truncated)
+            if self._workers is not None and self._workers.renderer(i):
+                # A render worker draws it meanwhile; `_on_ahead` publishes it, before the step's frames go out.
+                self._ahead[agent] = (publish_obs, said, action, self.stats.total_steps + 1)
+                self._workers.ahead(i, agent, early.position, ended)
+                continue
+            frame = env.observe_ahead(agent, early.position, ended)
+            publish_obs(*said, frame, action, run_step=self.stats.total_steps + 1)
+
+    def _on_ahead(self, agent: str, frame) -> None:
+        """A render worker's frame of the coming step for ``agent`` (asked for by `_release_early`): out it goes.
+        Called from the worker's reader thread, which reads the worker's report of the step only after it."""
+        publish_obs, said, action, run_step = self._ahead.pop(agent)
+        publish_obs(*said, frame, action, run_step=run_step)
 
     def _count_release(self, release) -> None:
         if release is not None:

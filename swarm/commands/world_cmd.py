@@ -101,7 +101,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="lockstep: publish a UAV's next frame as soon as its own action is in, wherever no "
                        "other UAV can reach its camera's view or its contact distance within the step; the frames, "
                        "rewards and outcomes are those of --no-early-release (strict lockstep: every frame waits "
-                       "for the whole step), byte for byte. Default on; not with --render-workers or --rate")
+                       "for the whole step), byte for byte; with --render-workers, UAV i's early frame is drawn by "
+                       "renderer i mod (workers + 1), 0 the world itself. Default on; not with --rate")
     serve.add_argument("--linger-s", type=float, default=2.0,
                        help="with --listen: seconds the router keeps serving after the run (default 2)")
     serve.add_argument("--creds-dir", type=Path, required=True, help="folder of the run's credentials")

@@ -116,8 +116,9 @@ def test_a_uav_within_reach_of_another_waits_and_one_far_from_all_goes_early():
         env.close()
 
 
-def _serve_close_run(tmp_path, early_release: bool, steps: int) -> tuple[dict, list[str], list[dict], object]:
-    """A one-hop world server on 127.0.0.1 (a thread of this process) in the CLOSE world, and one client per UAV
+def _serve_close_run(tmp_path, early_release: bool, steps: int,
+                     render_workers: int = 0) -> tuple[dict, list[str], list[dict], object]:
+    """A one-hop world server on 127.0.0.1 (a thread of this process, with ``render_workers``) in the CLOSE world, and one client per UAV
     that answers each frame with an action drawn from (uav, episode, step): what each UAV saw, the world's trace,
     its events and its stats."""
     import queue
@@ -130,12 +131,14 @@ def _serve_close_run(tmp_path, early_release: bool, steps: int) -> tuple[dict, l
     from tests.fabric.router_harness import free_port
     from world.server import ServerConfig, WorldServer
 
-    run, folder = "release", tmp_path / ("early" if early_release else "strict")
+    run = "release"
+    folder = tmp_path / (("early" if early_release else "strict") + (f"-w{render_workers}" if render_workers else ""))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     n = len(CLOSE["starts"])
     config = ServerConfig(run=run, scenario="s1", seed=SEED, steps=steps, listen=(endpoint,), linger_s=0.0,
                           creds_dir=folder / "creds", world_overrides=CLOSE, trace=folder / "trace.jsonl",
-                          wait_agents_s=30.0, lockstep_timeout_s=30.0, early_release=early_release)
+                          wait_agents_s=60.0, lockstep_timeout_s=30.0, early_release=early_release,
+                          render_workers=render_workers)
     lines: queue.Queue[str] = queue.Queue()
     server = WorldServer(config, announce=lines.put)
     thread = threading.Thread(target=server.run, daemon=True)
@@ -181,7 +184,7 @@ def _serve_close_run(tmp_path, early_release: bool, steps: int) -> tuple[dict, l
     trace = (folder / "trace.jsonl").read_text().splitlines()
     # Each server's stream id is its own draw; everything else must match.
     events = [{k: v for k, v in e.items() if k != "stream"} for e in events if e.get("event") != "world_start"]
-    return seen, trace, events, server.stats
+    return seen, trace, events, server.stats, server
 
 
 def test_a_world_with_early_release_publishes_what_strict_lockstep_does(tmp_path):
@@ -201,6 +204,23 @@ def test_a_world_with_early_release_publishes_what_strict_lockstep_does(tmp_path
     assert stats.early_frames > 0 and stats.lockstep_frames > 0, (stats.early_frames, stats.lockstep_frames)
     assert stats.early_frames + stats.lockstep_frames == strict_stats.lockstep_frames
     assert strict_stats.early_frames == 0 and stats.missed_actions == strict_stats.missed_actions == 0
+
+
+def test_early_release_with_a_render_worker_publishes_what_strict_lockstep_does(tmp_path):
+    """With a render worker drawing the early frames of half the UAVs (and its share of the step's frames), the
+    same frames, rewards, flags, applied actions, trace and events as strict lockstep with none."""
+    steps = 60
+    early = _serve_close_run(tmp_path, True, steps, render_workers=1)
+    strict = _serve_close_run(tmp_path, False, steps)
+    for i in early[0]:
+        assert len(early[0][i]) == len(strict[0][i]) > 0
+        for got, want in zip(early[0][i], strict[0][i], strict=True):
+            assert got == want, (i, got[:7], want[:7])
+    assert early[1] == strict[1] and early[2] == strict[2]
+    stats = early[3]
+    assert stats.early_frames > 0 and stats.lockstep_frames > 0, (stats.early_frames, stats.lockstep_frames)
+    assert stats.early_frames + stats.lockstep_frames == strict[3].lockstep_frames
+    assert 0 < early[4]._workers.ahead_frames < stats.early_frames  # the worker drew some early frames, not all
 
 
 def test_a_uavs_body_lies_within_the_radius_the_test_allows_for_it():
