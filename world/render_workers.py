@@ -13,11 +13,14 @@ complete: the server asks the renderer of UAV number i (``i % (workers + 1)``) f
 when the UAV's action is in, and that renderer draws it from its replica as the step left it, as the server's
 own `UavCityEnv.observe_ahead` would. A thread per worker reads what the worker sends, hands such a frame to the
 server's callback as soon as it is in, and keeps the rest for `frames`. The step's own frames are then rendered
-only for the UAVs whose frame is not out yet (``skip`` of `advance`).
+only for the UAVs whose frame is not out yet (``skip`` of `advance`). A worker's report of a step may come in
+a step late (``lag``), so the server need not wait for a worker that owes it no frame; at a reset it waits for
+every report, so each frame drawn in an episode is out before the next episode's first.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import multiprocessing
 import queue
@@ -99,6 +102,8 @@ class RenderWorkers:
         self.ahead_frames = 0
         """Frames asked for with `ahead` so far."""
         self._inbox: list[queue.Queue] = [queue.Queue() for _ in self._conns]
+        self._expect: list[collections.deque] = [collections.deque() for _ in self._conns]
+        """Per worker: the server's state after each call it mirrored whose report has not come in yet."""
         self._readers = [threading.Thread(target=self._read, args=(w,), name=f"render-reader-{w + 1}", daemon=True)
                          for w in range(len(self._conns))]
         for reader in self._readers:
@@ -163,42 +168,68 @@ class RenderWorkers:
         UAVs in ``skip`` have their frame of the coming step out already: none is rendered for them."""
         self._send(("advance", dict(actions), frozenset(skip)))
 
-    def frames(self, env: Any, acted: list[str]) -> Iterator[tuple[str, np.ndarray]]:
+    def frames(self, env: Any, acted: list[str], lag: int = 1) -> Iterator[tuple[str, np.ndarray]]:
         """Each acted UAV's frame, in the order they are ready: the server's own renders, and the workers' as they
-        come in between; then the check that every replica is where the server's env is. ``acted``: the UAVs that
-        acted, less the ``skip`` of the step's `advance`."""
-        ready: dict[str, np.ndarray] = {}
-        states: dict[int, tuple] = {}
+        come in between. ``acted``: the UAVs that acted, less the ``skip`` of the step's `advance`.
 
-        def collect(block: bool) -> None:
-            for w in range(len(self._conns)):
-                while w not in states:
-                    message = self._recv(w, _ANSWER_S, block)
-                    if message is None:
-                        break
-                    if message[0] == "frame":
-                        ready[message[1]] = message[2]
-                    else:
-                        states[w] = message[1]
+        Every replica's report of where it is after the call just mirrored is checked against the server's env
+        (``_state`` now) when it comes in: a worker with no frame to send for this step may report up to ``lag``
+        steps later, so the server steps on while it finishes (its reports come in order, each checked against
+        the state of its own step)."""
+        mine = _state(env)
+        for expected in self._expect:
+            expected.append(mine)
+        ready: dict[str, np.ndarray] = {}
+        owed = [0] * len(self._conns)  # frames each worker still has to send for this step
+        for k in range(len(acted)):
+            if k % self.slots:
+                owed[k % self.slots - 1] += 1
+
+        def take(w: int, block: bool) -> bool:
+            message = self._recv(w, _ANSWER_S, block)
+            if message is None:
+                return False
+            if message[0] == "frame":
+                ready[message[1]] = message[2]
+                owed[w] -= message[1] in acted
+            elif message[0] == "state":
+                self._check(w, message[1])
+            else:
+                raise RuntimeError(f"a render worker sent {message[0]!r} where a frame or a report was due")
+            return True
 
         for k, agent in enumerate(acted):
             if k % self.slots == 0:
                 yield agent, env.observe(agent)
-            collect(block=False)
+            for w in range(len(self._conns)):
+                while take(w, block=False):
+                    pass
             for other in [a for a in ready if a in acted]:
                 yield other, ready.pop(other)
-        collect(block=True)
-        for other in [a for a in ready if a in acted]:
-            yield other, ready.pop(other)
-        mine = _state(env)
-        for w, state in sorted(states.items()):
-            if state != mine:
-                raise RuntimeError(f"render worker {w + 1} is no longer in the server's state: episode/step "
-                                   f"{state[:2]} against {mine[:2]} (a replica must repeat every call)")
+        for w in range(len(self._conns)):
+            while owed[w] > 0 or len(self._expect[w]) > lag:
+                take(w, block=True)
+                for other in [a for a in ready if a in acted]:
+                    yield other, ready.pop(other)
+
+    def _check(self, w: int, state: tuple) -> None:
+        expected = self._expect[w].popleft()
+        if state != expected:
+            raise RuntimeError(f"render worker {w + 1} is no longer in the server's state: episode/step "
+                               f"{state[:2]} against {expected[:2]} (a replica must repeat every call)")
+
+    def drain(self) -> None:
+        """Wait for every report still due (and so for every frame asked for before it): at the end of a run."""
+        for w in range(len(self._conns)):
+            while self._expect[w]:
+                message = self._recv(w, _ANSWER_S)
+                if message[0] == "state":
+                    self._check(w, message[1])
 
     def settle(self, env: Any) -> None:
-        """After a reset: wait for every replica's report and check it against the server's env."""
-        for _ in self.frames(env, []):
+        """After a reset: wait for every replica's report (those still due of earlier steps too) and check them
+        against the server's env; every frame a worker drew before is then in (and out, for `ahead`)."""
+        for _ in self.frames(env, [], lag=0):
             pass
 
     def close(self) -> None:

@@ -774,6 +774,8 @@ class WorldServer:
                 stats.action_wait_s = self.box.blocked_s
                 publish_json("status", {**stats.to_dict(), "state": "running"})
                 last_status = now
+        if self._workers is not None:
+            self._workers.drain()  # the frames the workers still draw go out before the session closes
         self._tally(intakes)
         stats.action_wait_s = self.box.blocked_s
         self._count_release(release)
@@ -858,6 +860,7 @@ class WorldServer:
         """Actions of the awaited step came in: publish the next frame of each UAV that can have it now."""
         env = self.env
         key = (env.episode, env.step_count)
+        mine = []
         for i, action in sorted(arrived.items()):
             agent = env.possible_agents[i]
             try:
@@ -872,8 +875,11 @@ class WorldServer:
                 # A render worker draws it meanwhile; `_on_ahead` publishes it, before the step's frames go out.
                 self._ahead[agent] = (publish_obs, said, action, self.stats.total_steps + 1)
                 self._workers.ahead(i, agent, early.position, ended)
-                continue
-            frame = env.observe_ahead(agent, early.position, ended)
+            else:
+                mine.append((agent, early.position, ended, said, action))
+        # The workers' frames were asked for first, so that they render while this thread renders its own.
+        for agent, position, ended, said, action in mine:
+            frame = env.observe_ahead(agent, position, ended)
             publish_obs(*said, frame, action, run_step=self.stats.total_steps + 1)
 
     def _on_ahead(self, agent: str, frame) -> None:

@@ -56,7 +56,8 @@ def test_a_replica_that_was_not_given_the_same_step_stops_the_run():
         workers.advance({agent: HOVER})
         acted = env.advance({agent: ACTION_NAMES.index("front")})[0]  # not the replica's action: it is elsewhere
         with pytest.raises(RuntimeError, match="no longer in the server's state"):
-            list(workers.frames(env, acted))
+            list(workers.frames(env, acted))  # owing no frame, the worker may report a step late: by the reset
+            workers.settle(env)
     finally:
         workers.close()
         env.close()
