@@ -118,9 +118,9 @@ def test_a_uav_within_reach_of_another_waits_and_one_far_from_all_goes_early():
 
 def _serve_close_run(tmp_path, early_release: bool, steps: int,
                      render_workers: int = 0) -> tuple[dict, list[str], list[dict], object]:
-    """A one-hop world server on 127.0.0.1 (a thread of this process, with ``render_workers``) in the CLOSE world, and one client per UAV
-    that answers each frame with an action drawn from (uav, episode, step): what each UAV saw, the world's trace,
-    its events and its stats."""
+    """A one-hop world server on 127.0.0.1 (a thread of this process, with ``render_workers``) in the CLOSE world,
+    and one client per UAV that answers each frame with an action drawn from (uav, episode, step): what each UAV
+    saw, the world's trace, its events, its stats and the server."""
     import queue
     import threading
     import time
