@@ -140,7 +140,7 @@ def test_the_either_teacher_flies_as_the_slide_teacher_and_labels_both_slides_an
     from swarm.commands.training_cmd import TEACHER_NAMES
     from training.teacher import LAYERED, TEACHERS, EitherTeacher, SlideTeacher
 
-    assert TEACHER_NAMES == tuple(TEACHERS) and CLI_LAYERED == LAYERED  # the CLI's choices are the teachers
+    assert tuple(TEACHERS) == TEACHER_NAMES and LAYERED == CLI_LAYERED  # the CLI's choices are the teachers
     env = make_env("plans-held-out")
     both = east = 0
     try:
