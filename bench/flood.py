@@ -10,6 +10,11 @@ The router drops on ingress what exceeds the per-key action rate limit (`swarm.f
 
 Goal: ``ratio_nice19`` (median over rounds of steps/s during the nice-19 flood over the quiet window before it)
 >= 0.9; ``ratio_nice0`` is printed beside it.
+
+A control window follows each nice-19 flood: a process at nice 19 that only spins on the CPU, as the sender
+does, and sends nothing (``ratio_spin_nice19``, over the same quiet window). What the flood costs beyond what
+any nice-19 process that busy costs the world on these cores is ``flood_over_spin_nice19``, the median of each
+round's flood over spin: the share a sender on another host, whose CPU is not this machine's, would leave.
 """
 
 from __future__ import annotations
@@ -46,12 +51,24 @@ with open_session(f"uav{uav}", run, [endpoint], creds) as session:
     print(seq, flush=True)
 """
 
+SPINNER = """
+import signal
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+spins = 0
+while not stop:
+    spins += 1
+print(spins, flush=True)
+"""
+"""The control: a nice-19 process as busy as the sender, with no session and nothing sent."""
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1", help="scenario (default: s1, 3 UAVs)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--window-s", type=float, default=8.0, help="length of each steps/s window")
-    parser.add_argument("--rounds", type=int, default=2, help="rounds of (quiet, nice-19 flood, quiet, nice-0 flood)")
+    parser.add_argument("--rounds", type=int, default=2,
+                        help="rounds of (quiet, nice-19 flood, nice-19 spin, quiet, nice-0 flood)")
     parser.add_argument("--flood-uav", type=int, default=0, help="the agent whose key is flooded")
     parser.add_argument("--warmup-steps", type=int, default=200, help="world steps before the first window")
     parser.add_argument("--action-rate-hz", type=float, default=None, help="the router's limit on actions a second "
@@ -121,14 +138,18 @@ class Flood:
         rate = self._rate_over(self.args.window_s, thread)
         return rate, cpu_shares(before, self._cpu_s(), time.monotonic() - t0)
 
-    def _flooded(self, nice: int, thread: threading.Thread) -> tuple[float, int, dict[str, float], float | None]:
+    def _flooded(self, nice: int, thread: threading.Thread,
+                 spin: bool = False) -> tuple[float, int, dict[str, float], float | None]:
+        """The world's steps/s while the sender floods at ``nice`` (or, with ``spin``, while the control only
+        spins), the actions that reached the world, each process's cores and the sender's puts a second."""
         root = Path(__file__).resolve().parent.parent
         env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
         received0 = int(self.launcher.status.get("actions_received") or 0)
+        argv = ([sys.executable, "-c", SPINNER] if spin else
+                [sys.executable, "-c", FLOODER, self.cfg.run, str(self.args.flood_uav), self.launcher.connect,
+                 str(self.launcher.creds)])
         flooder = subprocess.Popen(
-            [sys.executable, "-c", FLOODER, self.cfg.run, str(self.args.flood_uav), self.launcher.connect,
-             str(self.launcher.creds)],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(nice),
+            argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(nice),
         )
         sent_rate = None
         try:
@@ -164,7 +185,9 @@ class Flood:
         during: dict[int, list[float]] = {nice: [] for nice in nices}
         received: dict[int, list[int]] = {nice: [] for nice in nices}
         sent: dict[int, list[float | None]] = {nice: [] for nice in nices}
-        cpu: dict[str, list[dict[str, float]]] = {"quiet": [], **{f"nice{nice}": [] for nice in nices}}
+        cpu: dict[str, list[dict[str, float]]] = {"quiet": [], **{f"nice{nice}": [] for nice in nices},
+                                                  "spin_nice19": []}
+        spun: list[float] = []  # the control's window after each nice-19 flood
         try:
             warmup = self.args.warmup_steps
             self._wait(lambda: self._steps() >= warmup, 600.0, f"the session's first {warmup} steps", thread)
@@ -178,6 +201,10 @@ class Flood:
                     received[nice].append(count)
                     cpu[f"nice{nice}"].append(shares)
                     sent[nice].append(puts)
+                    if nice == 19:
+                        rate, _, shares, _ = self._flooded(19, thread, spin=True)
+                        spun.append(rate)
+                        cpu["spin_nice19"].append(shares)
             after = self._rate_over(self.args.window_s, thread)
         finally:
             self.launcher.stop()
@@ -185,8 +212,7 @@ class Flood:
         status = dict(self.launcher.status)
 
         def ratio(nice: int) -> float | None:
-            ratios = [d / q for q, d in zip(quiet[nice], during[nice], strict=True) if q > 0]
-            return round(statistics.median(ratios), 3) if ratios else None
+            return paired_median(quiet[nice], during[nice])
 
         quiet_all = [rate for nice in nices for rate in quiet[nice]]
         figures = {
@@ -194,8 +220,12 @@ class Flood:
             **{f"steps_per_s_flood_nice{nice}": round(statistics.median(during[nice]), 2) for nice in nices},
             "steps_per_s_after": round(after, 2),
             **{f"ratio_nice{nice}": ratio(nice) for nice in nices},
+            "steps_per_s_spin_nice19": round(statistics.median(spun), 2),
+            "ratio_spin_nice19": paired_median(quiet[19], spun),
+            "flood_over_spin_nice19": paired_median(spun, during[19]),
             "windows": {"quiet": [round(r, 2) for r in quiet_all],
-                        **{f"nice{nice}": [round(r, 2) for r in during[nice]] for nice in nices}},
+                        **{f"nice{nice}": [round(r, 2) for r in during[nice]] for nice in nices},
+                        "spin_nice19": [round(r, 2) for r in spun]},
             # Action messages that reached the world during each flood window (its status period's resolution),
             # all UAVs: the router lets at most action_rate_hz a second through per UAV.
             **{f"actions_received_flood_nice{nice}": received[nice] for nice in nices},
@@ -216,10 +246,18 @@ class Flood:
         print(
             f"steps/s quiet {figures['steps_per_s_quiet']}, during the flood at nice 19 "
             f"{figures['steps_per_s_flood_nice19']} (ratio {figures['ratio_nice19']}), at nice 0 "
-            f"{figures['steps_per_s_flood_nice0']} (ratio {figures['ratio_nice0']})",
+            f"{figures['steps_per_s_flood_nice0']} (ratio {figures['ratio_nice0']}); a nice-19 process that only "
+            f"spins: {figures['steps_per_s_spin_nice19']} (ratio {figures['ratio_spin_nice19']}), the flood over it "
+            f"{figures['flood_over_spin_nice19']}",
             flush=True,
         )
         return figures
+
+
+def paired_median(base: list[float], arm: list[float]) -> float | None:
+    """The median over rounds of ``arm / base``, round by round."""
+    ratios = [a / b for b, a in zip(base, arm, strict=True) if b > 0]
+    return round(statistics.median(ratios), 3) if ratios else None
 
 
 def cpu_shares(before: dict[str, float], after: dict[str, float], seconds: float) -> dict[str, float]:
