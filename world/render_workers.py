@@ -4,7 +4,8 @@ PyBullet holds the GIL while it renders, so a second camera can be rendered at t
 process. Each worker holds its own `UavCityEnv`, made from the same scenario and overrides, and repeats every
 reset and step of the server's env with the same seeds and the same actions, so it is in exactly the same
 state: its frames are the bytes the server would have rendered. Of the UAVs that acted in a step, the k-th is
-rendered by renderer ``k % (workers + 1)``, renderer 0 being the server itself; the server publishes each
+rendered by renderer ``(k + 1) % (workers + 1)``, renderer 0 being the server itself (which also steps the
+world and publishes, so with one worker it draws one of three); the server publishes each
 frame as soon as it has it. After each step a worker reports where its UAVs are and which acted, and the
 server checks that against its own env: a replica that ever differed would stop the run, not change it.
 
@@ -69,7 +70,7 @@ def _serve(conn: Any, scenario: str, overrides: dict[str, Any], slot: int, slots
                 acted = env.advance(command[1])[0]
                 todo = [agent for agent in acted if agent not in command[2]]
                 for k, agent in enumerate(todo):
-                    if k % slots == slot:
+                    if (k + 1) % slots == slot:
                         conn.send(("frame", agent, env.observe(agent)))
             conn.send(("state", _state(env)))
     finally:
@@ -182,8 +183,8 @@ class RenderWorkers:
         ready: dict[str, np.ndarray] = {}
         owed = [0] * len(self._conns)  # frames each worker still has to send for this step
         for k in range(len(acted)):
-            if k % self.slots:
-                owed[k % self.slots - 1] += 1
+            if (k + 1) % self.slots:
+                owed[(k + 1) % self.slots - 1] += 1
 
         def take(w: int, block: bool) -> bool:
             message = self._recv(w, _ANSWER_S, block)
@@ -199,7 +200,7 @@ class RenderWorkers:
             return True
 
         for k, agent in enumerate(acted):
-            if k % self.slots == 0:
+            if (k + 1) % self.slots == 0:
                 yield agent, env.observe(agent)
             for w in range(len(self._conns)):
                 while take(w, block=False):

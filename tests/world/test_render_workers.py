@@ -31,7 +31,7 @@ def test_replicas_render_the_worlds_own_frames_across_steps_and_resets():
             for agent, frame in got.items():
                 assert np.array_equal(frame, expected[agent]), agent
             compared += len(got)
-            from_workers += sum(1 for k in range(len(acted)) if k % workers.slots)
+            from_workers += sum(1 for k in range(len(acted)) if (k + 1) % workers.slots)
             if not env.agents:
                 episode += 1
                 for env_ in (env, reference):
