@@ -319,6 +319,10 @@ class CorridorTeacher:
     slides = False
     """Whether it slides north (or south) along a clear column to the next corridor everywhere, not only in the
     take-off strip (``SlideTeacher``)."""
+    sight_cells = 0
+    """Where above 0, a corridor is also a row clear east for this many moves, as far as a frame shows a street
+    to be open, whether or not it runs on to the target's column, where the route from its far end is shorter
+    than from its start (``SightTeacher``)."""
     either = False
     """Whether a slide's label holds both ways where a corridor lies north and another south, and east too where
     that does not take the UAV further from a corridor (``EitherTeacher``)."""
@@ -359,6 +363,18 @@ class CorridorTeacher:
                 if i < column:
                     reaches = reaches and bool(east[i, j])
                 corridor[i, j] = reaches
+        if self.sight_cells:  # or clear east as far as the camera tells, to a cell from which the target is reached
+            run = np.zeros(r.free.shape, dtype=np.int64)  # clear moves east in a row from each cell
+            for i in range(nx - 2, -1, -1):
+                run[i] = np.where(east[i], run[i + 1] + 1, 0)
+            ahead = np.full(r.free.shape, np.inf)  # the route's length from sight_cells moves east
+            ahead[: nx - self.sight_cells] = self._dist[self.sight_cells:]
+            # ... and shorter from there than from here: not a street that a block closes behind the frame's
+            # reach, from whose end the way to the target leads back west.
+            sight = r.free & (run >= self.sight_cells) & (ahead < self._dist)
+            for i in range(1, nx):  # and on along the same clear run, while the way east stays open
+                sight[i] |= sight[i - 1] & east[i - 1] & (run[i] > 0)
+            corridor = self._leading(corridor, sight, run, target_xy)
         corridor[column + 1:, :] = False
         self._corridor = corridor
         to_corridor = np.full(r.free.shape, np.inf)
@@ -373,6 +389,34 @@ class CorridorTeacher:
                     to_corridor[pi, pj] = to_corridor[i, j] + 1.0
                     queue.append((pi, pj))
         self._to_corridor = to_corridor
+
+    def _leading(self, corridor: np.ndarray, sight: np.ndarray, run: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
+        """``corridor`` and the cells of ``sight`` that lead on by this teacher's own moves: east along their run
+        into the approach zone, or from its end north (else south) along a clear column to a corridor cell that
+        does. Found by growing the set until it stops: a street closed by a block with no way north or south
+        from it is left out, so the teacher never turns back west into it."""
+        r = self.routes
+        ny = r.free.shape[1]
+        zone = r.xs >= float(target_xy[0]) - self.approach_m
+        good = corridor.copy()
+        cells = list(zip(*np.nonzero(sight & ~good), strict=True))
+        changed = True
+        while changed and cells:
+            changed, left = False, []
+            for i, j in cells:
+                end = i + int(run[i, j])
+                leads = bool(zone[end])
+                if not leads:
+                    north = next((jj for jj in range(j + 1, ny) if not r.free[end, jj] or good[end, jj]), None)
+                    south = next((jj for jj in range(j - 1, -1, -1) if not r.free[end, jj] or good[end, jj]), None)
+                    leads = (north is not None and bool(good[end, north])) or (
+                        south is not None and bool(good[end, south]))
+                if leads:
+                    good[i, j], changed = True, True
+                else:
+                    left.append((i, j))
+            cells = left
+        return good
 
     def action(self, position: np.ndarray, target_xy: np.ndarray, others: Sequence[np.ndarray] = ()) -> int:
         return self.actions(position, target_xy, others)[0]
@@ -441,6 +485,16 @@ class EitherTeacher(SlideTeacher):
     either = True
 
 
+class SightTeacher(SlideTeacher):
+    """``SlideTeacher`` whose corridors need only be clear as far as a camera sees: a row clear east for
+    ``sight_cells`` moves (40 m) is one too. Where such a street closes further on, the UAV slides north (else
+    south) along the block that closes it to the next one, as it does in the take-off strip; so every move turns
+    on what the frame shows (is the street ahead open for a while?), not on whether it runs through the city.
+    """
+
+    sight_cells = 10
+
+
 class GiveWay:
     """A teacher that waits (hovers) while another UAV stands close ahead in its own camera's view.
 
@@ -488,8 +542,8 @@ class GiveWay:
 
 
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher, "slide": SlideTeacher,
-            "either": EitherTeacher}
-LAYERED = ("street", "corridor", "slide", "either")
+            "either": EitherTeacher, "sight": SightTeacher}
+LAYERED = ("street", "corridor", "slide", "either", "sight")
 """The teachers that fly a layer per UAV (``layer_steps``)."""
 
 
@@ -518,8 +572,8 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
     if isinstance(layer_steps, bool) or not isinstance(layer_steps, int) or not 0 <= layer_steps <= MAX_LAYER_STEPS:
         raise ValueError(f"layer_steps = {layer_steps!r} is out of range: an integer 0 .. {MAX_LAYER_STEPS}")
     if layer_steps and name not in LAYERED:
-        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = 'street', 'corridor' or 'slide', not "
-                         f"{name!r}")
+        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = "
+                         f"{', '.join(repr(t) for t in LAYERED[:-1])} or {LAYERED[-1]!r}, not {name!r}")
     if isinstance(give_way_m, bool) or not isinstance(give_way_m, (int, float)) or not (
             0.0 <= give_way_m <= MAX_GIVE_WAY_M):
         raise ValueError(f"give_way_m = {give_way_m!r} is out of range: 0 .. {MAX_GIVE_WAY_M:g} (0: never)")
@@ -541,7 +595,7 @@ def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float
     if name == "street":
         teacher = StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
                                 layer_steps=layer_steps, index=index)
-    elif name in ("corridor", "slide", "either"):
+    elif name in ("corridor", "slide", "either", "sight"):
         teacher = TEACHERS[name](config, city, layer_start(config, start, layer_steps, index))
     else:
         teacher = TEACHERS[name](config, city, start)

@@ -10,9 +10,9 @@ from pathlib import Path
 
 from training.config import ALGOS, AUGMENTS, POLICIES, PRESETS
 
-TEACHER_NAMES = ("route", "street", "corridor", "slide", "either")
+TEACHER_NAMES = ("route", "street", "corridor", "slide", "either", "sight")
 """``training.teacher.TEACHERS``' names (kept here so that ``swarm --help`` does not import the world)."""
-LAYERED = ("street", "corridor", "slide", "either")
+LAYERED = ("street", "corridor", "slide", "either", "sight")
 """``training.teacher.LAYERED``: the teachers that fly a layer per UAV."""
 
 
@@ -102,7 +102,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                          help="with a layered --teacher (street, corridor, slide, either): as swarm distill "
+                          help="with a layered --teacher (street, corridor, slide, either, sight): as swarm distill "
                           "--layer-steps (default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
@@ -165,8 +165,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "one, for cities of any plan and real districts; slide: the corridor teacher sliding north "
                        "(else south) along a clear column to the next corridor wherever it is off one, not only "
                        "in the take-off strip; either: the slide teacher's moves, labelled with both slides "
-                       "where corridors lie north and south, and east where that keeps as close to one "
-                       "(default route)")
+                       "where corridors lie north and south, and east where that keeps as close to one; "
+                       "sight: the slide teacher, a street clear east for 40 m a corridor too (default route)")
     teach.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
                        help="street teacher: past the blocks, fly on east until the beacon is DEG off the nose, "
                        "then sideways to it (default 0: sideways at once, onto the beacon's line, where UAVs "

@@ -173,3 +173,58 @@ def test_the_either_teacher_flies_as_the_slide_teacher_and_labels_both_slides_an
     finally:
         env.close()
     assert both > 0 and east > 0  # both rules label somewhere
+
+
+def test_the_sight_teacher_takes_a_street_clear_for_forty_metres_as_a_corridor():
+    from training.teacher import SightTeacher, SlideTeacher
+
+    env = make_env("helsinki-held-out")
+    found = 0
+    try:
+        for k in range(3):
+            env.reset(seed=episode_seed(6, k))
+            start, target = env.positions[0].copy(), np.asarray(env.target_xy)
+            slide, sight = SlideTeacher(env.config, env.city, start), SightTeacher(env.config, env.city, start)
+            slide.actions(start, target)
+            sight.actions(start, target)
+            r, cells = sight.routes, sight.sight_cells
+            assert (sight._corridor >= slide._corridor).all()  # every corridor of the slide teacher is one
+            for i, j in zip(*np.nonzero(sight._corridor & ~slide._corridor), strict=True):
+                assert r.edges[0][i, j]  # the way east is open, on a run that is clear 10 moves east from a cell
+                first = i  # at or west of it, where the route is shorter from the far end
+                while not (first + cells < r.free.shape[0] and r.edges[0][first:first + cells, j].all()
+                           and sight._dist[first + cells, j] < sight._dist[first, j]):
+                    first -= 1
+                    assert first >= 0 and r.edges[0][first, j], (k, i, j)
+                position = np.array([r.xs[i], r.ys[j], start[2]])
+                if position[0] < target[0] - sight.approach_m:
+                    assert sight.actions(position, target) == (FRONT,)
+                    sight.approaching = False
+                    found += 1
+    finally:
+        env.close()
+    assert found > 0  # somewhere a street open for 40 m closes before the target's column
+
+
+def test_the_sight_teacher_completes_missions_without_turning_back_into_a_closed_street():
+    from training.teacher import make_teacher
+
+    env = make_env("plans-validation", max_steps=300)
+    arrived = flights = 0
+    try:
+        for k in range(4):
+            env.reset(seed=episode_seed(1000003, k))
+            teachers = {a: make_teacher("sight", env.config, env.city, env.positions[i].copy(), layer_steps=1,
+                                        index=i) for i, a in enumerate(env.possible_agents)}
+            while env.agents:
+                actions = {a: teachers[a].action(env.positions[env.possible_agents.index(a)], env.target_xy)
+                           for a in env.agents}
+                _, _, terms, truncs, infos = env.step(actions)
+                for agent in actions:
+                    if terms.get(agent) or truncs.get(agent):
+                        flights += 1
+                        arrived += infos[agent]["outcome"] == "arrived"
+    finally:
+        env.close()
+    assert flights == 12 and arrived == 12  # without the leading rule, a UAV of episodes 1 and 3 looped in a street
+

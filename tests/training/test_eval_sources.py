@@ -107,7 +107,7 @@ def test_the_privileged_teacher_flies_in_place_of_a_policy_source(capsys):
         (["--scenario", "s1"], "give a SOURCE"),
         (["--teacher", "street"], "--teacher needs --scenario"),
         ([SHIPPED_S1, "--close-in-deg", "45"], "--close-in-deg and --turn-margin-m go with --teacher street"),
-        ([SHIPPED_S1, "--layer-steps", "2"], "goes with --teacher street, corridor, slide or either"),
+        ([SHIPPED_S1, "--layer-steps", "2"], "goes with --teacher street, corridor, slide, either or sight"),
         (["--teacher", "street", "--scenario", "s1", "--layer-steps", "9"], "layer_steps = 9 is out of range"),
         (["--teacher", "street", "--scenario", "s1", "--layer-steps", "7"], "at or above the ceiling"),
         (["--teacher", "route", "--scenario", "s1", "--turn-margin-m", "1"], "go with --teacher street"),
