@@ -1,13 +1,13 @@
 """Ray's cost to a sweep's trial: the same `swarm train` run alone and as the one trial of a `swarm sweep` (on its own
 local Ray instance), side by side, each pinned to a core of its own, then again with the cores swapped.
 
-    python -m bench.sweep_overhead --scenario s1 --steps 3000 --log-every 500 --out runs/bench-sweep
+    swarm bench sweep --scenario s1 --steps 3000 --log-every 500 --out runs/bench-sweep
 
 The sweep's core holds everything Ray runs (its driver, GCS, raylet, the worker) besides the trial. The run alone
 gets OMP_NUM_THREADS=1, as Ray gives a one-CPU task (without it, its libraries' thread pools share its one core:
 ``--alone-threads-as-is``), so that the ratio is Ray's own cost. Each side's
 steps/s is taken over its metrics.csv rows after the first (the first holds the start-up), as total steps over
-total time; the ratio is the trial's over the run's alone. Prints one JSON object last.
+total time; the ratio is the trial's over the run's alone, ``sweep_ratio`` the median over repeats (goal >= 0.95).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def rate(metrics: Path) -> float:
@@ -33,8 +34,7 @@ def rate(metrics: Path) -> float:
     return (steps[-1] - steps[0]) / seconds
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="s1")
     parser.add_argument("--algo", default="c51-duel")
     parser.add_argument("--steps", type=int, default=3000)
@@ -43,7 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/bench-sweep"))
     parser.add_argument("--alone-threads-as-is", action="store_true",
                         help="leave OMP_NUM_THREADS of the run alone as it is (default: 1, as Ray sets it)")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from bench.cpu import paired, ratio_figures
+
     cores = sorted(os.sched_getaffinity(0))
     if len(cores) < 2:
         raise SystemExit("needs two cores: one for the run alone, one for the sweep")
@@ -75,10 +79,16 @@ def main(argv: list[str] | None = None) -> int:
                         "trial_steps_per_s": round(trial_rate, 2), "ratio": round(trial_rate / alone_rate, 4)})
         print(f"repeat {k}: alone on core {alone_core} {alone_rate:.2f} steps/s, sweep trial on core {sweep_core} "
               f"{trial_rate:.2f} steps/s, ratio {trial_rate / alone_rate:.3f}", flush=True)
-    ratios = [r["ratio"] for r in repeats]
-    print(json.dumps({"scenario": args.scenario, "algo": args.algo, "steps": args.steps,
-                      "alone_omp_threads": "as is" if args.alone_threads_as_is else 1, "repeats": repeats,
-                      "ratio_mean": round(sum(ratios) / len(ratios), 4)}))
+    pairs = paired([r["trial_steps_per_s"] for r in repeats], [r["alone_steps_per_s"] for r in repeats])
+    return {"scenario": args.scenario, "algo": args.algo, "steps": args.steps,
+            "alone_omp_threads": "as is" if args.alone_threads_as_is else 1, "repeats": repeats,
+            **ratio_figures("sweep", pairs), "goal_sweep_ratio": 0.95}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    print(json.dumps(run(parser.parse_args(argv))))
     return 0
 
 

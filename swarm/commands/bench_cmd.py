@@ -17,6 +17,7 @@ BENCHES = {
     "view": "bench.view",
     "train": "bench.train",
     "scale": "bench.scale",
+    "sweep": "bench.sweep_overhead",
 }
 
 
