@@ -872,7 +872,7 @@ class WorldServer:
             ended = early.terminated or early.truncated
             said = (i, key[0], key[1] + 1, early.reward, early.terminated, early.truncated)
             if self._workers is not None and self._workers.renderer(i):
-                # A render worker draws it meanwhile; `_on_ahead` publishes it, before the step's frames go out.
+                # A render worker draws it meanwhile; `_on_ahead` publishes it as it comes in.
                 self._ahead[agent] = (publish_obs, said, action, self.stats.total_steps + 1)
                 self._workers.ahead(i, agent, early.position, ended)
             else:
@@ -884,7 +884,8 @@ class WorldServer:
 
     def _on_ahead(self, agent: str, frame) -> None:
         """A render worker's frame of the coming step for ``agent`` (asked for by `_release_early`): out it goes.
-        Called from the worker's reader thread, which reads the worker's report of the step only after it."""
+        Called from the worker's reader thread. The worker's report of the step comes after it, and the world
+        awaits every report at a reset and at the end, so each such frame is out before the next episode's."""
         publish_obs, said, action, run_step = self._ahead.pop(agent)
         publish_obs(*said, frame, action, run_step=run_step)
 
