@@ -219,9 +219,9 @@ def test_the_sight_teacher_completes_missions_without_turning_back_into_a_closed
             while env.agents:
                 actions = {a: teachers[a].action(env.positions[env.possible_agents.index(a)], env.target_xy)
                            for a in env.agents}
-                _, _, terms, truncs, infos = env.step(actions)
-                for agent in actions:
-                    if terms.get(agent) or truncs.get(agent):
+                acted, _, terms, truncs, infos = env.advance(actions)  # no frames: the teacher needs none
+                for agent in acted:
+                    if terms[agent] or truncs[agent]:
                         flights += 1
                         arrived += infos[agent]["outcome"] == "arrived"
     finally:
