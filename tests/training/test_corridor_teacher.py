@@ -15,6 +15,17 @@ DELTAS = {0: (0, 0, 1.6), 1: (0, 0, -1.6), 2: (4.0, 0, 0), 3: (-4.0, 0, 0), 4: (
           6: (0, 0, 0)}
 
 
+def planned_pair(env, k: int, first: type, second: type) -> tuple[np.ndarray, np.ndarray, object, object]:
+    """Episode ``episode_seed(6, k)``: UAV 0's take-off and the target, and two teachers of those classes from
+    there, each with its corridors planned."""
+    env.reset(seed=episode_seed(6, k))
+    start, target = env.positions[0].copy(), np.asarray(env.target_xy)
+    a, b = first(env.config, env.city, start), second(env.config, env.city, start)
+    a.actions(start, target)
+    b.actions(start, target)
+    return start, target, a, b
+
+
 def fly(scenario: str, episodes: int) -> tuple[float, int]:
     """Missions completed by the corridor teacher alone, and its moves into a building (none expected)."""
     env = make_env(scenario, max_steps=300)
@@ -111,11 +122,7 @@ def test_the_slide_teacher_slides_north_to_the_next_corridor_where_the_corridor_
     differ = 0
     try:
         for k in range(4):
-            env.reset(seed=episode_seed(6, k))
-            start, target = env.positions[0].copy(), np.asarray(env.target_xy)
-            corridor, slide = CorridorTeacher(env.config, env.city, start), SlideTeacher(env.config, env.city, start)
-            corridor.actions(start, target)
-            slide.actions(start, target)
+            start, target, corridor, slide = planned_pair(env, k, CorridorTeacher, SlideTeacher)
             r = slide.routes
             for i in range(r.free.shape[0]):
                 for j in range(r.free.shape[1]):
@@ -145,11 +152,7 @@ def test_the_either_teacher_flies_as_the_slide_teacher_and_labels_both_slides_an
     both = east = 0
     try:
         for k in range(3):
-            env.reset(seed=episode_seed(6, k))
-            start, target = env.positions[0].copy(), np.asarray(env.target_xy)
-            slide, either = SlideTeacher(env.config, env.city, start), EitherTeacher(env.config, env.city, start)
-            slide.actions(start, target)
-            either.actions(start, target)
+            start, target, slide, either = planned_pair(env, k, SlideTeacher, EitherTeacher)
             r = either.routes
             for i in range(r.free.shape[0]):
                 for j in range(r.free.shape[1]):
@@ -182,11 +185,7 @@ def test_the_sight_teacher_takes_a_street_clear_for_forty_metres_as_a_corridor()
     found = 0
     try:
         for k in range(3):
-            env.reset(seed=episode_seed(6, k))
-            start, target = env.positions[0].copy(), np.asarray(env.target_xy)
-            slide, sight = SlideTeacher(env.config, env.city, start), SightTeacher(env.config, env.city, start)
-            slide.actions(start, target)
-            sight.actions(start, target)
+            start, target, slide, sight = planned_pair(env, k, SlideTeacher, SightTeacher)
             r, cells = sight.routes, sight.sight_cells
             assert (sight._corridor >= slide._corridor).all()  # every corridor of the slide teacher is one
             for i, j in zip(*np.nonzero(sight._corridor & ~slide._corridor), strict=True):
