@@ -46,7 +46,16 @@ from training.levels import UP, check_flight_levels, climb_steps, level_action
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
 from training.runtime import configure_torch
-from training.teacher import LAYERED, TEACHERS, GiveWay, RouteTeacher, StreetTeacher, check_teacher, make_teacher
+from training.teacher import (
+    LAYERED,
+    LAYERED_NAMES,
+    TEACHERS,
+    GiveWay,
+    RouteTeacher,
+    StreetTeacher,
+    check_teacher,
+    make_teacher,
+)
 from training.tensorboard import RunBoard
 from training.trainer import CHECKPOINT_FILE, CONFIG_FILE, RUN_FORMAT, RUN_VERSION, keep_snapshot, read_run
 from world import episode_seed, load_scenario
@@ -139,8 +148,8 @@ class DistillConfig:
             raise ValueError(f"flight_levels = {self.flight_levels!r} layers the teacher itself: it takes no "
                              f"layer_steps (got {self.layer_steps!r})")
         if self.flight_levels and self.teacher not in LAYERED:
-            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = "
-                             f"{', '.join(repr(t) for t in LAYERED[:-1])} or {LAYERED[-1]!r}, not {self.teacher!r}")
+            raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = {LAYERED_NAMES}, not "
+                             f"{self.teacher!r}")
         if isinstance(self.encounters, bool) or not isinstance(self.encounters, (int, float)) or not (
                 0.0 <= self.encounters <= 1.0):
             raise ValueError(f"encounters = {self.encounters!r} is out of range: 0 .. 1")

@@ -545,6 +545,8 @@ TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": Corridor
             "either": EitherTeacher, "sight": SightTeacher}
 LAYERED = ("street", "corridor", "slide", "either", "sight")
 """The teachers that fly a layer per UAV (``layer_steps``)."""
+LAYERED_NAMES = f"{', '.join(repr(t) for t in LAYERED[:-1])} or {LAYERED[-1]!r}"
+"""``LAYERED`` as an error message lists them."""
 
 
 def layer_start(config, start: np.ndarray, layer_steps: int, index: int) -> np.ndarray:
@@ -572,8 +574,7 @@ def check_teacher(name: str, close_in_deg: float = 0.0, turn_margin_m: float = 0
     if isinstance(layer_steps, bool) or not isinstance(layer_steps, int) or not 0 <= layer_steps <= MAX_LAYER_STEPS:
         raise ValueError(f"layer_steps = {layer_steps!r} is out of range: an integer 0 .. {MAX_LAYER_STEPS}")
     if layer_steps and name not in LAYERED:
-        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = "
-                         f"{', '.join(repr(t) for t in LAYERED[:-1])} or {LAYERED[-1]!r}, not {name!r}")
+        raise ValueError(f"layer_steps = {layer_steps!r} needs teacher = {LAYERED_NAMES}, not {name!r}")
     if isinstance(give_way_m, bool) or not isinstance(give_way_m, (int, float)) or not (
             0.0 <= give_way_m <= MAX_GIVE_WAY_M):
         raise ValueError(f"give_way_m = {give_way_m!r} is out of range: 0 .. {MAX_GIVE_WAY_M:g} (0: never)")
@@ -595,7 +596,7 @@ def make_teacher(name: str, config, city, start: np.ndarray, close_in_deg: float
     if name == "street":
         teacher = StreetTeacher(config, city, start, close_in_deg=close_in_deg, turn_margin_m=turn_margin_m,
                                 layer_steps=layer_steps, index=index)
-    elif name in ("corridor", "slide", "either", "sight"):
+    elif name in LAYERED:  # the corridor teachers: each UAV from its layer's start
         teacher = TEACHERS[name](config, city, layer_start(config, start, layer_steps, index))
     else:
         teacher = TEACHERS[name](config, city, start)
