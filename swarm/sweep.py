@@ -440,6 +440,24 @@ def progress_of(trial: dict[str, Any], since: float = 0.0) -> dict[str, Any]:
     return {"unit": "trial", "done": 0, "total": 1, "rate": math.nan}
 
 
+def remaining_work(trial: Trial) -> float:
+    """How much of a trial is left to run, in its command's units (steps, iterations), from its run folder;
+    infinite where its size is not known. The sweep starts the largest first, so that the last trials to end
+    are short ones and the cores stay busy to the end."""
+    p = progress_of({"run_dir": str(trial.run_dir), "command": trial.command, "settings": trial.settings,
+                     "log": str(trial.folder / LOG_FILE)})
+    total = p["total"] if p["total"] is not None else trial.settings.get("steps")
+    if total is None:
+        return math.inf
+    return max(float(total) - float(p["done"]), 0.0)
+
+
+def start_order(trials: list[Trial]) -> list[Trial]:
+    """The order in which the sweep submits its trials: the most work left first, the spec's order among equals
+    (Ray starts tasks that ask for the same resources in the order they were submitted)."""
+    return sorted(trials, key=lambda t: -remaining_work(t))
+
+
 def _mtime(path: Path) -> float:
     try:
         return path.stat().st_mtime
@@ -716,7 +734,7 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
         task = ray.remote(_trial_task)
         pending: dict[Any, Trial] = {}
         payloads: dict[str, dict[str, Any]] = {}
-        for trial in todo:
+        for trial in start_order(todo):
             how = plan(trial)
             prepare(trial, how["how"])
             before = saved[trial.name] or {}

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli import main
-from swarm.sweep import load_spec, run_sweep
+from swarm.sweep import load_spec, remaining_work, run_sweep, start_order
 from training.tensorboard import read_scalars
 
 
@@ -234,3 +234,17 @@ def test_a_trial_folder_with_other_settings_is_refused(tmp_path: Path) -> None:
     (folder / "trial.json").write_text(json.dumps({"record": record, "state": "done", "attempts": 1}))
     with pytest.raises(ValueError, match="ran with other settings \\(steps 100 -> 200\\)"):
         run_sweep(spec, say=lambda line: None)
+
+
+def test_the_largest_remaining_trials_start_first(tmp_path: Path) -> None:
+    """A resumed trial that is nearly done goes after those with the most left to run (steps, from its
+    checkpoint), so that a sweep's last trials are short and its cores stay busy to the end."""
+    spec = load_spec(_spec(tmp_path, GRID))
+    nearly, half = spec.trials[0], spec.trials[1]
+    for trial, step in ((nearly, 180), (half, 100)):
+        trial.run_dir.mkdir(parents=True)
+        (trial.run_dir / "config.toml").write_text("steps = 200\n")
+        (trial.run_dir / "checkpoint.json").write_text(json.dumps({"step": step}))
+    assert [remaining_work(t) for t in spec.trials] == [20.0, 100.0, 200.0, 200.0]
+    order = [t.name for t in start_order(spec.trials)]
+    assert order == [spec.trials[2].name, spec.trials[3].name, half.name, nearly.name]
