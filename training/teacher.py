@@ -21,6 +21,7 @@ import numpy as np
 
 from swarm.fabric.actions import ACTION_NAMES, HOVER
 from world.city import block_origins
+from world.motion import first_static_contact
 from world.osm import footprint_tests
 from world.scene import CAMERA_AHEAD_M
 
@@ -495,6 +496,112 @@ class SightTeacher(SlideTeacher):
     sight_cells = 10
 
 
+class LookTeacher(CorridorTeacher):
+    """A teacher whose moves away from the target follow from what the UAV's camera shows, not from the map
+    beyond it: east while the way ahead is clear for ``open_m`` (as the frame's depth tells along its centre);
+    where it is not, north or south towards the nearer end of what blocks it: the side whose rays first reach
+    past the blocking face at the smaller angle off the axis (moving that way only brings that end nearer, so the
+    choice holds from step to step). Clear distances are sweeps of the UAV's sphere (its radius and the planner's
+    margin) through the city at the UAV's altitude: what a depth image shows of the buildings in the way.
+
+    Where no end is in view, the side whose view is the more open; where neither side move is clear (a pocket),
+    it takes the shortest route until it has moved north or south once (the one move its frame cannot tell).
+    Near the target (``approach_m``, its beacon in view) and below its band it flies as the corridor teachers
+    do: the shortest route, and up first.
+    """
+
+    REASONS = ("climb", "approach", "open", "end in view", "held", "pocket")
+    """Why a move was taken: below the band; near the target; the way ahead open; the nearer end of what blocks
+    it, as the view shows it; a slide held on where the view alone would now turn the other way; in a pocket."""
+    open_m = 12.0
+    """How far ahead the way must be clear for the move east (three moves)."""
+    look_m = 40.0
+    """How far the rays reach."""
+    ray_step_deg = 5.0
+    """Angle between two rays of a side's fan, from this much off the axis to the edge of the camera's view less
+    half of it (75 degrees at most)."""
+
+    def __init__(self, config, city, start: np.ndarray, approach_m: float = 24.0) -> None:
+        super().__init__(config, city, start, approach_m)
+        self.city = city
+        self.radius = float(config.uav_radius_m) + MARGIN_M
+        self.step = float(config.step_horizontal_m)
+        edge = min(float(config.fov_deg) / 2.0, 77.5) - self.ray_step_deg / 2.0
+        angles = np.radians(np.arange(self.ray_step_deg, max(edge, self.ray_step_deg) + 1e-9, self.ray_step_deg))
+        self.fan = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        self.escaping = False
+        """Set in a pocket: the shortest route until the next move north or south."""
+        self.sliding: int | None = None
+        """The side move taken since the way ahead was last open: held while it stays clear."""
+        self.reason = ""
+        """Why the last move was taken (one of ``REASONS``)."""
+
+    def clear(self, position: np.ndarray, direction: Sequence[float], reach_m: float) -> float:
+        """How far the UAV's sphere moves from ``position`` along the horizontal ``direction`` before it touches
+        a building, the city's edge, the ground or the ceiling (``reach_m`` at most)."""
+        d = np.array([direction[0], direction[1], 0.0]) * reach_m
+        contact = first_static_contact(np.asarray(position, dtype=np.float64), d, self.city, self.radius)
+        return reach_m if contact is None else float(contact.t) * reach_m
+
+    def end_in_view(self, position: np.ndarray, side: float, face_m: float) -> int:
+        """How far off the axis one half of the view (``side`` 1: north) shows the end of what blocks the way
+        ahead ``face_m`` away: the index of the first ray of its fan that reaches a move past that face (the fan's
+        length where none does)."""
+        for k, (c, s) in enumerate(self.fan):
+            if self.clear(position, (c, side * s), self.look_m) * c >= face_m + self.step:
+                return k
+        return len(self.fan)
+
+    def openness(self, position: np.ndarray, side: float) -> float:
+        """The mean clear distance of the rays of one half of the view (``side`` 1: north)."""
+        return float(np.mean([self.clear(position, (c, side * s), self.look_m) for c, s in self.fan]))
+
+    def fresh_side(self, position: np.ndarray, sides: list[tuple[float, int]], face_m: float) -> int:
+        """Of the clear side moves ``sides`` ((side, move) pairs), the one towards the nearer end in view, else
+        towards the more open half of the view; north on a tie."""
+        if len(sides) == 1:
+            return sides[0][1]
+        ends = [(self.end_in_view(position, side, face_m), side, move) for side, move in sides]
+        if ends[0][0] != ends[1][0]:
+            return min(ends)[2]
+        return max((self.openness(position, side), side, move) for side, move in sides)[2]
+
+    def actions(self, position: np.ndarray, target_xy: np.ndarray,
+                others: Sequence[np.ndarray] = ()) -> tuple[int, ...]:
+        """The move the view calls for; ``others`` goes unused (see ``RouteTeacher.actions``). Why is left in
+        ``reason`` (``REASONS``)."""
+        position = np.asarray(position, dtype=np.float64)
+        target_xy = np.asarray(target_xy, dtype=np.float64)
+        if position[2] < self.altitude - 0.8:
+            self.reason = "climb"
+            return (UP,)
+        self.approaching = self.approaching or position[0] >= target_xy[0] - self.approach_m
+        if self.approaching or self.routes.cell(position) is None:
+            self.reason = "approach"
+            return self.routes.actions(position, target_xy)
+        if self.escaping:
+            self.reason = "pocket"
+            moves = self.routes.actions(position, target_xy)
+            self.escaping = moves[0] not in (LEFT, RIGHT)
+            if not self.escaping:  # out of the pocket: held on as a slide would be
+                self.sliding = moves[0]
+            return moves
+        ahead = self.clear(position, (1.0, 0.0), self.look_m)
+        if ahead >= self.open_m:
+            self.sliding, self.reason = None, "open"
+            return (FRONT,)
+        sides = [(side, move) for side, move in ((1.0, LEFT), (-1.0, RIGHT))
+                 if self.clear(position, (0.0, side), self.step) >= self.step]
+        held = [move for _, move in sides if move == self.sliding]
+        if held or (sides and self.sliding is None):
+            fresh = self.fresh_side(position, sides, ahead)
+            self.reason = "end in view" if fresh == (held or [fresh])[0] else "held"
+            self.sliding = held[0] if held else fresh
+            return (self.sliding,)
+        self.escaping, self.sliding = True, None
+        return self.actions(position, target_xy)
+
+
 class GiveWay:
     """A teacher that waits (hovers) while another UAV stands close ahead in its own camera's view.
 
@@ -542,8 +649,8 @@ class GiveWay:
 
 
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher, "slide": SlideTeacher,
-            "either": EitherTeacher, "sight": SightTeacher}
-LAYERED = ("street", "corridor", "slide", "either", "sight")
+            "either": EitherTeacher, "sight": SightTeacher, "look": LookTeacher}
+LAYERED = ("street", "corridor", "slide", "either", "sight", "look")
 """The teachers that fly a layer per UAV (``layer_steps``)."""
 LAYERED_NAMES = f"{', '.join(repr(t) for t in LAYERED[:-1])} or {LAYERED[-1]!r}"
 """``LAYERED`` as an error message lists them."""

@@ -10,9 +10,9 @@ from pathlib import Path
 
 from training.config import ALGOS, AUGMENTS, POLICIES, PRESETS
 
-TEACHER_NAMES = ("route", "street", "corridor", "slide", "either", "sight")
+TEACHER_NAMES = ("route", "street", "corridor", "slide", "either", "sight", "look")
 """``training.teacher.TEACHERS``' names (kept here so that ``swarm --help`` does not import the world)."""
-LAYERED = ("street", "corridor", "slide", "either", "sight")
+LAYERED = ("street", "corridor", "slide", "either", "sight", "look")
 """``training.teacher.LAYERED``: the teachers that fly a layer per UAV."""
 
 

@@ -227,3 +227,61 @@ def test_the_sight_teacher_completes_missions_without_turning_back_into_a_closed
         env.close()
     assert flights == 12 and arrived == 12  # without the leading rule, a UAV of episodes 1 and 3 looped in a street
 
+
+
+def test_the_look_teacher_flies_by_its_view_and_completes_missions_where_a_bare_view_rule_loops():
+    """The look teacher's moves away from the target follow from what its camera would show: it flies east
+    where the way ahead is clear for 12 m, and slides towards the nearer end of what blocks it. Episodes 1, 4 and
+    7 of the validation plans hold the places where a rule of the view alone goes to and fro (north, south,
+    north; or east, west, east in a pocket): it holds a slide and leaves a pocket by its route, and every UAV
+    arrives, never moving into a building."""
+    from training.teacher import LookTeacher, make_teacher
+
+    env = make_env("plans-validation-cam150", max_steps=300)
+    reasons: dict[str, int] = {}
+    arrived = flights = into_buildings = 0
+    try:
+        for k in (1, 4, 7):
+            env.reset(seed=episode_seed(1000003, k))
+            teachers = {a: make_teacher("look", env.config, env.city, env.positions[i].copy(), layer_steps=1,
+                                        index=i) for i, a in enumerate(env.possible_agents)}
+            while env.agents:
+                actions = {}
+                for a in env.agents:
+                    teacher, position = teachers[a], env.positions[env.possible_agents.index(a)]
+                    actions[a] = teacher.action(position, env.target_xy)
+                    reasons[teacher.reason] = reasons.get(teacher.reason, 0) + 1
+                    if teacher.reason == "open":
+                        assert teacher.clear(position, (1.0, 0.0), teacher.look_m) >= teacher.open_m
+                    contact = first_static_contact(position, np.array(DELTAS[actions[a]]), env.city,
+                                                   env.config.uav_radius_m)
+                    into_buildings += contact is not None and contact.what == "building"
+                acted, _, terms, truncs, infos = env.advance(actions)
+                for agent in acted:
+                    if terms[agent] or truncs[agent]:
+                        flights += 1
+                        arrived += infos[agent]["outcome"] == "arrived"
+    finally:
+        env.close()
+    assert flights == 9 and arrived == 9 and into_buildings == 0
+    assert set(reasons) <= set(LookTeacher.REASONS)
+    moves = sum(reasons.values())
+    by_view = reasons.get("open", 0) + reasons.get("end in view", 0)
+    assert reasons.get("held", 0) > 0 and reasons.get("pocket", 0) > 0  # these episodes need both rules, ...
+    # ... more than most (over 10 validation episodes: 3 % of the moves; here 7 %)
+    assert by_view >= 0.6 * moves and reasons.get("held", 0) + reasons.get("pocket", 0) <= 0.1 * moves
+
+
+def test_the_look_teachers_rays_stay_inside_the_cameras_view():
+    from training.teacher import LookTeacher
+
+    for scenario, fov in (("plans-validation-cam150", 150.0), ("plans-validation", 90.0)):
+        env = make_env(scenario)
+        try:
+            env.reset(seed=0)
+            assert env.config.fov_deg == fov
+            teacher = LookTeacher(env.config, env.city, env.positions[0].copy())
+            angles = np.degrees(np.arctan2(teacher.fan[:, 1], teacher.fan[:, 0]))
+            assert angles.min() > 0 and angles.max() < fov / 2 and len(angles) >= 8
+        finally:
+            env.close()
