@@ -29,6 +29,8 @@ UP, FRONT, BACK, LEFT, RIGHT = (ACTION_NAMES.index(n) for n in ("up", "front", "
 DOWN = ACTION_NAMES.index("down")
 MOVES = ((FRONT, 1, 0), (LEFT, 0, 1), (RIGHT, 0, -1), (BACK, -1, 0))
 """Lattice moves in order of preference on ties: east first (where the target zone is)."""
+LATTICE = {action: (float(di), float(dj)) for action, di, dj in MOVES}
+"""Each lattice move's horizontal direction."""
 MARGIN_M = 0.15
 """Clearance kept beyond the UAV's radius from every building, on every planned move."""
 REACH_SLACK_M = 1.0
@@ -539,8 +541,14 @@ class LookTeacher(CorridorTeacher):
     def clear(self, position: np.ndarray, direction: Sequence[float], reach_m: float) -> float:
         """How far the UAV's sphere moves from ``position`` along the horizontal ``direction`` before it touches
         a building, the city's edge, the ground or the ceiling (``reach_m`` at most)."""
+        position = np.asarray(position, dtype=np.float64)
+        for axis in (0, 1):  # the city's edge, less the sphere's radius, is a wall too
+            towards = float(direction[axis])
+            if towards:
+                edge = self.city.size_m[axis] - self.radius if towards > 0 else self.radius
+                reach_m = max(min(reach_m, (edge - position[axis]) / towards), 0.0)
         d = np.array([direction[0], direction[1], 0.0]) * reach_m
-        contact = first_static_contact(np.asarray(position, dtype=np.float64), d, self.city, self.radius)
+        contact = first_static_contact(position, d, self.city, self.radius) if reach_m > 0 else None
         return reach_m if contact is None else float(contact.t) * reach_m
 
     def end_in_view(self, position: np.ndarray, side: float, face_m: float) -> int:
@@ -582,6 +590,10 @@ class LookTeacher(CorridorTeacher):
         if self.escaping:
             self.reason = "pocket"
             moves = self.routes.actions(position, target_xy)
+            if moves[0] in LATTICE and self.clear(position, LATTICE[moves[0]], self.step) < self.step:
+                # no route from here (a cell the lattice holds closed): back the way that is clear
+                moves = tuple(m for m in (BACK, LEFT, RIGHT, FRONT)
+                              if self.clear(position, LATTICE[m], self.step) >= self.step) or (HOVER,)
             self.escaping = moves[0] not in (LEFT, RIGHT)
             if not self.escaping:  # out of the pocket: held on as a slide would be
                 self.sliding = moves[0]
