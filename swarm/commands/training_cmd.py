@@ -102,8 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                          help="with a layered --teacher (street, corridor, slide, either, sight): as swarm distill "
-                          "--layer-steps (default 0)")
+                          help="with a layered --teacher (street, corridor, slide, either, sight, look): as swarm "
+                          "distill --layer-steps (default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
@@ -166,7 +166,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "(else south) along a clear column to the next corridor wherever it is off one, not only "
                        "in the take-off strip; either: the slide teacher's moves, labelled with both slides "
                        "where corridors lie north and south, and east where that keeps as close to one; "
-                       "sight: the slide teacher, a street clear east for 40 m a corridor too (default route)")
+                       "sight: the slide teacher, a street clear east for 40 m a corridor too; look: by what its "
+                       "camera shows, east while 12 m ahead are clear, else north or south towards the nearer end "
+                       "of what blocks the way (default route)")
     teach.add_argument("--close-in-deg", type=float, default=0.0, metavar="DEG",
                        help="street teacher: past the blocks, fly on east until the beacon is DEG off the nose, "
                        "then sideways to it (default 0: sideways at once, onto the beacon's line, where UAVs "
@@ -176,9 +178,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
     teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                       help="street, corridor or slide teacher: UAV i first climbs i*K vertical steps and keeps "
-                       "within its own layer (K - 1 steps of slack above it), so that the UAVs' paths never cross "
-                       "at one height and they cannot meet (0 .. 8, default 0: all at the take-off altitude)")
+                       help="a layered teacher (street, corridor, slide, either, sight, look): UAV i first climbs "
+                       "i*K vertical steps and keeps within its own layer (K - 1 steps of slack above it), so that "
+                       "the UAVs' paths never cross at one height and they cannot meet (0 .. 8, default 0: all at "
+                       "the take-off altitude)")
     teach.add_argument("--flight-levels", type=int, default=0, metavar="K",
                        help="street, corridor or slide teacher: each UAV flies a level of its own, by a rule "
                        "around its network: UAV i climbs i*K vertical steps at take-off, then its network chooses "
