@@ -8,6 +8,7 @@ import pytest
 
 from swarm.cli import main
 from training.evaluate import evaluate
+from training.teacher import LAYERED
 
 SHIPPED_S1 = "agents/policies/s1"
 SHORT = ["--max-steps", "25"]  # episodes end quickly: these tests check the plumbing, not the policies
@@ -107,7 +108,7 @@ def test_the_privileged_teacher_flies_in_place_of_a_policy_source(capsys):
         (["--scenario", "s1"], "give a SOURCE"),
         (["--teacher", "street"], "--teacher needs --scenario"),
         ([SHIPPED_S1, "--close-in-deg", "45"], "--close-in-deg and --turn-margin-m go with --teacher street"),
-        ([SHIPPED_S1, "--layer-steps", "2"], "goes with --teacher street, corridor, slide, either or sight"),
+        ([SHIPPED_S1, "--layer-steps", "2"], f"goes with --teacher {', '.join(LAYERED[:-1])} or {LAYERED[-1]}"),
         (["--teacher", "street", "--scenario", "s1", "--layer-steps", "9"], "layer_steps = 9 is out of range"),
         (["--teacher", "street", "--scenario", "s1", "--layer-steps", "7"], "at or above the ceiling"),
         (["--teacher", "route", "--scenario", "s1", "--turn-margin-m", "1"], "go with --teacher street"),
