@@ -205,28 +205,39 @@ def test_the_sight_teacher_takes_a_street_clear_for_forty_metres_as_a_corridor()
     assert found > 0  # somewhere a street open for 40 m closes before the target's column
 
 
-def test_the_sight_teacher_completes_missions_without_turning_back_into_a_closed_street():
+def fly_layered(scenario: str, name: str, episodes, on_move=None) -> tuple[int, int]:
+    """Validation episodes ``episode_seed(1000003, k)`` flown by teacher ``name`` with a layer per UAV, stepped
+    without frames (the teacher needs none); ``on_move(teacher, position, action, env)`` sees every move. Flights
+    ended, and flights that arrived."""
     from training.teacher import make_teacher
 
-    env = make_env("plans-validation", max_steps=300)
+    env = make_env(scenario, max_steps=300)
     arrived = flights = 0
     try:
-        for k in range(4):
+        for k in episodes:
             env.reset(seed=episode_seed(1000003, k))
-            teachers = {a: make_teacher("sight", env.config, env.city, env.positions[i].copy(), layer_steps=1,
+            teachers = {a: make_teacher(name, env.config, env.city, env.positions[i].copy(), layer_steps=1,
                                         index=i) for i, a in enumerate(env.possible_agents)}
             while env.agents:
-                actions = {a: teachers[a].action(env.positions[env.possible_agents.index(a)], env.target_xy)
-                           for a in env.agents}
-                acted, _, terms, truncs, infos = env.advance(actions)  # no frames: the teacher needs none
+                actions = {}
+                for a in env.agents:
+                    teacher, position = teachers[a], env.positions[env.possible_agents.index(a)]
+                    actions[a] = teacher.action(position, env.target_xy)
+                    if on_move is not None:
+                        on_move(teacher, position, actions[a], env)
+                acted, _, terms, truncs, infos = env.advance(actions)
                 for agent in acted:
                     if terms[agent] or truncs[agent]:
                         flights += 1
                         arrived += infos[agent]["outcome"] == "arrived"
     finally:
         env.close()
-    assert flights == 12 and arrived == 12  # without the leading rule, a UAV of episodes 1 and 3 looped in a street
+    return flights, arrived
 
+
+def test_the_sight_teacher_completes_missions_without_turning_back_into_a_closed_street():
+    flights, arrived = fly_layered("plans-validation", "sight", range(4))
+    assert flights == 12 and arrived == 12  # without the leading rule, a UAV of episodes 1 and 3 looped in a street
 
 
 def test_the_look_teacher_flies_by_its_view_and_completes_missions_where_a_bare_view_rule_loops():
@@ -235,34 +246,20 @@ def test_the_look_teacher_flies_by_its_view_and_completes_missions_where_a_bare_
     7 of the validation plans hold the places where a rule of the view alone goes to and fro (north, south,
     north; or east, west, east in a pocket): it holds a slide and leaves a pocket by its route, and every UAV
     arrives, never moving into a building."""
-    from training.teacher import LookTeacher, make_teacher
+    from training.teacher import LookTeacher
 
-    env = make_env("plans-validation-cam150", max_steps=300)
     reasons: dict[str, int] = {}
-    arrived = flights = into_buildings = 0
-    try:
-        for k in (1, 4, 7):
-            env.reset(seed=episode_seed(1000003, k))
-            teachers = {a: make_teacher("look", env.config, env.city, env.positions[i].copy(), layer_steps=1,
-                                        index=i) for i, a in enumerate(env.possible_agents)}
-            while env.agents:
-                actions = {}
-                for a in env.agents:
-                    teacher, position = teachers[a], env.positions[env.possible_agents.index(a)]
-                    actions[a] = teacher.action(position, env.target_xy)
-                    reasons[teacher.reason] = reasons.get(teacher.reason, 0) + 1
-                    if teacher.reason == "open":
-                        assert teacher.clear(position, (1.0, 0.0), teacher.look_m) >= teacher.open_m
-                    contact = first_static_contact(position, np.array(DELTAS[actions[a]]), env.city,
-                                                   env.config.uav_radius_m)
-                    into_buildings += contact is not None and contact.what == "building"
-                acted, _, terms, truncs, infos = env.advance(actions)
-                for agent in acted:
-                    if terms[agent] or truncs[agent]:
-                        flights += 1
-                        arrived += infos[agent]["outcome"] == "arrived"
-    finally:
-        env.close()
+    into_buildings = 0
+
+    def check(teacher: LookTeacher, position: np.ndarray, action: int, env) -> None:
+        nonlocal into_buildings
+        reasons[teacher.reason] = reasons.get(teacher.reason, 0) + 1
+        if teacher.reason == "open":
+            assert teacher.clear(position, (1.0, 0.0), teacher.look_m) >= teacher.open_m
+        contact = first_static_contact(position, np.array(DELTAS[action]), env.city, env.config.uav_radius_m)
+        into_buildings += contact is not None and contact.what == "building"
+
+    flights, arrived = fly_layered("plans-validation-cam150", "look", (1, 4, 7), check)
     assert flights == 9 and arrived == 9 and into_buildings == 0
     assert set(reasons) <= set(LookTeacher.REASONS)
     moves = sum(reasons.values())
