@@ -734,6 +734,7 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
         task = ray.remote(_trial_task)
         pending: dict[Any, Trial] = {}
         payloads: dict[str, dict[str, Any]] = {}
+        left = {trial.name: remaining_work(trial) for trial in todo}  # a waiting trial's work, for the ETA
         for trial in start_order(todo):
             how = plan(trial)
             prepare(trial, how["how"])
@@ -781,7 +782,7 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
             if pending and now - last_shown >= progress_every_s:
                 last_shown = now
                 say(_progress_line(_running(pending, payloads), pending, counts, durations, now - started,
-                                   total_cpus))
+                                   total_cpus, left))
     finally:
         stop.restore()
         (spec.out / STOP_FILE).unlink(missing_ok=True)
@@ -845,7 +846,13 @@ def _running(pending: dict[Any, Trial], payloads: dict[str, dict[str, Any]]) -> 
 
 
 def _progress_line(progress: dict[str, dict[str, Any]], pending: dict[Any, Trial],
-                   counts: dict[str, int], durations: list[float], elapsed: float, total_cpus: float) -> str:
+                   counts: dict[str, int], durations: list[float], elapsed: float, total_cpus: float,
+                   left: dict[str, float] | None = None) -> str:
+    """The sweep's progress: trials done, running, failed and waiting, the running trials' summed rate, and an ETA.
+
+    A running trial's time left is its units left over its rate. A waiting trial's is its units left (``left``,
+    from its checkpoint: a resumed trial has less to run than a new one) over the running trials' mean rate, or,
+    where its size or a rate is not known, a whole trial's time (a finished trial's, else a running one's)."""
     names = [t.name for t in pending.values()]
     running = [n for n in names if n in progress]
     waiting = len(names) - len(running)
@@ -863,11 +870,17 @@ def _progress_line(progress: dict[str, dict[str, Any]], pending: dict[Any, Trial
     if per_trial is None and remaining and running:
         elapsed_running = [progress[n].get("elapsed_s", 0.0) for n in running]
         per_trial = max(r + e for r, e in zip(remaining, elapsed_running, strict=False))
+    mean_rate = sum(rates) / len(rates) if rates else None
+    waiting_s = []
+    for name in (n for n in names if n not in progress):
+        units = (left or {}).get(name, math.inf)
+        waiting_s.append(units / mean_rate if mean_rate and math.isfinite(units) else per_trial)
     cpus_each = min(t.cpus for t in pending.values())
     slots = max(1, int(total_cpus // cpus_each))
     eta = "-"
-    if per_trial is not None and (remaining or not running):
-        work = sum(remaining) + waiting * per_trial + (len(running) - len(remaining)) * per_trial / 2
+    unknown = len(running) - len(remaining)  # running trials with no rate yet: half a trial each
+    if None not in waiting_s and (remaining or not running) and (not unknown or per_trial is not None):
+        work = sum(remaining) + sum(waiting_s) + unknown * (per_trial or 0.0) / 2
         eta = _clock(max(max(remaining, default=0.0), work / max(1, min(slots, len(names)))))
     rate_text = f"{sum(rates):.0f} {unit or 'step'}s/s" if rates else "- steps/s"
     return (f"[{_clock(elapsed)}] {counts['done']} done, {len(running)} running, {counts['failed']} failed, "

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli import main
-from swarm.sweep import load_spec, remaining_work, run_sweep, start_order
+from swarm.sweep import _progress_line, load_spec, remaining_work, run_sweep, start_order
 from training.tensorboard import read_scalars
 
 
@@ -248,3 +248,19 @@ def test_the_largest_remaining_trials_start_first(tmp_path: Path) -> None:
     assert [remaining_work(t) for t in spec.trials] == [20.0, 100.0, 200.0, 200.0]
     order = [t.name for t in start_order(spec.trials)]
     assert order == [spec.trials[2].name, spec.trials[3].name, half.name, nearly.name]
+
+
+def test_the_eta_counts_a_waiting_trials_steps_left_from_its_checkpoint(tmp_path: Path) -> None:
+    """Two trials run at 10 steps/s with 100 steps left each; of the two waiting on two cores, one resumes with
+    20 steps left and one is new with 200: 10 s + (20 + 200) / 10 s over two cores is 0:00:21, not four whole
+    trials' time."""
+    spec = load_spec(_spec(tmp_path, GRID))
+    pending = {i: trial for i, trial in enumerate(spec.trials)}
+    running = {t.name: {"unit": "step", "done": 100, "total": 200, "rate": 10.0, "elapsed_s": 10.0}
+               for t in spec.trials[:2]}
+    counts = {"done": 0, "failed": 0, "interrupted": 0}
+    left = {spec.trials[2].name: 20.0, spec.trials[3].name: 200.0}
+    line = _progress_line(running, pending, counts, [], 30.0, 2.0, left)
+    assert line == "[0:00:30] 0 done, 2 running, 0 failed, 2 waiting | 20 steps/s | ETA 0:00:21", line
+    # Without the waiting trials' sizes each counts as a whole trial (20 s): (10 + 10 + 20 + 20) / 2 = 30 s.
+    assert _progress_line(running, pending, counts, [], 30.0, 2.0).endswith("ETA 0:00:30")
