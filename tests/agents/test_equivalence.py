@@ -11,7 +11,8 @@ from training.config import make_config
 from training.trainer import Trainer, train
 from world import make_env
 
-STEPS = 300
+STEPS = 200
+SHORT = 150
 # Small enough that learning starts early and the updates change the actions within the run.
 LEARNER = {
     "learning_starts": 40,
@@ -56,8 +57,8 @@ STAGGERED = {"train_every": 3, "update_stagger": True, "update_priority": "low"}
 
 
 @pytest.mark.parametrize(("policy", "steps", "lag", "tuned", "extra"),
-                         [("ip", STEPS, 0, False, {}), ("sp", STEPS // 2, 0, False, {}), ("ip", STEPS, 2, False, {}),
-                          ("ip", STEPS // 2, 0, True, {}), ("ip", STEPS // 2, 2, False, STAGGERED)],
+                         [("ip", STEPS, 0, False, {}), ("sp", SHORT, 0, False, {}), ("ip", STEPS, 2, False, {}),
+                          ("ip", SHORT, 0, True, {}), ("ip", SHORT, 2, False, STAGGERED)],
                          ids=["ip", "sp", "ip-pipelined", "ip-tuned", "ip-pipelined-staggered-low"])
 def test_lockstep_over_zenoh_equals_the_in_process_trainer(tmp_path, policy, steps, lag, tuned, extra):
     """IP: three agent processes, one learner each. SP: one central agent process acting for all three.

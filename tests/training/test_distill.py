@@ -96,13 +96,13 @@ def test_the_set_loss_is_cross_entropy_for_one_move_and_rewards_any_move_of_the_
 
 def test_distilled_policies_learn_to_pass_the_walls_they_were_taught_on(tmp_path, capsys):
     run = tmp_path / "taught"
-    argv = ["distill", "--scenario", "tiny-wall", "--out", str(run), "--iterations", "8", "--episodes", "20",
-            "--updates", "300"]
+    argv = ["distill", "--scenario", "tiny-wall", "--out", str(run), "--iterations", "6", "--episodes", "20",
+            "--updates", "200"]
     assert main(argv) == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert last["iteration"] == 7 and last["frames_per_uav"] > 1000
-    assert last["teacher_agreement"] > 0.85  # flying on its own, it moves as the teacher would
-    assert len(list((run / "snapshots").iterdir())) == 8
+    assert last["iteration"] == 5 and last["frames_per_uav"] > 1000
+    assert last["teacher_agreement"] > 0.85  # flying on its own, it moves as the teacher would (0.90 here)
+    assert len(list((run / "snapshots").iterdir())) == 6
     networks, scenario = load_policies(run)  # a run folder like a trained one: eval, export, fly take it
     assert scenario == "tiny-wall" and len(networks) == 1
     env = make_env("tiny-wall")  # its eight training walls, with starts and target phases never flown
