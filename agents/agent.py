@@ -347,6 +347,8 @@ class Agent:
         self.stats = AgentStats()
         self._stop = threading.Event()
         self._inbox: queue.Queue = queue.Queue()
+        self.intakes: dict[int, Any] = {}
+        """Per UAV, the intake of its observation key while it runs (its counts say what it dropped and why)."""
 
     def stop(self) -> None:
         self._stop.set()
@@ -361,7 +363,7 @@ class Agent:
         stream_id = codec.new_stream_id()
         seq = 0
         with open_session(cfg.role, cfg.run, list(cfg.connect), cfg.creds_dir) as session:
-            intakes = {i: codec.observation_intake(cfg.run, once_per_step=True) for i in uavs}
+            intakes = self.intakes = {i: codec.observation_intake(cfg.run, once_per_step=True) for i in uavs}
             subs = [
                 session.declare_subscriber(
                     keyspace.obs_key(cfg.run, i), intakes[i].callback(lambda m, i=i: self._inbox.put((i, m)))

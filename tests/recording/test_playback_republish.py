@@ -161,7 +161,8 @@ def test_a_checkpoint_replayed_against_its_recording_repeats_its_actions(start_r
         got = wait_until(
             lambda: len(answers) >= len(recorded_actions) and list(answers),
             lambda: f"the replayed actions: {len(answers)} of {len(recorded_actions)} came back; the agent's "
-            f"stats {replayed.agent.stats}, its errors {replayed.errors}",
+            f"stats {replayed.agent.stats}, its intake's counts {[i.counts for i in replayed.agent.intakes.values()]}, "
+            f"its errors {replayed.errors}",
         )
     replayed.stop()
     assert decisions(got) == recorded_actions
