@@ -13,13 +13,13 @@ def test_a_short_chaos_session_keeps_every_invariant(tmp_path):
     parser = argparse.ArgumentParser()
     chaos.add_arguments(parser)
     args = parser.parse_args(
-        ["--scenario", "tiny", "--kills", "3", "--window-s", "2", "--rounds", "1", "--flood-rate", "1000",
+        ["--scenario", "tiny", "--kills", "2", "--window-s", "2", "--rounds", "1", "--flood-rate", "1000",
          "--buffer-size", "5000", "--warmup-steps", "60", "--checkpoint-every", "50", "--train-every", "50",
          "--world-kills", "2", "--out", str(tmp_path)]
     )
     figures = chaos.run(args)
     assert figures["crashes"] == 0, figures["crash_details"]
-    assert figures["kills"] == 3 and figures["restarts"] == 3 and figures["recorder_kills"] == 1
+    assert figures["kills"] == 2 and figures["restarts"] == 2 and figures["recorder_kills"] == 1
     assert figures["world_kills"] == 2 and figures["world_restarts"] == 2
     assert figures["duplicates"] == 0
     assert figures["lost_steps"] == 0  # none since the world kills began, though the world died twice

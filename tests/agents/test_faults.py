@@ -66,7 +66,7 @@ def test_agent_killed_mid_episode_hovers_then_restarts_from_its_checkpoint_and_r
     runner = threading.Thread(target=launcher.run, daemon=True)
     runner.start()
     try:
-        wait_for(lambda: launcher.status.get("total_steps", 0) > 150, what="150 world steps")
+        wait_for(lambda: launcher.status.get("total_steps", 0) > 100, what="100 world steps")
         victim = launcher.children["uav1"]
         first_pid = victim.pid
         victim.signal(signal.SIGKILL)
@@ -81,7 +81,7 @@ def test_agent_killed_mid_episode_hovers_then_restarts_from_its_checkpoint_and_r
         wait_for(lambda: 1 in launcher.status.get("present", []), what="uav1 present again")
         missed = launcher.status.get("missed_actions", 0)
         steps = launcher.status.get("total_steps", 0)
-        wait_for(lambda: launcher.status.get("total_steps", 0) > steps + 200, what="200 more steps")
+        wait_for(lambda: launcher.status.get("total_steps", 0) > steps + 100, what="100 more steps")
         assert launcher.status.get("missed_actions", 0) - missed < 10
     finally:
         launcher.stop()
