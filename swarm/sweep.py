@@ -782,7 +782,7 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
             if pending and now - last_shown >= progress_every_s:
                 last_shown = now
                 say(_progress_line(_running(pending, payloads), pending, counts, durations, now - started,
-                                   total_cpus, left))
+                                   total_cpus, left, evaluates=any(p["eval_argv"] for p in payloads.values())))
     finally:
         stop.restore()
         (spec.out / STOP_FILE).unlink(missing_ok=True)
@@ -840,36 +840,46 @@ def _running(pending: dict[Any, Trial], payloads: dict[str, dict[str, Any]]) -> 
     for trial in pending.values():
         started = _json(trial.folder / STARTED_FILE)
         if started:
-            found[trial.name] = {**progress_of(payloads[trial.name], since=started["at"]),
-                                 "elapsed_s": time.time() - started["at"]}
+            payload = payloads[trial.name]
+            p = progress_of(payload, since=started["at"])
+            # Its steps all done and a swarm eval to follow: it is being evaluated, and its last rate is stale.
+            evaluating = bool(payload.get("eval_argv")) and bool(p.get("total")) and p["done"] >= float(p["total"])
+            found[trial.name] = {**p, "elapsed_s": time.time() - started["at"], "evaluating": evaluating}
     return found
 
 
 def _progress_line(progress: dict[str, dict[str, Any]], pending: dict[Any, Trial],
                    counts: dict[str, int], durations: list[float], elapsed: float, total_cpus: float,
-                   left: dict[str, float] | None = None) -> str:
+                   left: dict[str, float] | None = None, evaluates: bool = False) -> str:
     """The sweep's progress: trials done, running, failed and waiting, the running trials' summed rate, and an ETA.
 
     A running trial's time left is its units left over its rate. A waiting trial's is its units left (``left``,
     from its checkpoint: a resumed trial has less to run than a new one) over the running trials' mean rate, or,
-    where its size or a rate is not known, a whole trial's time (a finished trial's, else a running one's)."""
+    where its size or a rate is not known, a whole trial's time (a finished trial's, else a running one's).
+    A trial being evaluated has no training left and its rate is not counted; with ``evaluates`` (the sweep's
+    trials are evaluated after training) the ETA says that it leaves the evaluations out."""
     names = [t.name for t in pending.values()]
     running = [n for n in names if n in progress]
     waiting = len(names) - len(running)
-    rates, remaining = [], []
+    rates: list[float] = []
+    remaining: dict[str, float] = {}  # seconds of training left, of the running trials where it is known
     unit = None
+    evaluating = 0
     for name in running:
         p = progress[name]
         unit = p.get("unit") or unit
+        if p.get("evaluating"):
+            evaluating += 1
+            remaining[name] = 0.0
+            continue
         rate, done, total = p.get("rate"), p.get("done") or 0, p.get("total")
         if rate and math.isfinite(rate) and rate > 0:
             rates.append(rate)
             if total:
-                remaining.append(max(0.0, (float(total) - done) / rate))
+                remaining[name] = max(0.0, (float(total) - done) / rate)
     per_trial = (sum(durations) / len(durations)) if durations else None
-    if per_trial is None and remaining and running:
-        elapsed_running = [progress[n].get("elapsed_s", 0.0) for n in running]
-        per_trial = max(r + e for r, e in zip(remaining, elapsed_running, strict=False))
+    if per_trial is None and remaining:
+        per_trial = max(r + progress[n].get("elapsed_s", 0.0) for n, r in remaining.items())
     mean_rate = sum(rates) / len(rates) if rates else None
     waiting_s = []
     for name in (n for n in names if n not in progress):
@@ -880,10 +890,13 @@ def _progress_line(progress: dict[str, dict[str, Any]], pending: dict[Any, Trial
     eta = "-"
     unknown = len(running) - len(remaining)  # running trials with no rate yet: half a trial each
     if None not in waiting_s and (remaining or not running) and (not unknown or per_trial is not None):
-        work = sum(remaining) + sum(waiting_s) + unknown * (per_trial or 0.0) / 2
-        eta = _clock(max(max(remaining, default=0.0), work / max(1, min(slots, len(names)))))
+        work = sum(remaining.values()) + sum(waiting_s) + unknown * (per_trial or 0.0) / 2
+        eta = _clock(max(max(remaining.values(), default=0.0), work / max(1, min(slots, len(names)))))
     rate_text = f"{sum(rates):.0f} {unit or 'step'}s/s" if rates else "- steps/s"
-    return (f"[{_clock(elapsed)}] {counts['done']} done, {len(running)} running, {counts['failed']} failed, "
+    if evaluates and eta != "-":
+        eta += " + evaluation"
+    running_text = f"{len(running)} running" + (f" ({evaluating} evaluating)" if evaluating else "")
+    return (f"[{_clock(elapsed)}] {counts['done']} done, {running_text}, {counts['failed']} failed, "
             f"{waiting} waiting | {rate_text} | ETA {eta}")
 
 

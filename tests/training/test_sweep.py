@@ -264,3 +264,17 @@ def test_the_eta_counts_a_waiting_trials_steps_left_from_its_checkpoint(tmp_path
     assert line == "[0:00:30] 0 done, 2 running, 0 failed, 2 waiting | 20 steps/s | ETA 0:00:21", line
     # Without the waiting trials' sizes each counts as a whole trial (20 s): (10 + 10 + 20 + 20) / 2 = 30 s.
     assert _progress_line(running, pending, counts, [], 30.0, 2.0).endswith("ETA 0:00:30")
+
+
+def test_a_trial_being_evaluated_is_shown_so_and_its_stale_rate_is_not_counted(tmp_path: Path) -> None:
+    """A trial whose steps are all done and whose swarm eval runs: its last training rate is not summed, it has
+    no training left, and the ETA says it leaves the evaluations out."""
+    spec = load_spec(_spec(tmp_path, GRID))
+    pending = {i: trial for i, trial in enumerate(spec.trials[:2])}
+    running = {spec.trials[0].name: {"unit": "step", "done": 200, "total": 200, "rate": 50.0, "elapsed_s": 9.0,
+                                     "evaluating": True},
+               spec.trials[1].name: {"unit": "step", "done": 100, "total": 200, "rate": 10.0, "elapsed_s": 10.0}}
+    counts = {"done": 0, "failed": 0, "interrupted": 0}
+    line = _progress_line(running, pending, counts, [], 12.0, 2.0, {}, evaluates=True)
+    assert line == ("[0:00:12] 0 done, 2 running (1 evaluating), 0 failed, 0 waiting | 10 steps/s | "
+                    "ETA 0:00:10 + evaluation"), line
