@@ -38,6 +38,9 @@ class RepublishConfig:
     """Time scale: 2 plays twice as fast; inf sends everything as fast as it can."""
     wait_agents_s: float = 30.0
     """Longest wait at start for the agent of every recorded UAV to be present; then it goes on without."""
+    linger_s: float = 1.0
+    """Seconds the session stays open after the last message, so that the messages still queued in it go out
+    (a session closed at once can drop the last ones it was given)."""
 
     def __post_init__(self) -> None:
         keyspace.validate_run_name(self.run)
@@ -45,6 +48,8 @@ class RepublishConfig:
             raise ValueError(f"speed={self.speed!r} is out of range: > 0 (or inf) is allowed")
         if self.wait_agents_s < 0:
             raise ValueError(f"wait_agents_s={self.wait_agents_s!r} is out of range: >= 0 is allowed")
+        if not self.linger_s >= 0:
+            raise ValueError(f"linger_s={self.linger_s!r} is out of range: >= 0 is allowed")
 
 
 def republish(cfg: RepublishConfig, stop: threading.Event, announce: Callable[[str], None] = print) -> dict[str, Any]:
@@ -98,9 +103,11 @@ def republish(cfg: RepublishConfig, stop: threading.Event, announce: Callable[[s
                 continue
             publishers[key].put(payload)
             sent["observations" if kind == "obs" else "world_messages"] += 1
+        ended = time.monotonic()
+        stop.wait(cfg.linger_s)
         for publisher in publishers.values():
             publisher.undeclare()
-    sent.update(uavs=sorted(uavs), present=sorted(present), duration_s=round(time.monotonic() - started, 3))
+    sent.update(uavs=sorted(uavs), present=sorted(present), duration_s=round(ended - started, 3))
     return sent
 
 

@@ -7,6 +7,8 @@ import signal
 import threading
 from pathlib import Path
 
+import pytest
+
 from swarm.fabric import codec, keyspace
 from swarm.processes import Child
 from swarm.recording.inspection import inspect_recording
@@ -166,3 +168,8 @@ def test_a_checkpoint_replayed_against_its_recording_repeats_its_actions(start_r
         )
     replayed.stop()
     assert decisions(got) == recorded_actions
+
+
+def test_a_negative_linger_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"linger_s=-1 is out of range"):
+        RepublishConfig(recording=tmp_path / "x.mcap", run="r", creds_dir=tmp_path, linger_s=-1)
