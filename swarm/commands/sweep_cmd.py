@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from swarm.sweep import load_spec, plan, run_sweep
+    from swarm.sweep import load_spec, plan, read_trial, run_sweep
 
     spec = load_spec(args.spec, args.out)
     if args.cpus is not None and args.cpus < 1:
@@ -67,8 +67,13 @@ def _sweep(args: argparse.Namespace) -> int:
     if args.progress_every <= 0:
         raise ValueError(f"--progress-every {args.progress_every} must be above 0")
     if args.check:
-        print(f"sweep {spec.out}: {len(spec.trials)} trials of swarm {spec.command}")
+        done = {t.name for t in spec.trials if (read_trial(t) or {}).get("state") == "done"}
+        print(f"sweep {spec.out}: {len(spec.trials)} trials of swarm {spec.command}, {len(done)} done, "
+              f"{len(spec.trials) - len(done)} to run")
         for trial in spec.trials:
+            if trial.name in done:
+                print(f"  {trial.name} ({trial.cpus:g} CPUs): done, skipped")
+                continue
             how = plan(trial)
             print(f"  {trial.name} ({trial.cpus:g} CPUs): swarm {' '.join(how['argv'] or ['(nothing: complete)'])}"
                   + (f"; then swarm {' '.join(how['eval_argv'])}" if how["eval_argv"] else ""))

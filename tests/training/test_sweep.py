@@ -73,8 +73,13 @@ episodes = 2
 """
 
 
-def test_two_by_two_sweep_completes_tabulates_and_skips_what_is_done(tmp_path: Path, ray_cluster: str) -> None:
-    spec = load_spec(_spec(tmp_path, GRID))
+def test_two_by_two_sweep_completes_tabulates_and_skips_what_is_done(tmp_path: Path, ray_cluster: str,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    path = _spec(tmp_path, GRID)
+    assert main(["sweep", str(path), "--check"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert listed[0].endswith("4 trials of swarm train, 0 done, 4 to run") and "swarm train" in listed[1]
+    spec = load_spec(path)
     said: list[str] = []
     summary = run_sweep(spec, say=said.append, progress_every_s=1.0)
     assert summary["done"] == 4 and summary["failed"] == 0 and not summary["interrupted"], said
@@ -102,6 +107,11 @@ def test_two_by_two_sweep_completes_tabulates_and_skips_what_is_done(tmp_path: P
     assert summary["done"] == 4 and "4 done before, 0 to run" in again[0]
     assert {name: (spec.out / name / "log.txt").read_text() for name in names} == logs  # nothing ran again
     assert all(_state(spec.out / name)["attempts"] == 1 for name in names)
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--check"]) == 0  # --check says so too
+    listed = capsys.readouterr().out.splitlines()
+    assert listed[0].endswith("4 trials of swarm train, 4 done, 0 to run")
+    assert listed[1:] == [f"  {name} (1 CPUs): done, skipped" for name in names]
 
 
 def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path: Path, ray_cluster: str) -> None:
