@@ -452,10 +452,12 @@ def remaining_work(trial: Trial) -> float:
     return max(float(total) - float(p["done"]), 0.0)
 
 
-def start_order(trials: list[Trial]) -> list[Trial]:
-    """The order in which the sweep submits its trials: the most work left first, the spec's order among equals
-    (Ray starts tasks that ask for the same resources in the order they were submitted)."""
-    return sorted(trials, key=lambda t: -remaining_work(t))
+def start_order(trials: list[Trial], left: dict[str, float] | None = None) -> list[Trial]:
+    """The order in which the sweep submits its trials: the most work left first (``left``: each trial's
+    ``remaining_work``, read here where not given), the spec's order among equals (Ray starts tasks that ask for
+    the same resources in the order they were submitted)."""
+    work = left if left is not None else {t.name: remaining_work(t) for t in trials}
+    return sorted(trials, key=lambda t: -work[t.name])
 
 
 def _mtime(path: Path) -> float:
@@ -734,8 +736,8 @@ def _run_on_ray(spec: Spec, todo: list[Trial], saved: dict[str, Any], address: s
         task = ray.remote(_trial_task)
         pending: dict[Any, Trial] = {}
         payloads: dict[str, dict[str, Any]] = {}
-        left = {trial.name: remaining_work(trial) for trial in todo}  # a waiting trial's work, for the ETA
-        for trial in start_order(todo):
+        left = {trial.name: remaining_work(trial) for trial in todo}  # the order, and a waiting trial's ETA
+        for trial in start_order(todo, left):
             how = plan(trial)
             prepare(trial, how["how"])
             before = saved[trial.name] or {}

@@ -102,8 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--turn-margin-m", type=float, default=0.0, metavar="M",
                           help="with --teacher street: as swarm distill --turn-margin-m (default 0)")
     evaluate.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                          help="with a layered --teacher (street, corridor, slide, either, sight, look): as swarm "
-                          "distill --layer-steps (default 0)")
+                          help=f"with a layered --teacher ({', '.join(LAYERED)}): as swarm distill --layer-steps "
+                          "(default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
@@ -178,7 +178,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "blocks only M beyond them, so that a student turning a little early clears the corner "
                        "(0 .. 2, default 0)")
     teach.add_argument("--layer-steps", type=int, default=0, metavar="K",
-                       help="a layered teacher (street, corridor, slide, either, sight, look): UAV i first climbs "
+                       help=f"a layered teacher ({', '.join(LAYERED)}): UAV i first climbs "
                        "i*K vertical steps and keeps within its own layer (K - 1 steps of slack above it), so that "
                        "the UAVs' paths never cross at one height and they cannot meet (0 .. 8, default 0: all at "
                        "the take-off altitude)")
