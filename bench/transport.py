@@ -7,14 +7,18 @@ connects to it over loopback TCP as `uav0` and answers each with an action; time
 action's arrival. `rtt_two_hop_*`: the same with a separate `swarm router` process between the two, the
 world a client of it (`swarm launch --router`).
 
-`lockstep_ratio`: steps/s of the world server + one fly-mode agent process per UAV over Zenoh (one hop),
-divided by steps/s of the same scenario and the same policies stepped in one process (untrained networks: the
-fabric's cost does not depend on the weights): the median over repeats of each repeat's paired ratio, with its
-spread (`lockstep_ratio_min`, `_max`) and every repeat's (`lockstep_ratios`); `lockstep_two_hop_ratio` the same
-with the separate router. The arms of a repeat (in process, one hop, one hop in strict lockstep, two hops) run
-in that order in even repeats and the reverse in odd ones. `cpu_busy` is the busy fraction of each core (from
-/proc/stat, every process on the machine) over each arm's timed window, per repeat; `cpu_busy_median` its median
-per arm.
+`lockstep_ratio`: steps/s of the world server + one fly-mode agent process per UAV over Zenoh (one hop), divided by
+steps/s of the same scenario and the same policies stepped in one process: the median over repeats of each repeat's
+paired ratio, with its spread (`lockstep_ratio_min`, `_max`) and every repeat's (`lockstep_ratios`);
+`lockstep_two_hop_ratio` the same with the separate router. The arms of a repeat (in process, one hop, one hop in
+strict lockstep, two hops) run in that order in even repeats and the reverse in odd ones. `cpu_busy` is the busy
+fraction of each core (from /proc/stat, every process on the machine) over each arm's timed window, per repeat;
+`cpu_busy_median` its median per arm. The policies are untrained networks unless ``--policies DIR`` names a policy
+folder. The weights decide how many UAVs fly each step (a UAV that crashed or arrived waits for the episode's end),
+and so how many frames a step renders and how many of them can be rendered and decided at once:
+`uavs_flying_per_step` is their mean (in s1 over the default 600 steps: 2.08 for untrained networks, whose UAVs
+crash one after the other in a 1,000-step episode, and 2.63 for the shipped policies, whose episodes end as they
+arrive).
 
 Early release (`world.release`, on by default): in every repeat the one-hop session also runs in strict lockstep
 (``--no-early-release``). `lockstep_strict_ratio` is that arm's lockstep ratio, `early_release_gain` the median
@@ -74,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the strict-lockstep arm (the one-hop session without early release)")
     parser.add_argument("--tls", action="store_true",
                         help="measure mutual TLS against plain TCP instead (paired repeats, alternating order)")
+    parser.add_argument("--policies", type=Path, default=None, metavar="DIR",
+                        help="fly these policies in the lockstep arms (a policy folder such as agents/policies/s1, "
+                             "for --scenario's UAVs) instead of untrained networks")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -83,14 +90,16 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError(f"--repeats {args.repeats} is out of range: at least 1")
     if note := repeats_note(args.repeats):
         print(note, file=sys.stderr, flush=True)
+    policies = _given_policies(args.policies, args.scenario)
     hops = ("one", "two") if not args.no_two_hop else ("one",)
     lockstep = ("one", "strict") if not args.no_strict_arm else ("one",)
     arms = ("single", *lockstep, *hops[1:])
     with tempfile.TemporaryDirectory(prefix="swarm-bench-transport-") as tmp:
         root = Path(tmp)
         rtts = {hop: sorted(_round_trips(root / f"rtt-{hop}", args.pings, hop)) for hop in hops}
-        policies = _policies(root / "policies", args.scenario, args.seed)
+        policies = _policies(root / "policies", args.scenario, args.seed) if policies is None else policies
         rates: dict[str, list[float]] = {arm: [] for arm in arms}
+        flying: list[float] = []
         busy: dict[str, list[list[float] | None]] = {arm: [] for arm in arms}
         early: list[float] = []
         waits: dict[str, list[float]] = {arm: [] for arm in lockstep}
@@ -98,7 +107,8 @@ def run(args: argparse.Namespace) -> dict:
             order = arm_order(arms, repeat)
             for arm in order:
                 if arm == "single":
-                    rate, cores = _in_process(args.scenario, policies, args.steps, args.seed)
+                    rate, cores, live = _in_process(args.scenario, policies, args.steps, args.seed, count=True)
+                    flying.append(live)
                 else:
                     rate, cores, fraction, wait_ms = _lockstep_run(
                         root / f"launch{repeat}-{arm}", args.scenario, policies, args.steps, args.seed,
@@ -110,7 +120,8 @@ def run(args: argparse.Namespace) -> dict:
                         early.append(fraction)
                 rates[arm].append(rate)
                 busy[arm].append(cores)
-            said = f", early fraction {early[-1]:.3f}" if early else ""
+            said = f", {flying[-1]:.2f} UAVs flying a step"
+            said += f", early fraction {early[-1]:.3f}" if early else ""
             said += "".join(f", {arm} waits {values[-1]:.2f} ms a step" for arm, values in waits.items() if values)
             print(f"repeat {repeat} ({'-'.join(order)}): "
                   + ", ".join(f"{arm} {rates[arm][-1]:.1f} steps/s ({format_busy(busy[arm][-1])})" for arm in arms)
@@ -129,6 +140,8 @@ def run(args: argparse.Namespace) -> dict:
         "lockstep_steps_per_s": round(statistics.median(rates["one"]), 1),
         "in_process_steps_per_s": round(statistics.median(rates["single"]), 1),
         **ratio_figures("lockstep", ratios["one"]),
+        "uavs_flying_per_step": round(statistics.median(flying), 3),
+        "policies": str(args.policies) if args.policies is not None else "untrained",
         "early_fraction": round(statistics.median(early), 3) if early else None,
         "early_fractions": [round(f, 3) for f in early],
         "action_wait_ms_per_step": round(statistics.median(waits["one"]), 3) if waits["one"] else None,
@@ -296,8 +309,25 @@ def _policies(folder: Path, scenario: str, seed: int) -> Path:
     return folder
 
 
-def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> tuple[float, list[float] | None]:
-    """Steps/s of the scenario with the policies in this process, and the cores' busy fractions meanwhile."""
+def _given_policies(folder: Path | None, scenario: str) -> Path | None:
+    """``--policies``: a policy folder with one policy file per UAV of ``scenario``, or a one-line error."""
+    if folder is None:
+        return None
+    from world import load_scenario
+
+    n = load_scenario(scenario).n_uavs
+    missing = [f"uav{i}.pt" for i in range(n) if not (folder / f"uav{i}.pt").is_file()]
+    if not folder.is_dir() or missing:
+        raise ValueError(f"--policies {folder} is not a policy folder for {scenario}'s {n} UAVs: it lacks "
+                         f"{', '.join(missing) if folder.is_dir() else 'everything (no such folder)'}")
+    return folder
+
+
+def _in_process(scenario: str, policies: Path, steps: int, seed: int,
+                count: bool = False) -> tuple[float, list[float] | None] | tuple[float, list[float] | None, float]:
+    """Steps/s of the scenario with the policies in this process, and the cores' busy fractions meanwhile; with
+    ``count``, also the mean number of UAVs that flew a step (a distributed run of the same policies and seed
+    flies the same episodes: the in-process and distributed runs are bit-identical)."""
     from agents.agent import load_greedy_policy
     from training.runtime import configure_torch
     from world import episode_seed, make_env
@@ -311,14 +341,17 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> tuple[f
         meter = CpuMeter()
         meter.start()
         start = time.perf_counter()
+        flown = 0
         for _ in range(steps):
+            flown += len(env.agents)
             actions = {a: acts[int(a.split("_")[1])](observations[a]) for a in env.agents}
             observations, *_ = env.step(actions)
             if not env.agents:
                 episode += 1
                 observations, _ = env.reset(seed=episode_seed(seed, episode))
         rate = steps / (time.perf_counter() - start)
-        return rate, meter.stop()
+        cores = meter.stop()
+        return (rate, cores, flown / steps) if count else (rate, cores)
     finally:
         env.close()
 

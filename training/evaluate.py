@@ -18,7 +18,7 @@ import torch
 
 from training.checkpoint import load_policy_network
 from training.config import TrainConfig
-from training.levels import climb_steps, level_action, policy_climb, run_flight_levels
+from training.levels import check_flight_levels, climb_steps, level_action, policy_climb, run_flight_levels
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork
 from training.runtime import configure_torch
@@ -65,6 +65,13 @@ def load_actors(source: Path) -> tuple[list[Callable[..., int]], str, str]:
     actors = [functools.partial(greedy_action, net, climb=climb_steps(levels, uav))
               for uav, net in enumerate(networks)]
     return actors, scenario, kind
+
+
+def with_flight_levels(actors: list[Callable[..., int]], flight_levels: int) -> list[Callable[..., int]]:
+    """``load_actors``'s actors flying the rule of ``flight_levels`` (0: none) instead of their own."""
+    check_flight_levels(flight_levels)
+    return [functools.partial(actor.func, *actor.args, **{**actor.keywords, "climb": climb_steps(flight_levels, uav)})
+            for uav, actor in enumerate(actors)]
 
 
 def snapshot_files(source: Path) -> list[Path]:
@@ -191,6 +198,7 @@ def evaluate(
     turn_margin_m: float = 0.0,
     layer_steps: int = 0,
     give_way_m: float = 0.0,
+    flight_levels: int | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> dict:
     """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
@@ -201,11 +209,17 @@ def evaluate(
     condition's episodes together; ``conditions`` lists each with its own success and Wilson interval, and
     ``cities`` the success per city flown. Where the scenario's camera differs from the one the policies were
     trained with, ``warnings`` says so (and ``warn`` is called with it before any episode).
+
+    ``flight_levels`` flies the source's policies with that rule instead of the one their files carry: 0 with no
+    rule (every move as the network scores it), K >= 1 with UAV i climbing ``i * K`` steps and then flying level
+    (``training.levels``); None as the files say. The same networks can so be measured with and without it.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes = {episodes!r} is out of range: at least 1")
     if (source is None) == (teacher is None):
         raise ValueError("fly either a policy source or a teacher, not both and not neither")
+    if flight_levels is not None and teacher is not None:
+        raise ValueError("flight_levels sets a policy source's rule; a teacher's layers are its layer_steps")
     if teacher is not None:
         if not scenario:
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
@@ -219,6 +233,8 @@ def evaluate(
                   + (f" giving way within {give_way_m:g} m" if give_way_m else ""))
     else:
         actors_list, default_scenario, kind = load_actors(source)
+        if flight_levels is not None:
+            actors_list = with_flight_levels(actors_list, flight_levels)
     scenario = scenario or default_scenario
     conditions = list(conditions or [{}])
     labels = [", ".join(f"{k}={v}" for k, v in c.items()) or "as configured" for c in conditions]
@@ -258,6 +274,8 @@ def evaluate(
     climbs = [actor.keywords.get("climb") for actor in actors_list if isinstance(actor, functools.partial)]
     if any(climb is not None for climb in climbs):
         overall["climb_steps"] = climbs  # each UAV's flight level (``training.levels``)
+    if flight_levels is not None:
+        overall["flight_levels"] = flight_levels  # the rule flown, in place of the files' own
     overall.update(
         source=str(source), source_kind=kind, scenario=scenario, seed=seed, overrides=dict(overrides or {}),
         conditions=per_condition, cities=_by_city(episodes_all), values=value_summary(values), warnings=warnings,

@@ -106,6 +106,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           "(default 0)")
     evaluate.add_argument("--give-way", type=float, default=0.0, metavar="M",
                           help="with --teacher: as swarm distill --give-way (default 0: never)")
+    evaluate.add_argument("--flight-levels", type=int, default=None, metavar="K",
+                          help="fly SOURCE's networks with this rule instead of the one their files carry: 0 with "
+                               "none (every move as the network scores it), K >= 1 with UAV i climbing i*K vertical "
+                               "steps at take-off and then flying level (default: as the files say); measures the "
+                               "same policies with and without the rule")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
     evaluate.add_argument("--scenario", help="scenario to fly (default: the source's own)")
     evaluate.add_argument("--city-seeds", action="append", default=None, metavar="POOL",
@@ -367,10 +372,12 @@ def _eval(args: argparse.Namespace) -> int:
         raise ValueError("--teacher needs --scenario: a teacher has no scenario of its own")
     if args.give_way and args.teacher is None:
         raise ValueError("--give-way goes with --teacher")
+    if args.flight_levels is not None and args.teacher is not None:
+        raise ValueError("--flight-levels sets a SOURCE's rule; a teacher's layers are --layer-steps")
     result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
                       conditions=conditions, overrides=overrides, teacher=args.teacher,
                       close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
-                      layer_steps=args.layer_steps, give_way_m=args.give_way,
+                      layer_steps=args.layer_steps, give_way_m=args.give_way, flight_levels=args.flight_levels,
                       warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
     from training.tensorboard import eval_board_of, write_eval
 
@@ -384,7 +391,10 @@ def _eval(args: argparse.Namespace) -> int:
           + (f" with {_counts(result['overrides'])}" if result["overrides"] else ""))
     if "climb_steps" in result:
         print("flight levels:       each UAV climbs " + ", ".join(str(c) for c in result["climb_steps"])
-              + " vertical steps at take-off, then flies level")
+              + " vertical steps at take-off, then flies level"
+              + (" (--flight-levels, not the files' rule)" if "flight_levels" in result else ""))
+    elif result.get("flight_levels") == 0:
+        print("flight levels:       none (--flight-levels 0): every move as the networks score it")
     if len(result["conditions"]) > 1 or result["conditions"][0]["overrides"]:
         for condition in result["conditions"]:
             c_low, c_high = condition["success_ci95"]

@@ -16,7 +16,7 @@ from deploy.export import read_policy_info
 from swarm.cli import main
 from swarm.fabric.actions import ACTION_NAMES
 from training.distill import DistillConfig, Distiller
-from training.evaluate import load_actors
+from training.evaluate import load_actors, with_flight_levels
 from training.levels import UP, VERTICAL, climb_steps, level_action, run_flight_levels
 from world import make_env
 
@@ -135,6 +135,29 @@ def test_a_levelled_run_exports_and_flies_its_levels(levelled_run, tmp_path, cap
     # One UAV's file, exported alone from the run, carries its climb too.
     assert main(["export", str(levelled_run), "--uav", "1", "--out", str(tmp_path / "one.pt")]) == 0
     assert read_policy_info(tmp_path / "one.pt")["climb_steps"] == 1
+
+
+def test_eval_flies_the_same_networks_with_another_rule_or_none(levelled_run, tmp_path, capsys):
+    frame = np.zeros((84, 84, 3), np.uint8)
+    actors, _, _ = load_actors(levelled_run)
+    bare = with_flight_levels(actors, 0)  # no rule: the network's own best move, climbing or not
+    wider = with_flight_levels(actors, 2)  # UAV i climbs 2i steps
+    for uav, actor in enumerate(actors):
+        scores = actor.args[0].q_values(torch.from_numpy(frame).unsqueeze(0))
+        assert bare[uav](frame, step=0) == int(scores.argmax()) == bare[uav](frame, step=50)
+        assert [wider[uav](frame, step=s) == UP for s in range(2 * uav)] == [True] * (2 * uav)
+        assert wider[uav](frame, step=2 * uav) not in VERTICAL
+    assert main(["eval", str(levelled_run), "--flight-levels", "0", "--episodes", "1", "--max-steps", "3",
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["flight_levels"] == 0 and "climb_steps" not in result
+    assert main(["eval", str(levelled_run), "--flight-levels", "2", "--episodes", "1", "--max-steps", "3"]) == 0
+    said = capsys.readouterr().out
+    assert "each UAV climbs 0, 2, 4 vertical steps at take-off, then flies level (--flight-levels" in said
+    assert main(["eval", str(levelled_run), "--flight-levels", "9", "--episodes", "1"]) == 2
+    assert "flight_levels = 9 is out of range" in capsys.readouterr().err
+    assert main(["eval", "--teacher", "look", "--scenario", "s1", "--flight-levels", "1", "--episodes", "1"]) == 2
+    assert "--flight-levels sets a SOURCE's rule" in capsys.readouterr().err
 
 
 def test_an_ensemble_keeps_its_members_levels_and_refuses_members_that_differ(levelled_run, tmp_path, capsys):
