@@ -349,6 +349,8 @@ class Distiller:
                     agree += own in moves
                     decisions += 1
                     actions[agent] = moves[0] if self.rng.random() < beta else own
+                    if hasattr(teacher, "flown"):  # a teacher that holds a slide holds the one flown
+                        teacher.flown(actions[agent])
                 observations, rewards, terms, truncs, infos = self.env.step(actions)
                 step += 1
                 self.env_steps += 1

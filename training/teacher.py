@@ -537,6 +537,8 @@ class LookTeacher(CorridorTeacher):
         """The side move taken since the way ahead was last open: held while it stays clear."""
         self.reason = ""
         """Why the last move was taken (one of ``REASONS``)."""
+        self.said: tuple[int, ...] = ()
+        """The moves of the last label."""
 
     def clear(self, position: np.ndarray, direction: Sequence[float], reach_m: float) -> float:
         """How far the UAV's sphere moves from ``position`` along the horizontal ``direction`` before it touches
@@ -578,6 +580,10 @@ class LookTeacher(CorridorTeacher):
                 others: Sequence[np.ndarray] = ()) -> tuple[int, ...]:
         """The move the view calls for; ``others`` goes unused (see ``RouteTeacher.actions``). Why is left in
         ``reason`` (``REASONS``)."""
+        self.said = self._choose(position, target_xy)
+        return self.said
+
+    def _choose(self, position: np.ndarray, target_xy: np.ndarray) -> tuple[int, ...]:
         position = np.asarray(position, dtype=np.float64)
         target_xy = np.asarray(target_xy, dtype=np.float64)
         if position[2] < self.altitude - 0.8:
@@ -611,7 +617,17 @@ class LookTeacher(CorridorTeacher):
             self.sliding = held[0] if held else fresh
             return (self.sliding,)
         self.escaping, self.sliding = True, None
-        return self.actions(position, target_xy)
+        return self._choose(position, target_xy)
+
+    def flown(self, move: int) -> None:
+        """The move the UAV took after this teacher's last label: its own, or in DAgger the student's. A slide
+        flown against the label, off the approach and out of a pocket, is the one held from then on, so that a
+        held slide is a move the UAV made (which its last two frames show), not the teacher's own earlier choice
+        that the student flew against. A move the label holds changes nothing: where the teacher flies itself,
+        it flies as before."""
+        if move in self.said or move not in (LEFT, RIGHT) or self.escaping or self.approaching:
+            return
+        self.sliding = move
 
 
 class GiveWay:
@@ -658,6 +674,11 @@ class GiveWay:
         waits = any(self.sees(position, other) for other in others)
         moves = self.inner.actions(position, target_xy)
         return ((HOVER,) if waits and moves[0] != HOVER else moves), waits
+
+    def flown(self, move: int) -> None:
+        """The move the UAV took (see ``LookTeacher.flown``), for a wrapped teacher that follows it."""
+        if hasattr(self.inner, "flown"):
+            self.inner.flown(move)
 
 
 TEACHERS = {"route": RouteTeacher, "street": StreetTeacher, "corridor": CorridorTeacher, "slide": SlideTeacher,

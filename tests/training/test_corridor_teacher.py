@@ -282,3 +282,42 @@ def test_the_look_teachers_rays_stay_inside_the_cameras_view():
             assert angles.min() > 0 and angles.max() < fov / 2 and len(angles) >= 8
         finally:
             env.close()
+
+
+def test_the_look_teacher_holds_the_slide_the_uav_flew_not_the_one_it_said():
+    """In DAgger the student flies against the teacher's label at times. A held slide must then be the one the UAV
+    flew (its last frames show it), not the teacher's own earlier choice: after a slide flown against the label,
+    the next slide the teacher labels (the way ahead still blocked, the flown side still clear) is the flown one."""
+    from training.teacher import LATTICE, LEFT, RIGHT, make_teacher
+
+    env = make_env("plans-validation-cam150", max_steps=300)
+    rng = np.random.default_rng(5)
+    followed = 0
+    try:
+        for k in (1, 4, 7):
+            env.reset(seed=episode_seed(1000003, k))
+            teachers = {a: make_teacher("look", env.config, env.city, env.positions[i].copy(), layer_steps=1,
+                                        index=i) for i, a in enumerate(env.possible_agents)}
+            against: dict[str, int] = {}  # the side each UAV flew against its last label
+            while env.agents:
+                actions = {}
+                for a in env.agents:
+                    teacher, position = teachers[a], env.positions[env.possible_agents.index(a)]
+                    said = teacher.actions(position, env.target_xy)
+                    flown_side = against.pop(a, None)
+                    sliding = said[0] in (LEFT, RIGHT) and teacher.reason in ("held", "end in view")
+                    if (flown_side is not None and sliding
+                            and teacher.clear(position, LATTICE[flown_side], teacher.step) >= teacher.step):
+                        assert said[0] == flown_side
+                        followed += 1
+                    move = said[0]
+                    other = {LEFT: RIGHT, RIGHT: LEFT}.get(move)
+                    if other is not None and rng.random() < 0.3 and \
+                            teacher.clear(position, LATTICE[other], teacher.step) >= teacher.step:
+                        move = against[a] = other  # a student flying the other way along the block
+                    teacher.flown(move)
+                    actions[a] = move
+                env.advance(actions)
+    finally:
+        env.close()
+    assert followed >= 5
