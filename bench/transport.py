@@ -79,8 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tls", action="store_true",
                         help="measure mutual TLS against plain TCP instead (paired repeats, alternating order)")
     parser.add_argument("--policies", type=Path, default=None, metavar="DIR",
-                        help="fly these policies in the lockstep arms (a policy folder such as agents/policies/s1, "
-                             "for --scenario's UAVs) instead of untrained networks")
+                        help="fly these policies in the lockstep (and --tls) sessions, a policy folder such as "
+                             "agents/policies/s1 for --scenario's UAVs, instead of untrained networks")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -181,12 +181,13 @@ def _tls_run(args: argparse.Namespace) -> dict:
         raise ValueError(f"--repeats {args.repeats} is out of range: at least 1")
     if note := repeats_note(args.repeats):
         print(note, file=sys.stderr, flush=True)
+    given = _given_policies(args.policies, args.scenario)
     links = ("plain", "tls")
     with tempfile.TemporaryDirectory(prefix="swarm-bench-tls-") as tmp:
         root = Path(tmp)
         rtts = {link: sorted(_round_trips(root / f"rtt-{link}", args.pings, "one", tls=link == "tls"))
                 for link in links} if args.pings > 0 else {}
-        policies = _policies(root / "policies", args.scenario, args.seed)
+        policies = given or _policies(root / "policies", args.scenario, args.seed)
         rates: dict[str, list[float]] = {link: [] for link in links}
         busy: dict[str, list[list[float] | None]] = {link: [] for link in links}
         for repeat in range(args.repeats):
