@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> dict:
             order = arm_order(arms, repeat)
             for arm in order:
                 if arm == "single":
-                    rate, cores, live = _in_process(args.scenario, policies, args.steps, args.seed, count=True)
+                    rate, cores, live = _in_process(args.scenario, policies, args.steps, args.seed)
                     flying.append(live)
                 else:
                     rate, cores, fraction, wait_ms = _lockstep_run(
@@ -324,11 +324,10 @@ def _given_policies(folder: Path | None, scenario: str) -> Path | None:
     return folder
 
 
-def _in_process(scenario: str, policies: Path, steps: int, seed: int,
-                count: bool = False) -> tuple[float, list[float] | None] | tuple[float, list[float] | None, float]:
-    """Steps/s of the scenario with the policies in this process, and the cores' busy fractions meanwhile; with
-    ``count``, also the mean number of UAVs that flew a step (a distributed run of the same policies and seed
-    flies the same episodes: the in-process and distributed runs are bit-identical)."""
+def _in_process(scenario: str, policies: Path, steps: int, seed: int) -> tuple[float, list[float] | None, float]:
+    """Steps/s of the scenario with the policies in this process, the cores' busy fractions meanwhile, and the
+    mean number of UAVs that flew a step (a distributed run of the same policies and seed flies the same
+    episodes: the in-process and distributed runs are bit-identical)."""
     from agents.agent import load_greedy_policy
     from training.runtime import configure_torch
     from world import episode_seed, make_env
@@ -351,8 +350,7 @@ def _in_process(scenario: str, policies: Path, steps: int, seed: int,
                 episode += 1
                 observations, _ = env.reset(seed=episode_seed(seed, episode))
         rate = steps / (time.perf_counter() - start)
-        cores = meter.stop()
-        return (rate, cores, flown / steps) if count else (rate, cores)
+        return rate, meter.stop(), flown / steps
     finally:
         env.close()
 

@@ -42,8 +42,8 @@ def test_the_transport_benchmark_flies_given_policies_and_counts_the_uavs_flying
     assert "lacks uav1.pt, uav2.pt" in capsys.readouterr().err  # before any measurement
     assert _given_policies(None, "s1") is None
     # The shipped policies fly all three UAVs of s1 until they arrive: the first 30 steps have every one.
-    rate, _, flying = _in_process("s1", _given_policies(Path("agents/policies/s1"), "s1"), 30, 0, count=True)
+    rate, _, flying = _in_process("s1", _given_policies(Path("agents/policies/s1"), "s1"), 30, 0)
     assert rate > 0 and flying == 3.0
     # Untrained networks crash their UAVs one after the other: over a 1,000-step episode far fewer fly.
-    _, _, flying = _in_process("s1", _policies(tmp_path / "untrained", "s1", 0), 400, 0, count=True)
+    _, _, flying = _in_process("s1", _policies(tmp_path / "untrained", "s1", 0), 400, 0)
     assert flying < 2.9
