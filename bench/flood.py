@@ -5,6 +5,8 @@ steps/s over windows in turn: quiet, then flooded by a separate process that log
 and puts valid actions for future steps on that UAV's own key as fast as it can, at nice 19 (a stand-in for a
 sender on another host, whose CPU is not this machine's), then quiet again, then flooded by the same sender at
 normal priority (nice 0: part of the slowdown is the sender's own CPU, taken from the world on this machine).
+The sender runs in a session of its own at that nice (``at_nice``): where Linux shares the CPU between sessions
+(autogroup), a process's nice counts only against its own session's threads.
 The router drops on ingress what exceeds the per-key action rate limit (`swarm.fabric.limits`); the world's
 ``actions_received`` counts what reached it.
 
@@ -61,6 +63,24 @@ while not stop:
 print(spins, flush=True)
 """
 """The control: a nice-19 process as busy as the sender, with no session and nothing sent."""
+
+
+def at_nice(nice: int) -> None:
+    """Run the calling (just forked) process at ``nice`` as the kernel weighs it against the swarm's processes.
+
+    Where the kernel groups each session's threads and shares the CPU fairly between the groups (Linux's
+    autogroup, ``/proc/sys/kernel/sched_autogroup_enabled``), a thread's nice value only counts against the
+    threads of its own session: a nice-19 process in the bench's session gets its session's whole share against
+    the world's session (each child of the launcher has its own). So the sender gets a session of its own, and
+    that session's nice (``/proc/self/autogroup``) is set as well as the process's own.
+    """
+    os.setsid()
+    try:
+        with open("/proc/self/autogroup", "w") as group:
+            group.write(str(nice))
+    except OSError:  # no autogroup here (or not Linux): the process's nice alone counts
+        pass
+    os.nice(nice)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -149,7 +169,7 @@ class Flood:
                 [sys.executable, "-c", FLOODER, self.cfg.run, str(self.args.flood_uav), self.launcher.connect,
                  str(self.launcher.creds)])
         flooder = subprocess.Popen(
-            argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(nice),
+            argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: at_nice(nice),
         )
         sent_rate = None
         try:
