@@ -62,7 +62,7 @@ while not stop:
     spins += 1
 print(spins, flush=True)
 """
-"""The control: a nice-19 process as busy as the sender, with no session and nothing sent."""
+"""The control: a nice-19 process as busy as the sender, with no Zenoh session and nothing sent."""
 
 
 def at_nice(nice: int) -> None:

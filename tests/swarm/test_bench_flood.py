@@ -13,8 +13,8 @@ from pathlib import Path
 
 from bench.flood import at_nice
 
-PROBE = "import os; print(os.getsid(0), os.getpriority(os.PRIO_PROCESS, 0)); print(open('/proc/self/autogroup').read()" \
-        " if os.path.exists('/proc/self/autogroup') else '')"
+PROBE = ("import os; print(os.getsid(0), os.getpriority(os.PRIO_PROCESS, 0)); "
+         "print(open('/proc/self/autogroup').read() if os.path.exists('/proc/self/autogroup') else '')")
 
 
 def _probe(preexec) -> tuple[int, int, int, str]:
