@@ -106,9 +106,13 @@ def test_world_killed_agent_waits_carries_on_with_a_new_world_then_gives_up(sess
     steps, _, _, missed, _ = final_counts(
         second, r"world: (\d+) steps, (\d+) episodes, (\d+) successes, (\d+) missed actions, (\d+) dropped"
     )
-    assert steps == 150 and missed == 0  # the agent answered every step of the new world
     assert agent.process.wait(timeout=WAIT_S) == 3  # then, with no world, it gave up on its own
     assert "no observation from the world for 12 s" in agent.log_path.read_text()
+    # The agent answered every step of the new world. The one exception: where the killed world had sent its
+    # first frame before it died, the new world's first frame (the same episode and step, from a new stream, not
+    # flagged re-sent) is a repeat the agent drops by design (`codec.Intake`), and that step waits out the
+    # lockstep timeout (a missed action: the UAV hovers that step). Every later step is answered.
+    assert steps == 150 and missed <= 1
 
 
 def test_bad_messages_on_the_keys_are_dropped_and_counted(session_parts):
