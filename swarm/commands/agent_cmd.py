@@ -74,13 +74,16 @@ def _agent(args: argparse.Namespace) -> int:
     agent = Agent(cfg, announce=lambda line: print(line, flush=True))
     install_stop_handlers(agent.stop)
     try:
-        stats = agent.run()
+        agent.run()
     except WorldSilent as exc:
         print(f"swarm agent: {exc}", file=sys.stderr, flush=True)
-        return EXIT_WORLD_SILENT
+        code = EXIT_WORLD_SILENT
+    else:
+        code = 0
+    stats = agent.stats  # what it handled, also when it gave up on a silent world
     print(
         f"agent {cfg.role}: {stats.observations} observations, {stats.actions} actions, "
         f"{stats.dropped} dropped messages ({stats.repeats} repeats), {stats.resumes} resumes",
         flush=True,
     )
-    return 0
+    return code

@@ -111,8 +111,9 @@ def test_world_killed_agent_waits_carries_on_with_a_new_world_then_gives_up(sess
     # The agent answered every step of the new world. The one exception: where the killed world had sent its
     # first frame before it died, the new world's first frame (the same episode and step, from a new stream, not
     # flagged re-sent) is a repeat the agent drops by design (`codec.Intake`), and that step waits out the
-    # lockstep timeout (a missed action: the UAV hovers that step). Every later step is answered.
-    assert steps == 150 and missed <= 1
+    # lockstep timeout (a missed action: the UAV hovers that step). So every missed step is a repeat it counted.
+    _, repeats = final_counts(agent, r"agent uav0: \d+ observations, (\d+) actions, \d+ dropped \w+ \((\d+) repeats")
+    assert steps == 150 and missed == repeats <= 1
 
 
 def test_bad_messages_on_the_keys_are_dropped_and_counted(session_parts):
