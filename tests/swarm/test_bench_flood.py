@@ -33,7 +33,9 @@ def test_the_sender_has_its_own_session_at_its_nice() -> None:
     mine = Path("/proc/self/autogroup")
     if mine.exists():
         assert group.endswith("nice 19"), group
-        assert group.split()[0] != mine.read_text().split()[0]  # not the test's own group
+        # Not the test's own group. A process in the kernel's default group (a container's first session, say)
+        # reads an empty line here: that is a group too, and not the sender's.
+        assert group.split()[0] != (mine.read_text().split() or ["(default group)"])[0]
 
 
 def test_a_plain_nice_stays_in_the_parents_session() -> None:
