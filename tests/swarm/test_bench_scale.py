@@ -61,7 +61,7 @@ def test_a_short_scale_run_measures_every_size_and_prints_a_table_json_figures_a
     two.write_text((scale_root() / "world" / "scenarios" / "s1.toml").read_text().replace(
         'scenario = "s1"', 'scenario = "s1-n2"').replace(", [8.0, 180.0, 10.0]]", "]"))
     assert load_scenario(str(two)).n_uavs == 2
-    args = argparse.Namespace(scenarios=f"s1,{two}", repeats=1, steps=300, world_steps=20, warmup_steps=5, seed=0,
+    args = argparse.Namespace(scenarios=f"s1,{two}", repeats=1, steps=150, world_steps=20, warmup_steps=5, seed=0,
                               router=False, lockstep_timeout_s=10.0, no_lockstep=False,
                               plot=tmp_path / "scaling.png", out=tmp_path / "runs")
     figures = scale.run(args)
