@@ -559,8 +559,14 @@ class Launcher:
 
     def _start_agents_and_world(self, uavs: list[int | None], train_toml: Path | None, steps: int | None) -> Child:
         """The agents, the HITL vehicles, then the world (already started when it is the router); the world."""
-        for uav in uavs:
-            agent = self._start(self._agent(uav, train_toml), 60.0)
+        # All at once, so that their imports and policy loads share the cores; the world steps only once every
+        # agent is there, so the order in which they get ready changes nothing. Their ready lines keep UAV order.
+        agents = [self._agent(uav, train_toml) for uav in uavs]
+        for agent in agents:
+            self.children[agent.name] = agent
+            agent.start()
+        for agent in agents:
+            agent.wait_ready(60.0)
             self.say(f"{agent.name} (pid {agent.pid}): {agent.ready_line}")
         if self.cfg.hitl:
             # Last before the world steps, and all at once: a gateway in the air without actions lands after its
