@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from swarm.fabric.actions import N_ACTIONS
+from swarm.fabric.actions import ACTION_NAMES, N_ACTIONS
 from training.checkpoint import atomic_write, load_learner, load_policy_network, save_learner
 from training.config import AUGMENTS, make_config
 from training.learner import Learner
@@ -65,6 +65,8 @@ from world.scene import CAMERA_AHEAD_M
 DISTILL_FILE = "distill.toml"
 FRAMES_DIR = "distill-frames"
 LOG_FILE = "distill.csv"
+SLIDES = (ACTION_NAMES.index("left"), ACTION_NAMES.index("right"))
+"""The moves of ``noise``: north and south."""
 LOG_COLUMNS = ("iteration", "env_steps", "episodes", "beta", "success_rate", "teacher_agreement", "frames_per_uav",
                "loss", "seconds")
 
@@ -125,6 +127,11 @@ class DistillConfig:
     flight_levels`` vertical steps at take-off (its teacher is layered so, ``layer_steps``), then its network
     chooses among the level moves only, while collecting as when flown. Frames of the climb are not stored: the
     rule flies it. 0: no levels."""
+    noise: float = 0.0
+    """The chance that a move the teacher flies is a random slide instead (north or south), its frame labelled with
+    the teacher's move all the same: the teacher's own flights then leave its routes and show how it comes back
+    to them (noise injected into the demonstrator, as DART does), where without it a student sees only the
+    teacher's routes until it flies itself. 0: none (and no extra draw: a run without it is unchanged)."""
     init_from: str = ""
     """What starts each UAV's network (a fine-tuning run): a run folder's latest checkpoint (a distillation's
     stored frames too), a snapshot folder or a policy folder (``FOLDER#K``: member K of each ensemble, as
@@ -156,6 +163,9 @@ class DistillConfig:
         if self.encounters and not self.give_way_m:
             raise ValueError(f"encounters = {self.encounters!r} needs give_way_m above 0: without it, no frame "
                              "is labelled as giving way")
+        if isinstance(self.noise, bool) or not isinstance(self.noise, (int, float)) or not (
+                0.0 <= self.noise <= 1.0):
+            raise ValueError(f"noise = {self.noise!r} is out of range: 0 .. 1")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -348,7 +358,7 @@ class Distiller:
                         self._store_encounter(agent, teacher)
                     agree += own in moves
                     decisions += 1
-                    actions[agent] = moves[0] if self.rng.random() < beta else own
+                    actions[agent] = self._teachers_move(moves) if self.rng.random() < beta else own
                     if hasattr(teacher, "flown"):  # a teacher that holds a slide holds the one flown
                         teacher.flown(actions[agent])
                 observations, rewards, terms, truncs, infos = self.env.step(actions)
@@ -360,6 +370,12 @@ class Distiller:
                 self.board.episode(self.env_steps, tally, self.agents)
         return {"success_rate": successes / self.config.episodes_per_iteration,
                 "teacher_agreement": agree / max(decisions, 1)}
+
+    def _teachers_move(self, moves: tuple[int, ...]) -> int:
+        """The move flown where the teacher flies: its first, or with chance ``noise`` a random slide."""
+        if self.config.noise and self.rng.random() < self.config.noise:
+            return SLIDES[int(self.rng.integers(len(SLIDES)))]
+        return moves[0]
 
     def _own_move(self, uav: int, frame: np.ndarray, step: int, climb: int | None) -> int:
         """The student's move as it flies: its greedy move, kept to its level where it has one."""

@@ -130,6 +130,7 @@ def test_bad_distill_settings_are_one_line_errors(tmp_path, capsys):
         (["--teacher", "street", "--turn-margin-m", "2.5"], "turn_margin_m = 2.5 is out of range"),
         (["--layer-steps", "2"], "layer_steps = 2 needs teacher = 'street'"),
         (["--teacher", "street", "--layer-steps", "-1"], "layer_steps = -1 is out of range"),
+        (["--noise", "1.5"], "noise = 1.5 is out of range"),
     ):
         assert main(["distill", "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err
@@ -138,6 +139,31 @@ def test_bad_distill_settings_are_one_line_errors(tmp_path, capsys):
         DistillConfig(max_frames=0)
     with pytest.raises(ValueError, match="augment = 'flip' is unknown"):
         DistillConfig(augment="flip")
+
+
+def test_noise_flies_a_random_slide_in_place_of_the_teachers_move_and_without_it_draws_nothing(tmp_path, capsys):
+    from training.distill import SLIDES, Distiller
+
+    front = (2,)
+    noisy = Distiller(DistillConfig(scenario="tiny-wall", noise=0.3, max_steps=20), tmp_path / "noisy")
+    flown = [noisy._teachers_move(front) for _ in range(2000)]
+    assert set(flown) == {2, *SLIDES} and 0.25 < sum(m in SLIDES for m in flown) / 2000 < 0.35
+    plain = Distiller(DistillConfig(scenario="tiny-wall", max_steps=20), tmp_path / "plain")
+    before = plain.rng.bit_generator.state
+    assert all(plain._teachers_move(front) == 2 for _ in range(100))
+    assert plain.rng.bit_generator.state == before  # a run without noise is the run it was
+    noisy.env.close()
+    plain.env.close()
+
+    # Flown: the route teacher passes tiny-wall's walls; sliding at every move, it never does.
+    rates = {}
+    for noise in ("0", "1"):
+        run = tmp_path / f"flown-{noise}"
+        assert main(["distill", "--scenario", "tiny-wall", "--out", str(run), "--iterations", "1", "--episodes", "4",
+                     "--beta", "1", "--noise", noise, "--updates", "2", "--max-steps", "40"]) == 0
+        rates[noise] = json.loads(capsys.readouterr().out.splitlines()[-1])["success_rate"]
+        assert tomllib.loads((run / "distill.toml").read_text())["noise"] == float(noise)
+    assert rates == {"0": 1.0, "1": 0.0}
 
 
 def test_the_augmentation_chosen_is_the_runs_own(tmp_path, capsys):
