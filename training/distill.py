@@ -132,6 +132,10 @@ class DistillConfig:
     the teacher's move all the same: the teacher's own flights then leave its routes and show how it comes back
     to them (noise injected into the demonstrator, as DART does), where without it a student sees only the
     teacher's routes until it flies itself. 0: none (and no extra draw: a run without it is unchanged)."""
+    share_frames: bool = False
+    """Each UAV's network learns from every UAV's stored frames, not only its own. The networks stay one per UAV
+    and each flies on its own camera alone; only what they are taught from is pooled (three times the frames with
+    three UAVs). False: each from its own (and a run is the run it was)."""
     init_from: str = ""
     """What starts each UAV's network (a fine-tuning run): a run folder's latest checkpoint (a distillation's
     stored frames too), a snapshot folder or a policy folder (``FOLDER#K``: member K of each ensemble, as
@@ -166,6 +170,8 @@ class DistillConfig:
         if isinstance(self.noise, bool) or not isinstance(self.noise, (int, float)) or not (
                 0.0 <= self.noise <= 1.0):
             raise ValueError(f"noise = {self.noise!r} is out of range: 0 .. 1")
+        if not isinstance(self.share_frames, bool):
+            raise ValueError(f"share_frames = {self.share_frames!r} is not true or false")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -438,15 +444,17 @@ class Distiller:
             if not n:
                 continue
             net, optimizer = learner.online, self.optimizers[i]
-            waited = np.flatnonzero(self.labels[i][:n] & GIVE_WAY_FLAG)
+            frames, labels = self._taught_from(i)
+            n = len(labels)
+            waited = np.flatnonzero(labels & GIVE_WAY_FLAG)
             size = min(self.config.batch_size, n)
             extra = min(size - 1, max(1, round(GIVE_WAY_SHARE * size))) if len(waited) else 0
             for _ in range(self.config.updates_per_iteration):
                 rows = self.rng.integers(n, size=size - extra)
                 if extra:  # the rare frames where the teacher gave way, a fixed share of every batch
                     rows = np.concatenate([rows, waited[self.rng.integers(len(waited), size=extra)]])
-                batch = learner.augmented(self.frames[i][rows])  # shifted as the run's train config says
-                allowed = torch.from_numpy((self.labels[i][rows, None] >> MOVE_BITS) & 1).bool()
+                batch = learner.augmented(frames[rows])  # shifted as the run's train config says
+                allowed = torch.from_numpy((labels[rows, None] >> MOVE_BITS) & 1).bool()
                 loss = set_cross_entropy(net.q_values(batch), allowed)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -454,6 +462,16 @@ class Distiller:
                 losses.append(float(loss.item()))
             learner.target.load_state_dict(net.state_dict())
         return float(np.mean(losses[-50:])) if losses else float("nan")
+
+    def _taught_from(self, uav: int) -> tuple[Any, np.ndarray]:
+        """What UAV ``uav``'s network learns from: stored frames (packed) to index with rows, and their labels. Its
+        own; or with ``share_frames`` every UAV's, one after the other (the frames gathered row by row, never
+        copied whole)."""
+        if not self.config.share_frames:
+            n = self.count[uav]
+            return self.frames[uav][:n], self.labels[uav][:n]
+        return (PooledFrames([f[:c] for f, c in zip(self.frames, self.count, strict=True)]),
+                np.concatenate([lab[:c] for lab, c in zip(self.labels, self.count, strict=True)]))
 
     # --- run folder ------------------------------------------------------------------------------------
 
@@ -521,6 +539,27 @@ ENCOUNTER_REACH = 1.75
 range (fly on) as within it (wait)."""
 GIVE_WAY_SHARE = 1 / 16
 """Share of each batch drawn from the frames where the teacher gave way, while there are any."""
+
+
+class PooledFrames:
+    """Several UAVs' stored frames as one array to index with rows, the first UAV's rows first."""
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        self.parts = parts
+        self.starts = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def __getitem__(self, rows: np.ndarray) -> np.ndarray:
+        rows = np.asarray(rows)
+        owner = np.searchsorted(self.starts, rows, side="right") - 1
+        out = np.empty((len(rows), *self.parts[0].shape[1:]), dtype=self.parts[0].dtype)
+        for k, part in enumerate(self.parts):
+            mine = owner == k
+            if mine.any():
+                out[mine] = part[rows[mine] - self.starts[k]]
+        return out
 
 
 def set_cross_entropy(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:

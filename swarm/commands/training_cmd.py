@@ -205,6 +205,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="where the teacher flies, with chance P a random slide (north or south) instead of its "
                        "move, the frame still labelled with the teacher's move: its flights then leave its routes "
                        "and show the way back, which a student needs before it flies itself (0 .. 1, default 0)")
+    teach.add_argument("--share-frames", action="store_true",
+                       help="each UAV's network learns from every UAV's stored frames, not only its own (three "
+                       "times the frames with three UAVs); the networks stay one per UAV, each flying on its own "
+                       "camera alone")
     teach.add_argument("--init-from", type=Path, default=None, metavar="SOURCE",
                        help="start each UAV's network from SOURCE instead of at random: a run's latest checkpoint "
                        "(a swarm distill or swarm train run of the same scenario's UAVs), a snapshot folder or a "
@@ -445,7 +449,7 @@ def _distill(args: argparse.Namespace) -> int:
                            augment_pad=args.augment_pad, close_in_deg=args.close_in_deg,
                            turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps,
                            give_way_m=args.give_way, encounters=args.encounters,
-                           flight_levels=args.flight_levels, noise=args.noise,
+                           flight_levels=args.flight_levels, noise=args.noise, share_frames=args.share_frames,
                            init_from="" if args.init_from is None else str(args.init_from))
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0

@@ -159,11 +159,36 @@ def test_noise_flies_a_random_slide_in_place_of_the_teachers_move_and_without_it
     rates = {}
     for noise in ("0", "1"):
         run = tmp_path / f"flown-{noise}"
+        shared = ["--share-frames"] if noise == "1" else []  # one UAV: its own frames are all there are
         assert main(["distill", "--scenario", "tiny-wall", "--out", str(run), "--iterations", "1", "--episodes", "4",
-                     "--beta", "1", "--noise", noise, "--updates", "2", "--max-steps", "40"]) == 0
+                     "--beta", "1", "--noise", noise, "--updates", "2", "--max-steps", "40", *shared]) == 0
         rates[noise] = json.loads(capsys.readouterr().out.splitlines()[-1])["success_rate"]
-        assert tomllib.loads((run / "distill.toml").read_text())["noise"] == float(noise)
+        saved = tomllib.loads((run / "distill.toml").read_text())
+        assert saved["noise"] == float(noise) and saved["share_frames"] == bool(shared)
     assert rates == {"0": 1.0, "1": 0.0}
+
+
+def test_shared_frames_teach_each_uav_from_every_uavs_frames_and_its_own_stay_the_default(tmp_path):
+    from training.distill import Distiller, PooledFrames
+
+    pooled = PooledFrames([np.arange(6).reshape(3, 2), np.arange(6, 10).reshape(2, 2)])
+    assert len(pooled) == 5
+    assert pooled[np.array([4, 0, 3, 2, 4])].tolist() == [[8, 9], [0, 1], [6, 7], [4, 5], [8, 9]]
+    frame = np.zeros((84, 84, 3), dtype=np.uint8)
+    for share in (False, True):
+        distiller = Distiller(DistillConfig(scenario="s1", share_frames=share, max_steps=20), tmp_path / f"{share}")
+        for uav in range(3):
+            for k in range(uav + 2):  # 2, 3 and 4 frames, each UAV's labelled with its own move
+                distiller._store(uav, frame + k, 1 << uav)
+        frames, labels = distiller._taught_from(1)
+        assert len(frames) == len(labels) == (9 if share else 3)
+        assert sorted(set(labels.tolist())) == ([1, 2, 4] if share else [2])
+        rows = np.arange(len(labels))
+        assert np.array_equal(frames[rows], np.concatenate([distiller.frames[u][:u + 2] for u in range(3)])
+                              if share else distiller.frames[1][:3])
+        distiller.env.close()
+    with pytest.raises(ValueError, match="share_frames = 1 is not true or false"):
+        DistillConfig(share_frames=1)
 
 
 def test_the_augmentation_chosen_is_the_runs_own(tmp_path, capsys):
