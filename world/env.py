@@ -23,7 +23,7 @@ from world.motion import (
     resolve_moves,
     segment_point_distance_xy,
 )
-from world.pools import START_CLEARANCE_M, parse_city_seeds, sample_starts
+from world.pools import CITY_REDRAWS, START_CLEARANCE_M, NoStartError, parse_city_seeds, sample_starts
 from world.scene import Scene
 from world.target import MovingTarget
 
@@ -96,13 +96,23 @@ class UavCityEnv(ParallelEnv):
         if self._pool is not None:
             self._use_city(self._pool.draw(self._rng))
         if self.config.start_region:
-            self.positions = sample_starts(
-                self.city.start_region or self.config.start_region,
-                [float(s[2]) for s in self.config.starts],
-                self.config.start_separation_m,
-                self._clear_of_buildings,
-                self._rng,
-            )
+            for redraw in range(CITY_REDRAWS + 1):
+                try:
+                    self.positions = sample_starts(
+                        self.city.start_region or self.config.start_region,
+                        [float(s[2]) for s in self.config.starts],
+                        self.config.start_separation_m,
+                        self._clear_of_buildings,
+                        self._rng,
+                    )
+                    break
+                except NoStartError:
+                    # A pool's city with no start from which the world's moves reach the target (a real district
+                    # whose open cells do, while the moves' lattice does not): the episode draws another city.
+                    # Only such episodes change; every other one is drawn as before.
+                    if self._pool is None or self._pool.size == 1 or redraw == CITY_REDRAWS:
+                        raise
+                    self._use_city(self._pool.draw(self._rng))
         else:
             jitter = self._rng.uniform(-1.0, 1.0, size=(self.config.n_uavs, 2)) * self.config.start_jitter_m
             self.positions = np.array(self.config.starts, dtype=np.float64)

@@ -36,6 +36,12 @@ MAX_CITY_SEED = 2**31 - 1
 START_CLEARANCE_M = 0.5
 """Gap kept between a drawn start's sphere and the nearest building, beyond the UAV's radius."""
 START_TRIES = 2000
+CITY_REDRAWS = 8
+"""How many more cities of its pool an episode draws where no start can be placed in the one drawn."""
+
+
+class NoStartError(ValueError):
+    """No start could be drawn in a city's start region (``sample_starts``)."""
 """Draws per UAV before a start region is declared too crowded."""
 
 
@@ -138,7 +144,7 @@ def sample_starts(
             starts[i] = point
             break
         else:
-            raise ValueError(
+            raise NoStartError(
                 f"no start for UAV {i} in start_region={tuple(region)} after {START_TRIES} draws: the region is "
                 f"too crowded for start_separation_m={separation_m} or covered by buildings"
             )
@@ -149,11 +155,13 @@ __all__ = [
     "FRESH_FIRST_SEED",
     "HELD_OUT",
     "HELD_OUT_CITY_SEEDS",
+    "CITY_REDRAWS",
     "START_CLEARANCE_M",
     "TRAINING_FIRST_SEED",
     "VALIDATION",
     "VALIDATION_CITY_SEEDS",
     "CityPool",
+    "NoStartError",
     "is_training_pool",
     "parse_city_seeds",
     "sample_starts",

@@ -9,7 +9,7 @@ import pytest
 
 from world import list_scenarios, load_scenario, make_env
 from world.motion import first_static_contact
-from world.pools import HELD_OUT, is_training_pool, parse_city_seeds, sample_starts
+from world.pools import HELD_OUT, NoStartError, is_training_pool, parse_city_seeds, sample_starts
 
 
 def test_a_pool_spec_parses_ranges_lists_and_fresh():
@@ -116,6 +116,26 @@ def test_a_region_inside_buildings_is_refused_rather_than_looped_forever():
         sample_starts((10.0, 10.0, 20.0, 20.0), [10.0], 2.0, lambda p: False, rng)
     with pytest.raises(ValueError, match="no start for UAV 1"):
         sample_starts((10.0, 10.0, 11.0, 11.0), [10.0, 10.0], 5.0, lambda p: True, rng)
+
+
+def test_an_episode_whose_city_has_no_start_draws_another_city_of_its_pool():
+    # Such a city is rare: mix-cam150's episode 1254 of run seed 0 first draws district 680120378, whose open
+    # cells reach the target while from no point of its take-off strip do the world's moves (its lattice). Here
+    # a city of s1-wide's pool is made to refuse every start the same way (the real check costs a minute).
+    env = make_env("s1-wide")
+    accept = env._clear_of_buildings
+    first = env._pool.draw(np.random.default_rng(3))
+    env._clear_of_buildings = lambda point: env.city_seed != first and accept(point)
+    env.reset(seed=3)
+    assert env.city_seed != first and env.city_seed in env._pool
+    assert all(accept(p) for p in env.positions)
+    env.close()
+    # A pool of one city has no other to draw: the error stays.
+    one = make_env("s1-wide", city_seeds=str(first))
+    one._clear_of_buildings = lambda point: False
+    with pytest.raises(NoStartError, match="no start for UAV 0"):
+        one.reset(seed=0)
+    one.close()
 
 
 def test_a_fixed_city_config_draws_nothing_more_than_before():
