@@ -36,13 +36,13 @@ MAX_CITY_SEED = 2**31 - 1
 START_CLEARANCE_M = 0.5
 """Gap kept between a drawn start's sphere and the nearest building, beyond the UAV's radius."""
 START_TRIES = 2000
+"""Draws per UAV before a start region is declared too crowded."""
 CITY_REDRAWS = 8
 """How many more cities of its pool an episode draws where no start can be placed in the one drawn."""
 
 
 class NoStartError(ValueError):
     """No start could be drawn in a city's start region (``sample_starts``)."""
-"""Draws per UAV before a start region is declared too crowded."""
 
 
 @dataclass(frozen=True)
