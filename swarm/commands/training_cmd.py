@@ -144,7 +144,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "C51-Duel network per UAV that sees only its camera. Each "
         "iteration flies episodes of the scenario, mixing the teacher's moves (probability beta**k) with the "
         "policies' own, labels every frame with the teacher's move, and trains each UAV's network on its own "
-        "frames (cross-entropy on the Q-values, each frame randomly shifted: --augment). The folder is a run folder: "
+        "frames, or on every UAV's with --share-frames (cross-entropy on the Q-values, each frame randomly shifted: "
+        "--augment). The folder is a run folder: "
         "swarm eval, swarm export, swarm generalization and swarm launch --mode fly take it; a snapshot is kept "
         "after each iteration.",
     )
