@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from swarm.fabric.actions import ACTION_NAMES, N_ACTIONS
+from swarm.fabric.actions import N_ACTIONS
 from training.checkpoint import atomic_write, load_learner, load_policy_network, save_learner
 from training.config import AUGMENTS, make_config
 from training.learner import Learner
@@ -49,6 +49,8 @@ from training.runtime import configure_torch
 from training.teacher import (
     LAYERED,
     LAYERED_NAMES,
+    LEFT,
+    RIGHT,
     TEACHERS,
     GiveWay,
     RouteTeacher,
@@ -65,7 +67,7 @@ from world.scene import CAMERA_AHEAD_M
 DISTILL_FILE = "distill.toml"
 FRAMES_DIR = "distill-frames"
 LOG_FILE = "distill.csv"
-SLIDES = (ACTION_NAMES.index("left"), ACTION_NAMES.index("right"))
+SLIDES = (LEFT, RIGHT)
 """The moves of ``noise``: north and south."""
 LOG_COLUMNS = ("iteration", "env_steps", "episodes", "beta", "success_rate", "teacher_agreement", "frames_per_uav",
                "loss", "seconds")
