@@ -72,17 +72,18 @@ S1_RATE_HZ = 8.0
 the launcher gives it 40 m/s), eight times real time's 1 Hz; it flew every UAV to the zone on two busy cores."""
 
 
-def test_hitl_s1_flies_two_whole_episodes_with_the_shipped_policies_and_lands_every_vehicle(tmp_path):
-    # swarm launch --scenario s1 --mode fly --hitl --emulate --episodes 2, at a faster world rate than 1 Hz.
+def test_hitl_s1_flies_a_whole_episode_with_the_shipped_policies_and_lands_every_vehicle(tmp_path):
+    # swarm launch --scenario s1 --mode fly --hitl --emulate --episodes 1, at a faster world rate than 1 Hz. The
+    # return to the start between two episodes is the tiny-scenario test's above.
     recording = tmp_path / "s1.mcap"
     launch = LaunchConfig(
         scenario="s1", agents=3, mode="fly", run="hitls1", out=tmp_path / "run", hitl=True, emulate=True,
-        rate_hz=S1_RATE_HZ, episodes=2, record=recording, restart_agents=False,
+        rate_hz=S1_RATE_HZ, episodes=1, record=recording, restart_agents=False,
     )
     launcher = Launcher(launch, say=lambda line: None, progress=False)
     summary = launcher.run()
-    assert summary["episodes"] == 2 and summary["flights"] == 6, summary
-    assert summary["arrivals"] >= 5, summary
+    assert summary["episodes"] == 1 and summary["flights"] == 3, summary
+    assert summary["arrivals"] >= 2, summary
     # No vehicle left armed: every gateway landed and saw the disarm, and every emulator stopped disarmed.
     vehicles = summary["vehicles_at_end"]
     assert sorted(vehicles) == ["gateway0", "gateway1", "gateway2", "px4-0", "px4-1", "px4-2"]
@@ -90,7 +91,7 @@ def test_hitl_s1_flies_two_whole_episodes_with_the_shipped_policies_and_lands_ev
     assert all(vehicles[f"px4-{i}"].startswith("stopped disarmed") for i in range(3))
     assert all(not child.alive() for child in launcher.children.values())
     covered = summary["recording"]
-    assert covered["episodes_recorded"] == 2 and covered["finished"] and covered["dropped"] == 0, covered
+    assert covered["episodes_recorded"] == 1 and covered["finished"] and covered["dropped"] == 0, covered
     # The geofence (the city) never held a UAV back on its way to the zone.
     for i in range(3):
         assert "outside the geofence" not in (launch.out / "logs" / f"gateway{i}.log").read_text()

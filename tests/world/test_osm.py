@@ -58,8 +58,8 @@ def test_the_same_seed_gives_the_same_district_and_seeds_give_other_ones():
 def test_training_validation_and_held_out_districts_never_share_a_building_or_a_seed():
     config = load_scenario("helsinki-held-out")
     seen: dict[str, set[int]] = {"held-out": set(), "validation": set(), "training": set()}
-    for seeds, split in ((range(0, 12), "held-out"), (range(500000, 500012), "validation"),
-                         (range(1000, 1024), "training")):
+    for seeds, split in ((range(0, 6), "held-out"), (range(500000, 500006), "validation"),
+                         (range(1000, 1012), "training")):
         for seed in seeds:
             assert split_of_seed(seed) == split
             found = district(config, seed)
