@@ -45,6 +45,7 @@ from training.learner import Learner
 from training.levels import UP, check_flight_levels, climb_steps, level_action
 from training.metrics import EpisodeTally, Window
 from training.networks import PACKED_FRAME_BYTES, pack_frames
+from training.replay import Lz4Frames
 from training.runtime import configure_torch
 from training.teacher import (
     LAYERED,
@@ -202,9 +203,10 @@ class Distiller:
                                         augment_pad=config.augment_pad)
         self.learners = [Learner(self.train_config, config.seed + i) for i in range(len(self.agents))]
         self.optimizers = [torch.optim.Adam(ln.online.parameters(), lr=config.learning_rate) for ln in self.learners]
-        self.frames = [np.empty((0, PACKED_FRAME_BYTES), dtype=np.uint8) for _ in self.agents]
-        """Each UAV's stored frames (packed), a ring of ``max_frames`` grown as needed."""
-        self.labels = [np.empty(0, dtype=np.uint8) for _ in self.agents]
+        self.frames = [self._new_store() for _ in self.agents]
+        """Each UAV's stored frames (packed), a ring of ``max_frames`` slots, each frame LZ4-compressed (about a
+        twelfth of its 21 KB): an empty slot costs a pointer, so the ring is not grown."""
+        self.labels = [np.zeros(config.max_frames, dtype=np.uint8) for _ in self.agents]
         """Each UAV's labels: bit ``m`` set where move ``m`` starts a shortest route."""
         self.count = [0] * len(self.agents)
         self.next = [0] * len(self.agents)
@@ -247,22 +249,26 @@ class Distiller:
         self._load_frames(run_dir, state)
         return self
 
+    def _new_store(self) -> Lz4Frames:
+        return Lz4Frames(self.config.max_frames, (PACKED_FRAME_BYTES,))
+
     def _load_frames(self, run_dir: Path, state: dict[str, Any]) -> None:
         """Each UAV's stored frames and labels, as a distillation's saved ``state`` lists them in ``run_dir``."""
         size = self.config.max_frames
         for uav, (segments, end) in enumerate(zip(state["segments"], state["serial"], strict=True)):
-            capacity = min(size, max(1024, end))
-            self.frames[uav] = np.empty((capacity, PACKED_FRAME_BYTES), dtype=np.uint8)
-            self.labels[uav] = np.empty(capacity, dtype=np.uint8)
+            store, self.labels[uav] = self._new_store(), np.zeros(size, dtype=np.uint8)
+            self.frames[uav] = store
             covered = end
             segments = [seg for seg in segments if seg[1] > end - size]  # older ones the ring has overwritten
             for first, last, frames_name, labels_name in reversed(segments):
-                frames, labels = np.load(run_dir / frames_name), np.load(run_dir / labels_name)
+                frames, labels = np.load(run_dir / frames_name, mmap_mode="r"), np.load(run_dir / labels_name)
                 if len(frames) != last - first or len(labels) != last - first or last != covered:
                     raise ValueError(f"{run_dir / frames_name} does not hold frames {first}..{covered}")
                 keep = slice(max(first, end - size) - first, None)  # older frames are overwritten in the ring
                 slots = np.arange(first, last)[keep] % size
-                self.frames[uav][slots], self.labels[uav][slots] = frames[keep], labels[keep]
+                for slot, frame in zip(slots.tolist(), frames[keep], strict=True):
+                    store.put(slot, frame)
+                self.labels[uav][slots] = labels[keep]
                 covered = first
             if covered > max(0, end - size):
                 raise ValueError(f"{run_dir / FRAMES_DIR} lacks UAV {uav}'s frames {max(0, end - size)}..{covered}")
@@ -424,14 +430,7 @@ class Distiller:
         """Keep a frame with its label (a bit mask of the teacher's moves, and ``GIVE_WAY_FLAG`` where the
         teacher gave way)."""
         slot = self.next[uav]
-        if slot >= len(self.frames[uav]):  # grow by doubling up to max_frames
-            size = min(self.config.max_frames, max(1024, 2 * len(self.frames[uav])))
-            grown = np.empty((size, PACKED_FRAME_BYTES), dtype=np.uint8)
-            grown[: len(self.frames[uav])] = self.frames[uav]
-            labels = np.empty(size, dtype=np.uint8)
-            labels[: len(self.labels[uav])] = self.labels[uav]
-            self.frames[uav], self.labels[uav] = grown, labels
-        self.frames[uav][slot] = pack_frames(frame)
+        self.frames[uav].put(slot, pack_frames(frame))
         self.labels[uav][slot] = int(label)
         self.count[uav] = max(self.count[uav], slot + 1)
         self.next[uav] = (slot + 1) % self.config.max_frames
@@ -470,9 +469,8 @@ class Distiller:
         own; or with ``share_frames`` every UAV's, one after the other (the frames gathered row by row, never
         copied whole)."""
         if not self.config.share_frames:
-            n = self.count[uav]
-            return self.frames[uav][:n], self.labels[uav][:n]
-        return (PooledFrames([f[:c] for f, c in zip(self.frames, self.count, strict=True)]),
+            return PooledFrames([self.frames[uav]], [self.count[uav]]), self.labels[uav][: self.count[uav]]
+        return (PooledFrames(self.frames, self.count),
                 np.concatenate([lab[:c] for lab, c in zip(self.labels, self.count, strict=True)]))
 
     # --- run folder ------------------------------------------------------------------------------------
@@ -544,23 +542,32 @@ GIVE_WAY_SHARE = 1 / 16
 
 
 class PooledFrames:
-    """Several UAVs' stored frames as one array to index with rows, the first UAV's rows first."""
+    """Several UAVs' stored frames as one array to index with rows, the first UAV's rows first: rows
+    ``0 .. counts[0] - 1`` are the first store's slots, the next ``counts[1]`` the second's, and so on."""
 
-    def __init__(self, parts: list[np.ndarray]) -> None:
+    def __init__(self, parts: list[Any], counts: list[int]) -> None:
         self.parts = parts
-        self.starts = np.cumsum([0] + [len(p) for p in parts])
+        self.starts = np.cumsum([0, *counts])
 
     def __len__(self) -> int:
         return int(self.starts[-1])
 
     def __getitem__(self, rows: np.ndarray) -> np.ndarray:
         rows = np.asarray(rows)
+        if rows.size and (rows.min() < 0 or rows.max() >= len(self)):
+            raise IndexError(f"rows outside 0..{len(self) - 1}")
         owner = np.searchsorted(self.starts, rows, side="right") - 1
-        out = np.empty((len(rows), *self.parts[0].shape[1:]), dtype=self.parts[0].dtype)
+        gathered = []
         for k, part in enumerate(self.parts):
-            mine = owner == k
-            if mine.any():
-                out[mine] = part[rows[mine] - self.starts[k]]
+            mine = np.flatnonzero(owner == k)
+            if len(mine):
+                gathered.append((mine, np.asarray(part[rows[mine] - self.starts[k]])))
+        if not gathered:
+            raise IndexError("no rows to gather")
+        first = gathered[0][1]
+        out = np.empty((len(rows), *first.shape[1:]), dtype=first.dtype)
+        for mine, frames in gathered:
+            out[mine] = frames
         return out
 
 

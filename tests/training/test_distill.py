@@ -171,7 +171,7 @@ def test_noise_flies_a_random_slide_in_place_of_the_teachers_move_and_without_it
 def test_shared_frames_teach_each_uav_from_every_uavs_frames_and_its_own_stay_the_default(tmp_path):
     from training.distill import Distiller, PooledFrames
 
-    pooled = PooledFrames([np.arange(6).reshape(3, 2), np.arange(6, 10).reshape(2, 2)])
+    pooled = PooledFrames([np.arange(6).reshape(3, 2), np.arange(6, 10).reshape(2, 2)], [3, 2])
     assert len(pooled) == 5
     assert pooled[np.array([4, 0, 3, 2, 4])].tolist() == [[8, 9], [0, 1], [6, 7], [4, 5], [8, 9]]
     frame = np.zeros((84, 84, 3), dtype=np.uint8)
@@ -184,11 +184,34 @@ def test_shared_frames_teach_each_uav_from_every_uavs_frames_and_its_own_stay_th
         assert len(frames) == len(labels) == (9 if share else 3)
         assert sorted(set(labels.tolist())) == ([1, 2, 4] if share else [2])
         rows = np.arange(len(labels))
-        assert np.array_equal(frames[rows], np.concatenate([distiller.frames[u][:u + 2] for u in range(3)])
-                              if share else distiller.frames[1][:3])
+        assert np.array_equal(frames[rows], np.concatenate([distiller.frames[u][np.arange(u + 2)] for u in range(3)])
+                              if share else distiller.frames[1][np.arange(3)])
         distiller.env.close()
     with pytest.raises(ValueError, match="share_frames = 1 is not true or false"):
         DistillConfig(share_frames=1)
+
+
+def test_stored_frames_are_kept_compressed_and_read_back_byte_for_byte(tmp_path):
+    from training.distill import Distiller
+    from training.networks import PACKED_FRAME_BYTES, pack_frames
+
+    distiller = Distiller(DistillConfig(scenario="tiny-wall", max_steps=20, max_frames=8), tmp_path / "run")
+    try:
+        seen = [distiller.env.reset(seed=k)[0]["uav_0"] for k in range(10)]  # a wall of another seed each
+        for k, frame in enumerate(seen):
+            distiller._store(0, frame, 1 << (k % 7))
+    finally:
+        distiller.env.close()
+    store = distiller.frames[0]
+    assert distiller.count[0] == 8 and distiller.serial[0] == 10  # the ring of 8 overwrote the first two
+    assert store.nbytes < 8 * PACKED_FRAME_BYTES // 4
+    kept = [8, 9, *range(2, 8)]  # slot s holds the last frame k with k % 8 == s
+    expected = np.stack([pack_frames(seen[k]) for k in kept])
+    frames, labels = distiller._taught_from(0)
+    assert np.array_equal(frames[np.arange(8)], expected) and np.array_equal(store[np.arange(8)], expected)
+    assert labels.tolist() == [1 << (k % 7) for k in kept]
+    with pytest.raises(IndexError):
+        frames[np.array([8])]  # beyond what is stored
 
 
 def test_the_augmentation_chosen_is_the_runs_own(tmp_path, capsys):
