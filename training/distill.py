@@ -204,8 +204,8 @@ class Distiller:
         self.learners = [Learner(self.train_config, config.seed + i) for i in range(len(self.agents))]
         self.optimizers = [torch.optim.Adam(ln.online.parameters(), lr=config.learning_rate) for ln in self.learners]
         self.frames = [self._new_store() for _ in self.agents]
-        """Each UAV's stored frames (packed), a ring of ``max_frames`` slots, each frame LZ4-compressed (about a
-        twelfth of its 21 KB): an empty slot costs a pointer, so the ring is not grown."""
+        """Each UAV's stored frames (packed), a ring of ``max_frames`` slots, each frame LZ4-compressed (about 1 KB of
+        its 21 KB on the cities' frames): an empty slot costs a pointer, so the ring is not grown."""
         self.labels = [np.zeros(config.max_frames, dtype=np.uint8) for _ in self.agents]
         """Each UAV's labels: bit ``m`` set where move ``m`` starts a shortest route."""
         self.count = [0] * len(self.agents)
