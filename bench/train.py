@@ -13,7 +13,10 @@ soon), over ``--steps`` world steps once learning has started:
 ``--update-priority`` and ``--update-stagger`` set the pipelined and distributed learners' ``update_priority`` and
 ``update_stagger`` (the serial arm keeps the defaults: it is the baseline). Several priorities
 (``--update-priority normal,low``) give a pipelined and a distributed arm each, ``<kind>_<priority>``, all
-run in every repeat, so that the priorities are compared within the same repeats.
+run in every repeat, so that the priorities are compared within the same repeats. ``--render-workers 0,1``
+gives a distributed arm per count of the world's render workers (``swarm launch --render-workers``), named
+``distributed_rw<K>`` (after the priority where there are several), and ``--world-restarts N`` sets the
+launch's world restarts (0: a training world with early release).
 
 The arms run in the order serial, pipelined, distributed in even repeats and the reverse in odd ones
 (``bench.cpu.arm_order``), so that none always goes first. Reported: the median steps/s of each; the median
@@ -62,6 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "named <kind>_<priority>, all in every repeat")
     parser.add_argument("--update-stagger", action="store_true",
                         help="the pipelined and distributed learners update at staggered steps (update_stagger)")
+    parser.add_argument("--render-workers", type=_counts, default=(0,), metavar="K[,K...]",
+                        help="render workers of the distributed launch's world (swarm launch --render-workers; "
+                        "default 0); several, comma-separated: a distributed arm each, named distributed_rw<K>")
+    parser.add_argument("--world-restarts", type=int, default=None, metavar="N",
+                        help="the distributed launch's --world-restarts (default: the launcher's; 0 lets the "
+                        "training world release frames early)")
     parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
                         help=f"repeats, arms alternated; medians are reported (default {MIN_REPEATS})")
     parser.add_argument("--seed", type=int, default=0)
@@ -76,22 +85,42 @@ def _priorities(text: str) -> tuple[str, ...]:
     return names
 
 
-def arms_of(priorities: tuple[str, ...]) -> dict[str, tuple[str, str | None]]:
-    """Each arm's name and (kind, update priority): serial, then a pipelined and a distributed arm per priority
-    (named ``pipelined`` and ``distributed`` where there is one priority, ``<kind>_<priority>`` otherwise)."""
-    arms: dict[str, tuple[str, str | None]] = {"serial": ("serial", None)}
+def _counts(text: str) -> tuple[int, ...]:
+    try:
+        counts = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        counts = ()
+    if not counts or any(not 0 <= count <= 16 for count in counts) or len(set(counts)) != len(counts):
+        raise argparse.ArgumentTypeError(f"{text!r}: give one or more counts in 0..16, comma-separated, each once")
+    return counts
+
+
+Arm = tuple[str, "str | None", int]
+
+
+def arms_of(priorities: tuple[str, ...], render_workers: tuple[int, ...] = (0,)) -> dict[str, Arm]:
+    """Each arm's name and (kind, update priority, render workers): serial, then a pipelined arm per priority and
+    a distributed arm per priority and count of render workers (``pipelined`` and ``distributed`` where there is
+    one of each, ``<kind>_<priority>`` where there are several priorities, ``_rw<K>`` after it where there are
+    several counts)."""
+    arms: dict[str, Arm] = {"serial": ("serial", None, 0)}
     for priority in priorities:
-        for kind in KINDS:
-            arms[kind if len(priorities) == 1 else f"{kind}_{priority}"] = (kind, priority)
+        base = {kind: kind if len(priorities) == 1 else f"{kind}_{priority}" for kind in KINDS}
+        arms[base["pipelined"]] = ("pipelined", priority, 0)
+        for workers in render_workers:
+            name = base["distributed"] if len(render_workers) == 1 else f"{base['distributed']}_rw{workers}"
+            arms[name] = ("distributed", priority, workers)
     return arms
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.steps < 100 or args.repeats < 1 or args.learning_starts < 0 or args.update_lag < 1:
         raise ValueError("--steps must be >= 100, --repeats >= 1, --learning-starts >= 0 and --update-lag >= 1")
+    if args.world_restarts is not None and args.world_restarts < 0:
+        raise ValueError("--world-restarts must be >= 0")
     if note := repeats_note(args.repeats):
         print(note, file=sys.stderr, flush=True)
-    arms = arms_of(args.update_priority)
+    arms = arms_of(args.update_priority, args.render_workers)
     names = tuple(arms)
     rates: dict[str, list[float]] = {arm: [] for arm in names}
     busy: dict[str, list[list[float] | None]] = {arm: [] for arm in names}
@@ -99,9 +128,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for repeat in range(args.repeats):
             folder = Path(tmp) / f"repeat{repeat}"
             for arm in arm_order(names, repeat):
-                kind, priority = arms[arm]
+                kind, priority, workers = arms[arm]
                 if kind == "distributed":
-                    rate, cores = _distributed(args, priority, folder / arm)
+                    rate, cores = _distributed(args, priority, folder / arm, workers)
                 else:
                     rate, cores = _in_process(args, priority, folder / arm)
                 rates[arm].append(rate)
@@ -124,6 +153,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "update_lag": args.update_lag,
         "update_priority": args.update_priority[0] if len(args.update_priority) == 1 else list(args.update_priority),
         "update_stagger": args.update_stagger,
+        "render_workers": args.render_workers[0] if len(args.render_workers) == 1 else list(args.render_workers),
+        "world_restarts": args.world_restarts,
         "repeats": args.repeats,
         "goal_pipelined_ratio": 1.5,
         "goal_distributed_ratio": 1.6,
@@ -161,7 +192,8 @@ def _in_process(args: argparse.Namespace, priority: str | None, run_dir: Path) -
         trainer.close()
 
 
-def _distributed(args: argparse.Namespace, priority: str, out: Path) -> tuple[float, list[float] | None]:
+def _distributed(args: argparse.Namespace, priority: str, out: Path,
+                 render_workers: int = 0) -> tuple[float, list[float] | None]:
     """Steps/s of the launch after learning began (from the world's statuses), and the cores' busy fractions
     between the first and the last of those statuses."""
     from bench.session import follow, steps_per_s
@@ -171,7 +203,8 @@ def _distributed(args: argparse.Namespace, priority: str, out: Path) -> tuple[fl
     steps = args.learning_starts + args.steps
     cfg = LaunchConfig(scenario=args.scenario, agents=load_scenario(args.scenario).n_uavs, mode="train", steps=steps,
                        seed=args.seed, run="bench-train", out=out, restart_agents=False,
-                       train_overrides=_overrides(args, priority))
+                       render_workers=render_workers, train_overrides=_overrides(args, priority),
+                       **({} if args.world_restarts is None else {"world_restarts": args.world_restarts}))
     meter = WindowMeter()
     _, samples = follow(Launcher(cfg, say=lambda line: None, progress=False), out, meter,
                         min_steps=max(1, args.learning_starts), poll_s=0.01)

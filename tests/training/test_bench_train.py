@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from swarm.cli import main
 
 
@@ -24,3 +26,20 @@ def test_bench_train_refuses_bad_settings(capsys):
     assert main(["bench", "train", "--update-lag", "0"]) == 2
     err = capsys.readouterr().err
     assert "--update-lag >= 1" in err and err.count("\n") == 1
+
+
+def test_bench_train_names_an_arm_per_priority_and_render_workers(capsys):
+    from bench.train import arms_of
+
+    assert arms_of(("normal",), (0,)) == {"serial": ("serial", None, 0), "pipelined": ("pipelined", "normal", 0),
+                                          "distributed": ("distributed", "normal", 0)}
+    arms = arms_of(("normal", "idle"), (0, 1))
+    assert list(arms) == ["serial", "pipelined_normal", "distributed_normal_rw0", "distributed_normal_rw1",
+                          "pipelined_idle", "distributed_idle_rw0", "distributed_idle_rw1"]
+    assert arms["distributed_idle_rw1"] == ("distributed", "idle", 1)
+    for bad in ("1,1", "17", "x"):
+        with pytest.raises(SystemExit) as stop:
+            main(["bench", "train", "--render-workers", bad])
+        assert stop.value.code == 2 and "counts in 0..16" in capsys.readouterr().err
+    assert main(["bench", "train", "--world-restarts", "-1"]) == 2
+    assert "--world-restarts must be >= 0" in capsys.readouterr().err
