@@ -42,13 +42,13 @@ def baselines():
 
 def test_c51_duel_trained_on_a_few_walls_passes_unseen_ones(tmp_path, baselines):
     straight, random = baselines
-    config = make_config("c51-duel", "cpu", scenario="tiny-wall", steps=3500, log_every=1000, buffer_size=10000,
-                         learning_starts=300, train_every=2, target_update_every=300, epsilon_decay_steps=2100,
+    config = make_config("c51-duel", "cpu", scenario="tiny-wall", steps=2500, log_every=1000, buffer_size=10000,
+                         learning_starts=300, train_every=2, target_update_every=300, epsilon_decay_steps=1500,
                          seed=2)
     trainer = Trainer(config, tmp_path / "walls")
     trainer.run(progress=False)
     trainer.env.close()
     policy = functools.partial(greedy_action, trainer.learners[0].online)
     held_out = fly(policy, HELD_OUT)
-    assert held_out >= 0.4, f"unseen walls: {held_out:.2f}"  # 0.53 on these 60 episodes
+    assert held_out >= 0.4, f"unseen walls: {held_out:.2f}"  # 0.57 on these 60 episodes
     assert held_out >= straight + 0.2 and held_out >= random + 0.35

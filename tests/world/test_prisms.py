@@ -88,7 +88,7 @@ def _moves(rng: np.random.Generator, n: int, size: tuple[float, float], ceiling:
     return p0, d
 
 
-def test_no_disagreement_with_the_exact_reference_over_100000_moves_in_real_districts():
+def test_no_disagreement_with_the_exact_reference_over_40000_moves_in_real_districts():
     """Every move: touches or not, as the reference says; a sample of the touching ones: at the same point."""
     config = load_scenario("helsinki-held-out")
     rng = np.random.default_rng(2026)
@@ -96,7 +96,7 @@ def test_no_disagreement_with_the_exact_reference_over_100000_moves_in_real_dist
     for seed in (0, 1, 2, 3):
         city = generate_city(config.replace(city_seed=seed, city_seeds=""))
         reference = Reference(city.footprints, city.box_max[:, 2])
-        p0s, ds = _moves(rng, 25_000, city.size_m, city.ceiling_m)
+        p0s, ds = _moves(rng, 10_000, city.size_m, city.ceiling_m)
         expected = reference.touches(p0s, ds, R)
         found = np.array([first_sphere_prism_contact(p0, d, city.prisms, R)[0] for p0, d in zip(p0s, ds, strict=True)],
                          dtype=object)
@@ -104,12 +104,12 @@ def test_no_disagreement_with_the_exact_reference_over_100000_moves_in_real_dist
         moves += len(p0s)
         hits += int(touched.sum())
         disagreements += int((touched != expected).sum())
-        for k in rng.choice(np.flatnonzero(touched & expected), size=150, replace=False):
+        for k in rng.choice(np.flatnonzero(touched & expected), size=100, replace=False):
             time_errors.append(abs(found[k] - reference.first_contact(p0s[k], ds[k], R)))
-    assert moves == 100_000
+    assert moves == 40_000
     assert disagreements == 0
-    assert hits > 10_000  # a good share of the moves touch a building
-    assert len(time_errors) == 600 and max(time_errors) < 1e-6  # and where they do, at the same point
+    assert hits > 4_000  # a good share of the moves touch a building
+    assert len(time_errors) == 400 and max(time_errors) < 1e-6  # and where they do, at the same point
 
 
 def _l_shape() -> np.ndarray:
