@@ -439,9 +439,9 @@ class Launcher:
             args += ["--render-workers", str(cfg.render_workers)]
         if cfg.rate_hz is not None:
             args += ["--rate", str(cfg.rate_hz)]
-        # A training world that may be restarted resumes at the last step its checkpoint holds: a frame released
-        # early, before its step was complete (and so written), would reach its agent twice, from both worlds.
-        if not cfg.early_release or (cfg.mode == "train" and cfg.world_restarts and not cfg.hitl):
+        # A training world restarted from its checkpoint takes the action behind each early frame from it (written
+        # before the frame went out), so early release and restarts go together.
+        if not cfg.early_release:
             args.append("--no-early-release")
         if cfg.trace is not None:
             args += ["--trace", str(cfg.trace)]

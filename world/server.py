@@ -21,11 +21,14 @@ same sequence as the in-process trainer, so the same seeds give the same run.
 
 A world that comes back: with ``state`` the world keeps its checkpoint in one small file (`WorldJournal`), the
 counters at the start of the current episode and every step's applied actions since, one line per step written
-before that step's frames go out. Restarted with ``resume='step'`` (training), it resets the episode from its
+before that step's frames go out, and with early release one line per early frame (its UAV's action) before it
+goes out. Restarted with ``resume='step'`` (training), it resets the episode from its
 seed, replays the journal to the step where it died (the same city, starts, target and random state: the env is
 deterministic given its reset seed and actions) and sends every UAV of that step its frame again, flagged
 ``resent``; an agent that already acted on it sends the same action again and stores nothing, one that never got
-it stores it as the step that follows its last. With ``resume='episode'`` (fly) it starts the next episode. Either
+it stores it as the step that follows its last. A UAV whose early frame of the next step may be out
+(the journal holds its action) gets that frame again instead, and its action is taken from the journal.
+With ``resume='episode'`` (fly) it starts the next episode. Either
 way it says so on its events key (``world_restart``), which a recording keeps.
 """
 
@@ -180,6 +183,12 @@ class WorldJournal:
         self._file.write(json.dumps({"kind": "step", "episode": episode, "step": step, "actions": actions,
                                      "missed": missed}) + "\n")
 
+    def early(self, episode: int, step: int, agent: str, action: int) -> None:
+        """UAV ``agent``'s action of a step not yet complete, written before its early frame of the next step goes
+        out: a world restarted before the step was complete takes that action again, without asking for it."""
+        self._file.write(json.dumps({"kind": "early", "episode": episode, "step": step, "agent": agent,
+                                     "action": action}) + "\n")
+
     def end(self, episode: int, success: bool) -> None:
         self._file.write(json.dumps({"kind": "end", "episode": episode, "success": success}) + "\n")
 
@@ -212,6 +221,20 @@ class WorldJournal:
                 raise ValueError(f"cannot resume the world: {path} skips from step {k - 1} to {record['step']}")
         ends = [r for r in mine if r.get("kind") == "end"]
         return start, steps, ends[0] if ends else None
+
+    @staticmethod
+    def released(path: Path) -> list[dict[str, Any]]:
+        """The ``early`` records of the step after the last whole one (the actions whose early frames may be out),
+        in the order they were written; those of whole steps are part of their step's line."""
+        start, steps, _ = WorldJournal.read(path)
+        records = []
+        for line in Path(path).read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except ValueError:
+                break
+        return [r for r in records[1:] if r.get("kind") == "early" and r.get("episode") == start["episode"]
+                and r.get("step") == len(steps)]
 
 
 @dataclass
@@ -681,7 +704,9 @@ class WorldServer:
                                     "city_seed": int(env.city_seed)})
             return self._done()
 
-        resumed = self._resume(publish_obs, publish_json, index, episode_rewards, outcomes) if cfg.resume else None
+        release = self._early_release()
+        resumed = (self._resume(publish_obs, publish_json, index, episode_rewards, outcomes, release)
+                   if cfg.resume else None)
         if resumed is None:
             begin(0, first=True)
         elif resumed == "episode_over":
@@ -697,7 +722,6 @@ class WorldServer:
         run_start = rate_start
         period = 1.0 / cfg.rate_hz if cfg.rate_hz else None
         next_tick = time.monotonic()
-        release = self._early_release()
         while not self._stop.is_set():
             live = [index[a] for a in env.agents]
             self._republish_rejoined(publish_obs, live)
@@ -789,12 +813,17 @@ class WorldServer:
         stats.dropped = base["dropped"] + sum(intake.counts.dropped for intake in intakes)
         stats.actions_received = base["actions_received"] + sum(intake.counts.received for intake in intakes)
 
-    def _resume(self, publish_obs, publish_json, index, episode_rewards, outcomes) -> str:
+    def _resume(self, publish_obs, publish_json, index, episode_rewards, outcomes, release=None) -> str:
         """Come back from the checkpoint: the counters, then (``resume='step'``) the episode replayed to the step
         where the last world died and that step's frames sent again. Returns 'step' (resumed there), 'episode_over'
-        (the replayed episode had ended, its end not yet counted) or 'next' (the next episode is to begin)."""
+        (the replayed episode had ended, its end not yet counted) or 'next' (the next episode is to begin).
+
+        With early release, a UAV whose action of that step the journal holds (its early frame of the next step
+        may be out) is not asked again: its action is taken from the journal, and its frame of the next step is
+        sent again instead, decided and rendered as before (the decision depends on its own action only)."""
         cfg, env, stats = self.config, self.env, self.stats
         start, steps, ended = WorldJournal.read(cfg.state)
+        early = WorldJournal.released(cfg.state) if ended is None and cfg.resume == "step" else []
         for name in CARRIED:
             setattr(stats, name, int(start.get(name, 0)))
         self._tallied = {name: int(start.get(name, 0)) for name in TALLIED}
@@ -831,17 +860,37 @@ class WorldServer:
                 if terms[agent] or truncs[agent]:
                     outcomes[agent] = infos[agent]["outcome"]
             frames = {agent: (rewards[agent], terms[agent], truncs[agent], actions[agent], None) for agent in acted}
-        self._journal.begin(env.episode, at_start, steps)  # the journal goes on as it was, this restart counted
+        self._journal.begin(env.episode, at_start, [*steps, *early])  # as it was, this restart counted
         stats.episode, stats.step = env.episode, env.step_count
         self.box.open((env.episode, env.step_count))
         self._republish.clear()  # every agent present now gets the frames below
         self.announce(f"world restart {stats.world_restarts}: resumed episode {env.episode} at step "
                       f"{env.step_count}")
         publish_json("events", {**where, "episode": env.episode, "step": env.step_count})
-        # The step's frames again, to every UAV that acted at it (those whose episode ended at it too).
+        # The step's frames again, to every UAV that acted at it (those whose episode ended at it too), but the
+        # next step's frame to a UAV that already had it early.
+        taken = {r["agent"]: int(r["action"]) for r in early if r["agent"] in env.agents}
+        if taken and release is None:
+            raise RuntimeError(f"cannot resume the world: {cfg.state} holds early frames, and this world releases "
+                               "none (run it with early release)")
+        key = (env.episode, env.step_count)
         for agent, (reward, term, trunc, applied, frame) in frames.items():
+            if agent in taken:
+                said = release.decide(key, agent, taken[agent])
+                if said is None:
+                    raise RuntimeError(f"cannot resume the world: {agent}'s early frame of step {key} is not "
+                                       "released again from the same state and action")
+                ended_now = said.terminated or said.truncated
+                picture = env.observe_ahead(agent, said.position, ended_now)
+                publish_obs(index[agent], env.episode, env.step_count + 1, said.reward, said.terminated,
+                            said.truncated, picture, taken[agent], resent=True, run_step=stats.total_steps + 1)
+                self.box.offer(index[agent], *key, taken[agent])
+                continue
             picture = frame if frame is not None else env.observe(agent)
             publish_obs(index[agent], env.episode, env.step_count, reward, term, trunc, picture, applied, resent=True)
+        if taken:
+            self.announce(f"after world restart {stats.world_restarts}: {len(taken)} early frame(s) of step "
+                          f"{env.step_count + 1} sent again, their actions taken from the checkpoint")
         self._publish_ground_truth(publish_json, list(frames) if steps else None)
         return "step" if env.agents else "episode_over"
 
@@ -850,8 +899,6 @@ class WorldServer:
         cfg = self.config
         if not cfg.early_release or cfg.rate_hz is not None or cfg.pose_source != "world":
             return None
-        if cfg.resume == "step":
-            return None  # resumed at a step: its checkpoint holds only whole steps (see swarm world serve --state)
         from world.release import EarlyRelease
 
         return EarlyRelease(self.env)
@@ -869,6 +916,8 @@ class WorldServer:
                 early = None  # not an action the env takes: the step itself says so
             if early is None:
                 continue
+            if self._journal is not None:  # a world restarted before the step is whole takes this action again
+                self._journal.early(key[0], key[1], agent, action)
             ended = early.terminated or early.truncated
             said = (i, key[0], key[1] + 1, early.reward, early.terminated, early.truncated)
             if self._workers is not None and self._workers.renderer(i):

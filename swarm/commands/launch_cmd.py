@@ -80,9 +80,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--early-release", action=argparse.BooleanOptionalAction, default=True,
                         help="lockstep: the world publishes a UAV's next frame as soon as its own action is in, "
                         "wherever no other UAV can reach its camera's view or contact distance within the step "
-                        "(the same frames and outcomes as --no-early-release, strict lockstep); default on, except in "
-                        "training with --world-restarts, where a restarted world resumes at the step its checkpoint "
-                        "holds and frames wait for their step")
+                        "(the same frames and outcomes as --no-early-release, strict lockstep); default on (a training "
+                        "world restarted from its checkpoint takes the actions of its early frames from it)")
     parser.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ", help="real-time world at HZ")
     parser.add_argument("--checkpoint-every", type=int, default=5000, help="agent checkpoints, in transitions")

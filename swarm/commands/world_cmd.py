@@ -109,9 +109,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--trace", type=Path, default=None, help="write every step's actions and rewards (JSON lines)")
     serve.add_argument("--state", type=Path, default=None, metavar="FILE",
                        help="keep the world's checkpoint there (JSON lines: the current episode's start and every "
-                       "step's actions since), for a restart with --resume; a world that may be resumed at the same "
-                       "step (--resume step, training) should run with --no-early-release: an early frame of a step "
-                       "its checkpoint does not hold yet would be sent twice")
+                       "step's actions since, and the action behind each early frame of a step not yet whole), for a "
+                       "restart with --resume")
     serve.add_argument("--resume", choices=("step", "episode"), default=None,
                        help="come back from --state after a world died: 'step' replays its episode to the step it "
                        "died at and sends that step's frames again (training), 'episode' starts the next episode "

@@ -116,11 +116,12 @@ def test_a_uav_within_reach_of_another_waits_and_one_far_from_all_goes_early():
         env.close()
 
 
-def _serve_close_run(tmp_path, early_release: bool, steps: int,
-                     render_workers: int = 0) -> tuple[dict, list[str], list[dict], object]:
-    """A one-hop world server on 127.0.0.1 (a thread of this process, with ``render_workers``) in the CLOSE world,
-    and one client per UAV that answers each frame with an action drawn from (uav, episode, step): what each UAV
-    saw, the world's trace, its events, its stats and the server."""
+def _serve_close_run(tmp_path, early_release: bool, steps: int, render_workers: int = 0, state=None,
+                     resume: str | None = None, name: str = "") -> tuple[dict, list[str], list[dict], object]:
+    """A one-hop world server on 127.0.0.1 (a thread of this process, with ``render_workers``, its checkpoint in
+    ``state``, resumed from it with ``resume``) in the CLOSE world, and one client per UAV that answers each frame
+    with an action drawn from (uav, episode, step): what each UAV saw, the world's trace, its events, its stats and
+    the server."""
     import queue
     import threading
     import time
@@ -132,13 +133,14 @@ def _serve_close_run(tmp_path, early_release: bool, steps: int,
     from world.server import ServerConfig, WorldServer
 
     run = "release"
-    folder = tmp_path / (("early" if early_release else "strict") + (f"-w{render_workers}" if render_workers else ""))
+    folder = tmp_path / (("early" if early_release else "strict") + (f"-w{render_workers}" if render_workers else "")
+                         + name)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     n = len(CLOSE["starts"])
     config = ServerConfig(run=run, scenario="s1", seed=SEED, steps=steps, listen=(endpoint,), linger_s=0.0,
                           creds_dir=folder / "creds", world_overrides=CLOSE, trace=folder / "trace.jsonl",
                           wait_agents_s=60.0, lockstep_timeout_s=30.0, early_release=early_release,
-                          render_workers=render_workers)
+                          render_workers=render_workers, state=state, resume=resume)
     lines: queue.Queue[str] = queue.Queue()
     server = WorldServer(config, announce=lines.put)
     thread = threading.Thread(target=server.run, daemon=True)
@@ -163,7 +165,7 @@ def _serve_close_run(tmp_path, early_release: bool, steps: int,
             def answer(sample, i=i, publisher=publisher, seq=seq) -> None:
                 msg = codec.decode_observation(sample.payload.to_bytes())
                 seen[i].append((msg.episode, msg.step, msg.run_step, msg.reward, msg.terminated, msg.truncated,
-                                msg.applied, msg.frame.tobytes()))
+                                msg.applied, msg.frame.tobytes(), msg.resent))
                 if not (msg.terminated or msg.truncated):
                     rng = np.random.default_rng([SEED, i, msg.episode, msg.step])
                     action = int(rng.choice(N_ACTIONS, p=WEIGHTS / WEIGHTS.sum()))
@@ -221,6 +223,49 @@ def test_early_release_with_a_render_worker_publishes_what_strict_lockstep_does(
     assert stats.early_frames > 0 and stats.lockstep_frames > 0, (stats.early_frames, stats.lockstep_frames)
     assert stats.early_frames + stats.lockstep_frames == strict[3].lockstep_frames
     assert 0 < early[4]._workers.ahead_frames < stats.early_frames  # the worker drew some early frames, not all
+
+
+def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_its_checkpoint(tmp_path):
+    """A world killed while a step was not yet whole, some UAVs' frames of the next step already out early: the
+    restarted world takes those UAVs' actions from its checkpoint, sends them that next frame again (not the
+    step's), asks the others again, and goes on as the world that never died."""
+    import json
+
+    steps = 40
+    state = tmp_path / "state.jsonl"
+    whole = _serve_close_run(tmp_path, True, steps, state=state, name="-whole")
+    lines = state.read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    # The last step with early records of some UAVs but not all of those flying: cut the journal just before
+    # that step's line, as a world killed then leaves it.
+    cut = None
+    for k, record in enumerate(records):
+        if record["kind"] == "step":
+            early = {r["agent"] for r in records[:k] if r["kind"] == "early" and r["step"] == record["step"]}
+            if 0 < len(early) < len(record["actions"]) and record["step"] >= 1:
+                cut, at, released = k, record["step"], early
+    assert cut is not None, "no step of the run had some early frames and some waiting"
+    episode = records[0]["episode"]
+    resumed_state = tmp_path / "resumed.jsonl"
+    resumed_state.write_text("".join(line + "\n" for line in lines[:cut]))
+    again = _serve_close_run(tmp_path, True, steps, state=resumed_state, resume="step", name="-resumed")
+
+    names = [f"uav_{i}" for i in range(len(CLOSE["starts"]))]
+    assert again[3].world_restarts == 1 and again[3].missed_actions == 0  # no UAV was waited for in vain
+    for i, agent in enumerate(names):
+        theirs = {m[:2]: m for m in whole[0][i]}
+        mine = again[0][i]
+        if not mine:
+            continue  # a UAV whose episode had ended gets nothing more
+        first = mine[0]
+        # The next step's frame to a UAV that had it early, the step's own to the others; flagged resent.
+        assert first[:2] == (episode, at + 1 if agent in released else at) and first[8] is True, (agent, first[:2])
+        for got in mine:
+            assert got[:8] == theirs[got[:2]][:8], (agent, got[:2])
+    # From the step it resumed at on, the trace is the whole run's.
+    tail = [json.loads(line) for line in whole[1]]
+    tail = [r for r in tail if (r["episode"], r["step"]) >= (episode, at)]
+    assert [json.loads(line) for line in again[1]] == tail and tail
 
 
 def test_a_uavs_body_lies_within_the_radius_the_test_allows_for_it():
