@@ -37,6 +37,7 @@ import json
 import random
 import signal
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -195,7 +196,7 @@ class Chaos:
             f"{len(self.killed)} agent kills, {self.recorder_kills} recorder kill, "
             f"{len(self.world_killed)} world kills ({self.launcher.world_restarts} restarts); {violations} violations, "
             f"{checks['crashes']} crashes",
-            flush=True,
+            file=sys.stderr, flush=True,  # stdout keeps the figures alone (one JSON object with --json)
         )
         return figures
 
