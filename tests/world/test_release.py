@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 
 from world import episode_seed, make_env
 from world.motion import ACTION_NAMES, N_ACTIONS
@@ -225,10 +226,11 @@ def test_early_release_with_a_render_worker_publishes_what_strict_lockstep_does(
     assert 0 < early[4]._workers.ahead_frames < stats.early_frames  # the worker drew some early frames, not all
 
 
-def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_its_checkpoint(tmp_path):
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_its_checkpoint(tmp_path, workers):
     """A world killed while a step was not yet whole, some UAVs' frames of the next step already out early: the
-    restarted world takes those UAVs' actions from its checkpoint, sends them that next frame again (not the
-    step's), asks the others again, and goes on as the world that never died."""
+    restarted world (with ``workers`` render workers) takes those UAVs' actions from its checkpoint, sends them
+    that next frame again (not the step's), asks the others again, and goes on as the world that never died."""
     import json
 
     steps = 40
@@ -248,7 +250,8 @@ def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_
     episode = records[0]["episode"]
     resumed_state = tmp_path / "resumed.jsonl"
     resumed_state.write_text("".join(line + "\n" for line in lines[:cut]))
-    again = _serve_close_run(tmp_path, True, steps, state=resumed_state, resume="step", name="-resumed")
+    again = _serve_close_run(tmp_path, True, steps, render_workers=workers, state=resumed_state, resume="step",
+                             name="-resumed")
 
     names = [f"uav_{i}" for i in range(len(CLOSE["starts"]))]
     assert again[3].world_restarts == 1 and again[3].missed_actions == 0  # no UAV was waited for in vain
