@@ -16,7 +16,7 @@ soon), over ``--steps`` world steps once learning has started:
 run in every repeat, so that the priorities are compared within the same repeats. ``--render-workers 0,1``
 gives a distributed arm per count of the world's render workers (``swarm launch --render-workers``), named
 ``distributed_rw<K>`` (after the priority where there are several), and ``--world-restarts N`` sets the
-launch's world restarts (0: a training world with early release).
+launch's world restarts (a training world releases frames early either way).
 
 The arms run in the order serial, pipelined, distributed in even repeats and the reverse in odd ones
 (``bench.cpu.arm_order``), so that none always goes first. Reported: the median steps/s of each; the median
@@ -69,8 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render workers of the distributed launch's world (swarm launch --render-workers; "
                         "default 0); several, comma-separated: a distributed arm each, named distributed_rw<K>")
     parser.add_argument("--world-restarts", type=int, default=None, metavar="N",
-                        help="the distributed launch's --world-restarts (default: the launcher's; 0 lets the "
-                        "training world release frames early)")
+                        help="the distributed launch's --world-restarts (default: the launcher's; 0: a world "
+                        "that dies ends the session)")
     parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
                         help=f"repeats, arms alternated; medians are reported (default {MIN_REPEATS})")
     parser.add_argument("--seed", type=int, default=0)
