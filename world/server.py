@@ -170,7 +170,8 @@ class WorldJournal:
         self._file = None
 
     def begin(self, episode: int, counters: dict[str, int], steps: list[dict[str, Any]] = ()) -> None:
-        """A new journal: the episode's start and, for a world going on with it, the ``steps`` it already took."""
+        """A new journal: the episode's start and, for a world going on with it, the ``steps`` it already took (with
+        the ``early`` records of the step it goes on at)."""
         self.close()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         staged = self.path.with_name(f".{self.path.name}.tmp")
@@ -201,6 +202,12 @@ class WorldJournal:
     def read(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any] | None]:
         """(the episode's start, its steps in order, its end or None); ValueError where the file holds no episode
         start."""
+        return WorldJournal.load(path)[:3]
+
+    @staticmethod
+    def load(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any] | None, list[dict[str, Any]]]:
+        """`read`'s three, and the ``early`` records of the step after the last whole one (the actions whose early
+        frames may be out), in the order they were written; those of whole steps are part of their step's line."""
         try:
             lines = Path(path).read_text().splitlines()
         except OSError as exc:
@@ -220,21 +227,8 @@ class WorldJournal:
             if record["step"] != k:
                 raise ValueError(f"cannot resume the world: {path} skips from step {k - 1} to {record['step']}")
         ends = [r for r in mine if r.get("kind") == "end"]
-        return start, steps, ends[0] if ends else None
-
-    @staticmethod
-    def released(path: Path) -> list[dict[str, Any]]:
-        """The ``early`` records of the step after the last whole one (the actions whose early frames may be out),
-        in the order they were written; those of whole steps are part of their step's line."""
-        start, steps, _ = WorldJournal.read(path)
-        records = []
-        for line in Path(path).read_text().splitlines():
-            try:
-                records.append(json.loads(line))
-            except ValueError:
-                break
-        return [r for r in records[1:] if r.get("kind") == "early" and r.get("episode") == start["episode"]
-                and r.get("step") == len(steps)]
+        early = [r for r in mine if r.get("kind") == "early" and r.get("step") == len(steps)]
+        return start, steps, ends[0] if ends else None, early
 
 
 @dataclass
@@ -822,8 +816,9 @@ class WorldServer:
         may be out) is not asked again: its action is taken from the journal, and its frame of the next step is
         sent again instead, decided and rendered as before (the decision depends on its own action only)."""
         cfg, env, stats = self.config, self.env, self.stats
-        start, steps, ended = WorldJournal.read(cfg.state)
-        early = WorldJournal.released(cfg.state) if ended is None and cfg.resume == "step" else []
+        start, steps, ended, early = WorldJournal.load(cfg.state)
+        if ended is not None or cfg.resume != "step":
+            early = []
         for name in CARRIED:
             setattr(stats, name, int(start.get(name, 0)))
         self._tallied = {name: int(start.get(name, 0)) for name in TALLIED}

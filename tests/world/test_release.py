@@ -226,16 +226,28 @@ def test_early_release_with_a_render_worker_publishes_what_strict_lockstep_does(
     assert 0 < early[4]._workers.ahead_frames < stats.early_frames  # the worker drew some early frames, not all
 
 
+RESUMED_RUN_STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def whole_run(tmp_path_factory):
+    """A run of the CLOSE world with early release that never died, and its checkpoint file."""
+    folder = tmp_path_factory.mktemp("whole")
+    state = folder / "state.jsonl"
+    return _serve_close_run(folder, True, RESUMED_RUN_STEPS, state=state, name="-whole"), state
+
+
 @pytest.mark.parametrize("workers", [0, 1])
-def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_its_checkpoint(tmp_path, workers):
+def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_its_checkpoint(
+    tmp_path, workers, whole_run
+):
     """A world killed while a step was not yet whole, some UAVs' frames of the next step already out early: the
     restarted world (with ``workers`` render workers) takes those UAVs' actions from its checkpoint, sends them
     that next frame again (not the step's), asks the others again, and goes on as the world that never died."""
     import json
 
-    steps = 40
-    state = tmp_path / "state.jsonl"
-    whole = _serve_close_run(tmp_path, True, steps, state=state, name="-whole")
+    steps = RESUMED_RUN_STEPS
+    whole, state = whole_run
     lines = state.read_text().splitlines()
     records = [json.loads(line) for line in lines]
     # The last step with early records of some UAVs but not all of those flying: cut the journal just before
