@@ -58,3 +58,22 @@ def test_a_mix_of_scenarios_that_differ_is_refused_in_one_line(tmp_path):
         load_scenario("s1", mix=("plans",))
     with pytest.raises(ValueError, match="layout='mix' needs the names"):
         load_scenario("mix-cam150", mix=())
+
+
+@pytest.mark.parametrize("split", ["mix", "mix-validation"])
+def test_the_three_cameras_fly_the_same_cities(split):
+    """A camera of 90, 120 or 150 degrees is the only difference between a mix's three versions, so that success
+    against the field of view compares the same cities, starts and target zones."""
+    configs = {fov: load_scenario(split if fov == 90 else f"{split}-cam{fov}") for fov in (90, 120, 150)}
+    for fov, config in configs.items():
+        assert config.fov_deg == float(fov)
+        assert [load_scenario(name).fov_deg for name in config.mix] == [float(fov)] * 3
+        same = dataclasses.replace(config, fov_deg=90.0, scenario=split,
+                                   description=configs[90].description,
+                                   mix=tuple(name.removesuffix(f"-cam{fov}") for name in config.mix))
+        assert same == configs[90], fov
+    seed = 500004 if split == "mix-validation" else 1000004
+    cities = {fov: generate_city(dataclasses.replace(config, city_seed=seed)) for fov, config in configs.items()}
+    for city in cities.values():
+        assert np.array_equal(city.box_min, cities[90].box_min) and np.array_equal(city.box_max, cities[90].box_max)
+        assert city.target_zone == cities[90].target_zone and city.start_region == cities[90].start_region
