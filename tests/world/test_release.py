@@ -267,6 +267,7 @@ def test_a_world_restarted_after_early_frames_went_out_takes_their_actions_from_
 
     names = [f"uav_{i}" for i in range(len(CLOSE["starts"]))]
     assert again[3].world_restarts == 1 and again[3].missed_actions == 0  # no UAV was waited for in vain
+    assert all(again[0][names.index(agent)] for agent in released)  # each UAV whose frame was out early flies on
     for i, agent in enumerate(names):
         theirs = {m[:2]: m for m in whole[0][i]}
         mine = again[0][i]
