@@ -25,11 +25,19 @@ over repeats of each repeat's paired ratios ``pipelined_ratio`` (pipelined / ser
 every repeat's (``*_ratios``); and ``cpu_busy``, the busy fraction of each core (from /proc/stat, every
 process on the machine) over each arm's timed window, per repeat, with its median per arm and core
 (``cpu_busy_median``). Fewer than 5 repeats give a smoke figure (a note says so).
+
+``--pair`` adds the arm ``serial_pair``: two serial trainers in two processes at once (run seeds ``--seed`` and
+``--seed + 1``), their timed windows started together. Its rate is the mean of the two, and
+``two_core_ceiling`` (the median over repeats of 2 x that rate over the same repeat's serial rate) is what any
+split of the serial work over both cores could reach with no cost of its own: the figure the distributed ratio
+is bounded by on this machine, where two busy cores each run slower than one alone (shared caches, memory
+bandwidth, the host's scheduling of the virtual cores).
 """
 
 from __future__ import annotations
 
 import argparse
+import queue
 import statistics
 import sys
 import tempfile
@@ -71,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world-restarts", type=int, default=None, metavar="N",
                         help="the distributed launch's --world-restarts (default: the launcher's; 0: a world "
                         "that dies ends the session)")
+    parser.add_argument("--pair", action="store_true",
+                        help="also time two serial trainers at once (arm serial_pair) and report two_core_ceiling: "
+                        "what a split over both cores could reach with no overhead")
     parser.add_argument("--repeats", type=int, default=MIN_REPEATS,
                         help=f"repeats, arms alternated; medians are reported (default {MIN_REPEATS})")
     parser.add_argument("--seed", type=int, default=0)
@@ -98,12 +109,14 @@ def _counts(text: str) -> tuple[int, ...]:
 Arm = tuple[str, "str | None", int]
 
 
-def arms_of(priorities: tuple[str, ...], render_workers: tuple[int, ...] = (0,)) -> dict[str, Arm]:
+def arms_of(priorities: tuple[str, ...], render_workers: tuple[int, ...] = (0,), pair: bool = False) -> dict[str, Arm]:
     """Each arm's name and (kind, update priority, render workers): serial, then a pipelined arm per priority and
     a distributed arm per priority and count of render workers (``pipelined`` and ``distributed`` where there is
     one of each, ``<kind>_<priority>`` where there are several priorities, ``_rw<K>`` after it where there are
-    several counts)."""
+    several counts); with ``pair``, ``serial_pair`` after serial."""
     arms: dict[str, Arm] = {"serial": ("serial", None, 0)}
+    if pair:
+        arms["serial_pair"] = ("serial_pair", None, 0)
     for priority in priorities:
         base = {kind: kind if len(priorities) == 1 else f"{kind}_{priority}" for kind in KINDS}
         arms[base["pipelined"]] = ("pipelined", priority, 0)
@@ -120,7 +133,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError("--world-restarts must be >= 0")
     if note := repeats_note(args.repeats):
         print(note, file=sys.stderr, flush=True)
-    arms = arms_of(args.update_priority, args.render_workers)
+    arms = arms_of(args.update_priority, args.render_workers, args.pair)
     names = tuple(arms)
     rates: dict[str, list[float]] = {arm: [] for arm in names}
     busy: dict[str, list[list[float] | None]] = {arm: [] for arm in names}
@@ -131,6 +144,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 kind, priority, workers = arms[arm]
                 if kind == "distributed":
                     rate, cores = _distributed(args, priority, folder / arm, workers)
+                elif kind == "serial_pair":
+                    rate, cores = _serial_pair(args, folder / arm)
                 else:
                     rate, cores = _in_process(args, priority, folder / arm)
                 rates[arm].append(rate)
@@ -144,8 +159,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for arm in names[1:]:
         print(f"{arm}/serial: median {ratios[arm]['median']} (min {ratios[arm]['min']}, max {ratios[arm]['max']}, "
               f"{args.repeats} repeats); {arm} {format_busy(median_busy(busy[arm]))}", file=sys.stderr, flush=True)
+    ceiling = {}
+    if args.pair:
+        pairs = paired([2 * r for r in rates["serial_pair"]], rates["serial"])
+        ceiling = {"two_core_ceiling": pairs["median"], "two_core_ceilings": pairs["ratios"]}
+        print(f"two cores' ceiling (2 x serial_pair / serial): median {pairs['median']} (min {pairs['min']}, "
+              f"max {pairs['max']})", file=sys.stderr, flush=True)
     return {
         **{f"{arm}_steps_per_s": round(statistics.median(rates[arm]), 1) for arm in names},
+        **ceiling,
         **{key: value for arm in names[1:] for key, value in ratio_figures(arm, ratios[arm]).items()},
         **arm_figures(rates, busy, names, args.repeats),
         "scenario": args.scenario,
@@ -170,18 +192,22 @@ def _overrides(args: argparse.Namespace, priority: str | None) -> dict[str, Any]
             "update_priority": priority, "update_stagger": args.update_stagger}
 
 
-def _in_process(args: argparse.Namespace, priority: str | None, run_dir: Path) -> tuple[float, list[float] | None]:
-    """Steps/s of the in-process trainer over the timed window, and the cores' busy fractions over it."""
+def _in_process(args: argparse.Namespace, priority: str | None, run_dir: Path, seed: int | None = None,
+                together: Any = None) -> tuple[float, list[float] | None]:
+    """Steps/s of the in-process trainer over the timed window, and the cores' busy fractions over it; with
+    ``together`` (a barrier), the window starts when every process waiting on it is ready."""
     from training.config import make_config
     from training.trainer import Trainer
 
-    config = make_config("c51-duel", "cpu", scenario=args.scenario, seed=args.seed,
+    config = make_config("c51-duel", "cpu", scenario=args.scenario, seed=args.seed if seed is None else seed,
                          steps=args.learning_starts + args.steps + 1, **_overrides(args, priority))
     trainer = Trainer(config, run_dir)
     meter = CpuMeter()
     try:
         while trainer.step < args.learning_starts:
             trainer.act_and_step()
+        if together is not None:
+            together.wait()
         meter.start()
         first, start = trainer.step, time.perf_counter()
         while trainer.step < first + args.steps:
@@ -190,6 +216,40 @@ def _in_process(args: argparse.Namespace, priority: str | None, run_dir: Path) -
         return rate, meter.stop()
     finally:
         trainer.close()
+
+
+def _pair_member(args: argparse.Namespace, run_dir: Path, seed: int, together: Any, results: Any) -> None:
+    results.put((seed, _in_process(args, None, run_dir, seed, together)))
+
+
+def _serial_pair(args: argparse.Namespace, out: Path) -> tuple[float, list[float] | None]:
+    """The mean steps/s of two serial trainers timed at once in two processes (spawned, so that neither
+    inherits this one's state), and the cores' busy fractions over the first one's window."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    args = argparse.Namespace(**{k: v for k, v in vars(args).items() if not callable(v)})  # the CLI's handler stays
+    together, results = context.Barrier(2), context.Queue()
+    members = [context.Process(target=_pair_member, args=(args, out / f"seed{seed}", seed, together, results))
+               for seed in (args.seed, args.seed + 1)]
+    for member in members:
+        member.start()
+    got: list[tuple[int, tuple[float, list[float] | None]]] = []
+    try:
+        while len(got) < len(members):
+            try:
+                got.append(results.get(timeout=1.0))
+            except queue.Empty:
+                failed = [m.exitcode for m in members if m.exitcode not in (None, 0)]
+                if failed:
+                    raise RuntimeError(f"a serial trainer of the pair ended with exit code {failed[0]}") from None
+    finally:
+        for member in members:
+            member.join(timeout=60)
+            if member.is_alive():
+                member.kill()
+    got.sort(key=lambda item: item[0])
+    return statistics.fmean(rate for _, (rate, _) in got), got[0][1][1]
 
 
 def _distributed(args: argparse.Namespace, priority: str, out: Path,

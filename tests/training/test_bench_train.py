@@ -43,3 +43,14 @@ def test_bench_train_names_an_arm_per_priority_and_render_workers(capsys):
         assert stop.value.code == 2 and "counts in 0..16" in capsys.readouterr().err
     assert main(["bench", "train", "--world-restarts", "-1"]) == 2
     assert "--world-restarts must be >= 0" in capsys.readouterr().err
+
+
+def test_bench_train_times_two_serial_trainers_at_once_for_the_ceiling(capsys):
+    argv = ["bench", "train", "--scenario", "tiny", "--steps", "500", "--learning-starts", "30", "--repeats", "1",
+            "--pair", "--json"]
+    assert main(argv) == 0
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert figures["serial_pair_steps_per_s"] > 0 and figures["order"][0][:2] == ["serial", "serial_pair"]
+    expected = 2 * figures["rates"]["serial_pair"][0] / figures["rates"]["serial"][0]
+    assert abs(figures["two_core_ceiling"] - expected) < 0.01 * expected + 0.01
+    assert figures["two_core_ceilings"] == [figures["two_core_ceiling"]]
