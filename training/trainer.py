@@ -272,6 +272,7 @@ class Trainer:
             "feed_crc": {agent: _crc(feed[0]) for agent, feed in self.feed.items()},
             "window": self.window.to_dict(),
             "recent": list(self.recent),
+            "snapshot_every": self.snapshot_every,
         }
         atomic_write(self.run_dir / CHECKPOINT_FILE, lambda temp: temp.write_text(json.dumps(record)))
         self._checkpointed_step = self.step

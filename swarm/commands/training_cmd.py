@@ -72,9 +72,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="for the first N steps, the TD target's next move is the starting network's, so the "
                       "values are first fitted to its returns (a distilled network's scores are logits, not "
                       "returns) (default 0)")
-    train.add_argument("--snapshot-every", type=int, default=0, metavar="N",
+    train.add_argument("--snapshot-every", type=int, default=None, metavar="N",
                        help="keep the learners every N steps under RUN/snapshots/<step>/ (a multiple of "
-                       "--log-every; default 0: only the latest checkpoint is kept)")
+                       "--log-every; default 0: only the latest checkpoint is kept; with --resume, the run's own)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=_train)
 
@@ -321,8 +321,9 @@ def _train(args: argparse.Namespace) -> int:
             if args.steps < record["step"]:
                 raise ValueError(f"--steps {args.steps} is below the run's step {record['step']}")
             config = config.replace(steps=args.steps)
-        summary = train(config, args.resume, resume=True, progress=not args.no_progress,
-                        snapshot_every=args.snapshot_every)
+        # A resumed run keeps the snapshots it was started with, unless told otherwise.
+        snapshot_every = record.get("snapshot_every", 0) if args.snapshot_every is None else args.snapshot_every
+        summary = train(config, args.resume, resume=True, progress=not args.no_progress, snapshot_every=snapshot_every)
     else:
         if args.out is None:
             raise ValueError("--out RUN_FOLDER is required for a new run")
@@ -334,7 +335,7 @@ def _train(args: argparse.Namespace) -> int:
             config = load_config(args.config, **overrides)
         else:
             config = make_config(overrides.pop("algo", "c51-duel"), overrides.pop("preset", "cpu"), **overrides)
-        summary = train(config, args.out, progress=not args.no_progress, snapshot_every=args.snapshot_every)
+        summary = train(config, args.out, progress=not args.no_progress, snapshot_every=args.snapshot_every or 0)
     print(json.dumps(summary, sort_keys=True))
     return 0
 

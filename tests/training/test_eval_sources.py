@@ -63,6 +63,10 @@ def test_a_snapshot_folder_flies_like_the_run(tmp_path, capsys):
     capsys.readouterr()
     snapshots = sorted(p.name for p in (run / "snapshots").iterdir())
     assert snapshots == ["0000000040", "0000000080"]
+    # resumed without the option, the run goes on keeping its snapshots
+    assert main(["train", "--resume", str(run), "--steps", "120", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in (run / "snapshots").iterdir()) == [*snapshots, "0000000120"]
     from_snapshot = run_json(capsys, ["eval", str(run / "snapshots" / "0000000080"), "--episodes", "3", "--json"])
     from_run = run_json(capsys, ["eval", str(run), "--episodes", "3", "--json"])
     assert from_snapshot["source_kind"] == "snapshot" and from_run["source_kind"] == "run"
