@@ -199,6 +199,7 @@ def evaluate(
     layer_steps: int = 0,
     give_way_m: float = 0.0,
     flight_levels: int | None = None,
+    label_with: str | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> dict:
     """Fly ``episodes`` greedy episodes per condition with a source's policies (see ``load_actors``), or, with
@@ -213,6 +214,10 @@ def evaluate(
     ``flight_levels`` flies the source's policies with that rule instead of the one their files carry: 0 with no
     rule (every move as the network scores it), K >= 1 with UAV i climbing ``i * K`` steps and then flying level
     (``training.levels``); None as the files say. The same networks can so be measured with and without it.
+
+    ``label_with`` names a teacher that labels every move of the source's own flights (``training.labels``), a
+    layer per UAV as far apart as the policies' flight levels; the result's ``teacher_labels`` says how often the
+    policies agree with it, by its reason, and why the failing flights ended. The flights are the same without it.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes = {episodes!r} is out of range: at least 1")
@@ -220,6 +225,12 @@ def evaluate(
         raise ValueError("fly either a policy source or a teacher, not both and not neither")
     if flight_levels is not None and teacher is not None:
         raise ValueError("flight_levels sets a policy source's rule; a teacher's layers are its layer_steps")
+    if label_with is not None:
+        if teacher is not None:
+            raise ValueError("label_with labels a policy source's flights: a teacher that flies needs no labels")
+        from training.teacher import check_teacher
+
+        check_teacher(label_with)
     if teacher is not None:
         if not scenario:
             raise ValueError(f"the {teacher!r} teacher flies a scenario that must be named")
@@ -236,6 +247,9 @@ def evaluate(
         if flight_levels is not None:
             actors_list = with_flight_levels(actors_list, flight_levels)
     scenario = scenario or default_scenario
+    climbs = [actor.keywords.get("climb") for actor in actors_list if isinstance(actor, functools.partial)]
+    label_layers = climbs[1] if len(climbs) > 1 and climbs[1] else 0  # UAV i climbs i * K: K apart
+    labellers: list[tuple[Any, list]] = []
     conditions = list(conditions or [{}])
     labels = [", ".join(f"{k}={v}" for k, v in c.items()) or "as configured" for c in conditions]
     # Build every condition's world first: a bad override fails before any episode is flown.
@@ -263,12 +277,21 @@ def evaluate(
             # The episode's step, for policies that fly a level (every UAV steps at once, so it is the world's).
             actors = {agent: lambda frame, actor=actor, env=env: actor(frame, values=values, step=env.step_count)
                       for agent, actor in zip(agents, actors_now, strict=True)}
+        labeller = None
+        if label_with is not None:
+            from training.labels import TeacherLabels
+
+            labeller = TeacherLabels(env, label_with, label_layers)
+            actors = {agent: labeller.wrap(agent, actor) for agent, actor in actors.items()}
         try:
             result = run_episodes(env, actors, episodes=episodes, seed=seed)
         finally:
             env.close()
         result.update(condition=label, overrides=dict(condition))
-        episodes_all.extend(result.pop("per_episode"))
+        flown = result.pop("per_episode")
+        episodes_all.extend(flown)
+        if labeller is not None:
+            labellers.append((labeller, flown))
         per_condition.append(result)
     overall = summarise(episodes_all)
     climbs = [actor.keywords.get("climb") for actor in actors_list if isinstance(actor, functools.partial)]
@@ -276,6 +299,10 @@ def evaluate(
         overall["climb_steps"] = climbs  # each UAV's flight level (``training.levels``)
     if flight_levels is not None:
         overall["flight_levels"] = flight_levels  # the rule flown, in place of the files' own
+    if label_with is not None:
+        from training.labels import summarise_labels
+
+        overall["teacher_labels"] = summarise_labels(label_with, labellers[0][0].layer_steps, labellers)
     overall.update(
         source=str(source), source_kind=kind, scenario=scenario, seed=seed, overrides=dict(overrides or {}),
         conditions=per_condition, cities=_by_city(episodes_all), values=value_summary(values), warnings=warnings,

@@ -111,6 +111,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                "none (every move as the network scores it), K >= 1 with UAV i climbing i*K vertical "
                                "steps at take-off and then flying level (default: as the files say); measures the "
                                "same policies with and without the rule")
+    evaluate.add_argument("--label-with", choices=TEACHER_NAMES, default=None, metavar="TEACHER",
+                          help="label every move of SOURCE's own flights with this teacher (as swarm distill "
+                               "would, a layer per UAV as far apart as the policies' flight levels) and report how "
+                               "often the policies agree with it, by the teacher's reason, and the reason at the "
+                               "last move of every flight that failed; the flights are the same without it")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to fly per condition (default 100)")
     evaluate.add_argument("--scenario", help="scenario to fly (default: the source's own)")
     evaluate.add_argument("--city-seeds", action="append", default=None, metavar="POOL",
@@ -384,11 +389,13 @@ def _eval(args: argparse.Namespace) -> int:
         raise ValueError("--give-way goes with --teacher")
     if args.flight_levels is not None and args.teacher is not None:
         raise ValueError("--flight-levels sets a SOURCE's rule; a teacher's layers are --layer-steps")
+    if args.label_with is not None and args.teacher is not None:
+        raise ValueError("--label-with labels a SOURCE's flights; a --teacher that flies needs no labels")
     result = evaluate(args.run, episodes=args.episodes, scenario=args.scenario, seed=seed,
                       conditions=conditions, overrides=overrides, teacher=args.teacher,
                       close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
                       layer_steps=args.layer_steps, give_way_m=args.give_way, flight_levels=args.flight_levels,
-                      warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
+                      label_with=args.label_with, warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
     from training.tensorboard import eval_board_of, write_eval
 
     board = eval_board_of(args.run)  # a run's (or its snapshot's) evaluations go to RUN/eval, for TensorBoard
@@ -425,7 +432,21 @@ def _eval(args: argparse.Namespace) -> int:
         if "top_atom_mass_mean" in values:
             line += f", mass on the top atom {values['top_atom_mass_mean']:.2f}"
         print(line)
+    if "teacher_labels" in result:
+        _print_labels(result["teacher_labels"])
     return 0
+
+
+def _print_labels(labels: dict) -> None:
+    layers = f", a layer per UAV {labels['layer_steps']} steps apart" if labels["layer_steps"] else ""
+    print(f"teacher's labels:    {labels['teacher']}{layers}: {labels['agreement']:.3f} of {labels['moves']} moves "
+          "agree with it")
+    for reason, part in labels["by_reason"].items():
+        print(f"  {reason:18} {part['agreement']:.3f} of {part['moves']} moves")
+    print(f"failed flights:      {labels['failed_flights']}, the last move against the label in "
+          f"{labels['last_move_against_label']}; by how they ended and the teacher's reason at the last move:")
+    for end, reasons in labels["last_move_reasons"].items():
+        print(f"  {end:18} " + ", ".join(f"{reason} {count}" for reason, count in reasons.items()))
 
 
 def _plot(args: argparse.Namespace) -> int:
