@@ -294,7 +294,6 @@ def evaluate(
             labellers.append((labeller, flown))
         per_condition.append(result)
     overall = summarise(episodes_all)
-    climbs = [actor.keywords.get("climb") for actor in actors_list if isinstance(actor, functools.partial)]
     if any(climb is not None for climb in climbs):
         overall["climb_steps"] = climbs  # each UAV's flight level (``training.levels``)
     if flight_levels is not None:

@@ -395,7 +395,8 @@ def _eval(args: argparse.Namespace) -> int:
                       conditions=conditions, overrides=overrides, teacher=args.teacher,
                       close_in_deg=args.close_in_deg, turn_margin_m=args.turn_margin_m,
                       layer_steps=args.layer_steps, give_way_m=args.give_way, flight_levels=args.flight_levels,
-                      label_with=args.label_with, warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
+                      label_with=args.label_with,
+                      warn=lambda line: print(f"swarm eval: warning: {line}", file=sys.stderr, flush=True))
     from training.tensorboard import eval_board_of, write_eval
 
     board = eval_board_of(args.run)  # a run's (or its snapshot's) evaluations go to RUN/eval, for TensorBoard
