@@ -12,7 +12,7 @@ from swarm.cli import main
 def test_bench_train_measures_serial_pipelined_and_distributed(capsys):
     # 500 steps: the distributed rate is read from the world's status, sent every 0.5 s; it needs two.
     argv = ["bench", "train", "--scenario", "tiny", "--steps", "500", "--learning-starts", "30", "--repeats", "1",
-            "--json"]
+            "--pair", "--json"]
     assert main(argv) == 0
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rates = {kind: figures[f"{kind}_steps_per_s"] for kind in ("serial", "pipelined", "distributed")}
@@ -20,6 +20,11 @@ def test_bench_train_measures_serial_pipelined_and_distributed(capsys):
     for kind in ("pipelined", "distributed"):
         assert abs(figures[f"{kind}_ratio"] - rates[kind] / rates["serial"]) < 0.01 * figures[f"{kind}_ratio"] + 0.01
     assert figures["update_lag"] == 2 and figures["scenario"] == "tiny"
+    # --pair: two serial trainers at once, and the two cores' ceiling they give
+    assert figures["serial_pair_steps_per_s"] > 0 and figures["order"][0][:2] == ["serial", "serial_pair"]
+    expected = 2 * figures["rates"]["serial_pair"][0] / figures["rates"]["serial"][0]
+    assert abs(figures["two_core_ceiling"] - expected) < 0.01 * expected + 0.01
+    assert figures["two_core_ceilings"] == [figures["two_core_ceiling"]]
 
 
 def test_bench_train_refuses_bad_settings(capsys):
@@ -44,13 +49,3 @@ def test_bench_train_names_an_arm_per_priority_and_render_workers(capsys):
     assert main(["bench", "train", "--world-restarts", "-1"]) == 2
     assert "--world-restarts must be >= 0" in capsys.readouterr().err
 
-
-def test_bench_train_times_two_serial_trainers_at_once_for_the_ceiling(capsys):
-    argv = ["bench", "train", "--scenario", "tiny", "--steps", "500", "--learning-starts", "30", "--repeats", "1",
-            "--pair", "--json"]
-    assert main(argv) == 0
-    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert figures["serial_pair_steps_per_s"] > 0 and figures["order"][0][:2] == ["serial", "serial_pair"]
-    expected = 2 * figures["rates"]["serial_pair"][0] / figures["rates"]["serial"][0]
-    assert abs(figures["two_core_ceiling"] - expected) < 0.01 * expected + 0.01
-    assert figures["two_core_ceilings"] == [figures["two_core_ceiling"]]
