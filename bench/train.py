@@ -29,9 +29,9 @@ process on the machine) over each arm's timed window, per repeat, with its media
 ``--pair`` adds the arm ``serial_pair``: two serial trainers in two processes at once (run seeds ``--seed`` and
 ``--seed + 1``), their timed windows started together. Its rate is the mean of the two, and
 ``two_core_ceiling`` (the median over repeats of 2 x that rate over the same repeat's serial rate) is what any
-split of the serial work over both cores could reach with no cost of its own: the figure the distributed ratio
-is bounded by on this machine, where two busy cores each run slower than one alone (shared caches, memory
-bandwidth, the host's scheduling of the virtual cores).
+split of the serial work over both cores could reach with no cost of its own: the bound of the distributed ratio
+on this machine. It falls below 2 where two busy cores each run slower than one alone (shared caches, memory
+bandwidth, the host's scheduling of virtual cores).
 """
 
 from __future__ import annotations

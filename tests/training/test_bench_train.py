@@ -48,4 +48,3 @@ def test_bench_train_names_an_arm_per_priority_and_render_workers(capsys):
         assert stop.value.code == 2 and "counts in 0..16" in capsys.readouterr().err
     assert main(["bench", "train", "--world-restarts", "-1"]) == 2
     assert "--world-restarts must be >= 0" in capsys.readouterr().err
-
