@@ -126,6 +126,9 @@ class Policy:
             from training.learner import Learner, update_offset
 
             tcfg = load_config(cfg.train_config)
+            from training.trainer import check_td_inputs
+
+            check_td_inputs(tcfg)
             configure_torch(tcfg.torch_threads)
             n = cfg.num_uavs if cfg.central else 1
             seed = tcfg.seed if cfg.central else tcfg.seed + cfg.uav
@@ -147,6 +150,8 @@ class Policy:
             self.resumed = False
         self._last_key: list[tuple[int, int, int] | None] = [None] * max(1, len(self.streams))
         """Per slot: (world stream, episode, step) of the last observation handled."""
+        self._sent: dict[int, int] = {}
+        """Fly mode: each slot's last action sent."""
 
     def _resume(self) -> bool:
         from training.checkpoint import load_learner
@@ -178,7 +183,13 @@ class Policy:
         if self._greedy is not None:
             if terminated or truncated:
                 return None
-            return self._greedy(frame, step=None if key is None else key[2])
+            step = None if key is None else key[2]
+            # The UAV's move of the last step, for a network that takes it: what the world says it applied, else
+            # (poses from telemetry: the world applies none) the move this agent sent.
+            last = None if first or step == 0 else (applied if applied is not None else self._sent.get(slot))
+            action = self._greedy(frame, step=step, last=last)
+            self._sent[slot] = action
+            return action
         stream = self.streams[slot]
         pending = self.learner.replay.pending(stream.index) if stream.in_episode else None
         last, self._last_key[slot] = self._last_key[slot], key
@@ -281,16 +292,23 @@ def _configure_torch_to_fly(configure_torch: Callable[[int], None]) -> None:
 
 
 def load_greedy_policy(path: Path) -> Callable[..., int]:
-    """A function (frame, step=None) -> greedy action, from a learner checkpoint or an exported TorchScript
-    policy. An exported policy with a flight level (its metadata's ``climb_steps``, ``training.levels``) keeps
-    to it, and needs the episode's ``step``."""
+    """A function (frame, step=None, last=None) -> greedy action, from a learner checkpoint or an exported
+    TorchScript policy. An exported policy with a flight level (its metadata's ``climb_steps``,
+    ``training.levels``) keeps to it, and needs the episode's ``step``; a policy whose network also takes its
+    UAV's last move (metadata ``inputs``, or a checkpoint's ``last_move_input``) is given ``last``, the move of the
+    previous step (None at an episode's first)."""
     import torch
 
-    from agents.levels import level_action, policy_climb, vertical_moves
+    from agents.levels import level_action, policy_climb, policy_takes_last_move, vertical_moves
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"policy {path} does not exist")
+
+    def last_input(last: int | None, num_actions: int) -> torch.Tensor:
+        """The ``last`` input: the move, or ``num_actions`` (none) at an episode's first step."""
+        return torch.tensor(num_actions if last is None else int(last), dtype=torch.int64)
+
     if _is_torchscript(path):
         extra = {"policy.json": ""}
         scripted = torch.jit.load(str(path), _extra_files=extra)
@@ -300,18 +318,31 @@ def load_greedy_policy(path: Path) -> Callable[..., int]:
         except json.JSONDecodeError:
             info = {}
         climb = policy_climb(info, str(path))
+        takes_last = policy_takes_last_move(info, str(path))
+
+        def scores(frame: np.ndarray, last: int | None) -> torch.Tensor:
+            frames = torch.from_numpy(np.ascontiguousarray(frame))
+            with torch.no_grad():
+                if takes_last:
+                    return scripted.q_values_after(frames, last_input(last, len(info["action_names"])))
+                return scripted.q_values(frames)
+
         if climb is None:
-            def act_scripted(frame: np.ndarray, step: int | None = None) -> int:
+            if takes_last:
+                def act_after(frame: np.ndarray, step: int | None = None, last: int | None = None) -> int:
+                    return int(scores(frame, last).argmax().item())
+
+                return act_after
+
+            def act_scripted(frame: np.ndarray, step: int | None = None, last: int | None = None) -> int:
                 with torch.no_grad():
                     return int(scripted(torch.from_numpy(np.ascontiguousarray(frame))).item())
 
             return act_scripted
         up, down = vertical_moves(info.get("action_names", ()))
 
-        def act_level(frame: np.ndarray, step: int | None = None) -> int:
-            with torch.no_grad():
-                q = scripted.q_values(torch.from_numpy(np.ascontiguousarray(frame)))
-            return level_action(q, step, climb, up, down)
+        def act_level(frame: np.ndarray, step: int | None = None, last: int | None = None) -> int:
+            return level_action(scores(frame, last), step, climb, up, down)
 
         return act_level
     from training.checkpoint import load_policy_network, read_learner_file
@@ -321,9 +352,10 @@ def load_greedy_policy(path: Path) -> Callable[..., int]:
     net = load_policy_network(path, config)
     net.eval()
 
-    def act_network(frame: np.ndarray, step: int | None = None) -> int:
+    def act_network(frame: np.ndarray, step: int | None = None, last: int | None = None) -> int:
         with torch.no_grad():
-            q = net.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+            q = net.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
+                             last_input(last, net.num_actions).reshape(1) if net.last_move else None)
         return int(q.argmax(dim=1).item())
 
     return act_network

@@ -78,3 +78,24 @@ def level_action(q: torch.Tensor | np.ndarray, step: int | None, climb: int | No
 
 
 __all__ = ["LEVEL_KEY", "RULE_KEY", "RULES", "check_climb", "level_action", "policy_climb", "vertical_moves"]
+
+
+INPUTS_KEY = "inputs"
+"""The key of a policy file's metadata that names what its network takes: ``frame`` (the camera's frame), and
+``last_move`` (its UAV's move of the previous step, none at an episode's first step). A file without the key
+takes the frame alone."""
+INPUTS = ("frame", "last_move")
+
+
+def policy_takes_last_move(info: object, where: str) -> bool:
+    """Whether a policy file's metadata ``info`` says its network also takes its UAV's last move, or a one-line
+    error naming ``where`` for an input this flier does not give."""
+    info = info if isinstance(info, dict) else {}
+    inputs = info.get(INPUTS_KEY, ["frame"])
+    if not isinstance(inputs, list) or "frame" not in inputs:
+        raise ValueError(f"{where}: {INPUTS_KEY} = {inputs!r} is not a list of inputs that holds 'frame'")
+    unknown = [name for name in inputs if name not in INPUTS]
+    if unknown:
+        raise ValueError(f"{where} needs the input {unknown[0]!r}, which this flier does not give (it gives "
+                         f"{' and '.join(repr(name) for name in INPUTS)})")
+    return "last_move" in inputs

@@ -18,11 +18,12 @@ import json
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import torch
 from torch import nn
 
+from agents.levels import INPUTS_KEY
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
@@ -39,9 +40,12 @@ class GreedyPolicy(nn.Module):
     """uint8 frames (84, 84, 3) -> int64 action of shape (), or (N, 84, 84, 3) -> int64 actions (N,).
 
     The products of ``QNetwork``'s forward pass, in its order, on weights in the layout it computes them in.
+    A network that also takes its UAV's last move (``takes_last``) is flown with ``q_values_after(frames,
+    last)``, ``last`` the move of the previous step (int64, () or (N,); ``training.networks.LAST_NONE`` at an
+    episode's first step); its ``forward`` and ``q_values``, which have no move to go on, refuse.
     """
 
-    __constants__ = ["distributional", "dueling"]
+    __constants__ = ["distributional", "dueling", "takes_last"]
 
     def __init__(self, network: QNetwork) -> None:
         super().__init__()
@@ -64,6 +68,9 @@ class GreedyPolicy(nn.Module):
         self.register_buffer("head_bias", network.head_bias.detach().clone())
         if self.distributional:
             self.register_buffer("support", network.support.clone())
+        self.takes_last = network.last_move
+        self.register_buffer("last_move_weight", network.last_move_weight.detach().clone() if network.last_move
+                             else torch.zeros(0, torso.fc1_weight.shape[0]))
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.q_values(frames).argmax(dim=-1)
@@ -71,16 +78,37 @@ class GreedyPolicy(nn.Module):
     @torch.jit.export
     def q_values(self, frames: torch.Tensor) -> torch.Tensor:
         """Q-values (actions,) of one frame, or (N, actions) of N frames."""
+        if self.takes_last:
+            raise ValueError("this policy also takes its UAV's last move: fly it with q_values_after(frames, last)")
+        return self._scores(frames, None)
+
+    @torch.jit.export
+    def q_values_after(self, frames: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        """Q-values as ``q_values``, of frames whose UAV's move of the previous step was ``last`` (int64, () for
+        one frame or (N,); ``num_actions`` where it made none). A frame-only policy ignores ``last``."""
+        if not self.takes_last:
+            return self._scores(frames, None)
+        return self._scores(frames, last)
+
+    def _scores(self, frames: torch.Tensor, last: Optional[torch.Tensor]) -> torch.Tensor:  # noqa: UP045 (TorchScript)
         if frames.dtype != torch.uint8:
             raise ValueError("expected uint8 frames, got another dtype")
         single = frames.dim() == 3
         batch = frames.unsqueeze(0) if single else frames
         if batch.dim() != 4 or batch.shape[1:] != self.frame_shape or batch.shape[0] == 0:
             raise ValueError(f"expected frames of shape (84, 84, 3) or (N, 84, 84, 3), N >= 1, got {frames.shape}")
-        q = self._head(self._torso(batch))
+        extra: Optional[torch.Tensor] = None  # noqa: UP045
+        if last is not None:
+            moves = last.reshape(-1)
+            if moves.dtype != torch.int64 or moves.shape[0] != batch.shape[0]:
+                raise ValueError("expected one int64 last move per frame")
+            if bool(((moves < 0) | (moves > self.num_actions)).any()):
+                raise ValueError("a last move is outside 0 .. num_actions (num_actions: none)")
+            extra = self.last_move_weight[moves]
+        q = self._head(self._torso(batch, extra))
         return q[0] if single else q
 
-    def _torso(self, frames: torch.Tensor) -> torch.Tensor:
+    def _torso(self, frames: torch.Tensor, extra: Optional[torch.Tensor]) -> torch.Tensor:  # noqa: UP045
         n = frames.shape[0]
         # conv1's 4x4 patches in the order of training.networks.pack_frames: (N * 400, 48).
         patches = frames[:, :80, :80].reshape(n, 5, 4, 4, 5, 4, 4, 3).permute(0, 1, 4, 2, 5, 3, 6, 7)
@@ -88,7 +116,10 @@ class GreedyPolicy(nn.Module):
         h = torch.mm(h.view(n * 25, -1), self.conv2_weight).add_(self.conv2_bias).relu_().view(n, -1)
         scale = self.addmm_scale
         h = torch.addmm(self.conv3_bias, h, self.conv3_weight, beta=scale, alpha=scale).relu_()
-        h = torch.tanh(torch.addmm(self.fc1_bias, h, self.fc1_weight.t(), beta=scale, alpha=scale))
+        h = torch.addmm(self.fc1_bias, h, self.fc1_weight.t(), beta=scale, alpha=scale)
+        if extra is not None:
+            h = h + extra
+        h = torch.tanh(h)
         return torch.tanh(torch.addmm(self.fc2_bias, h, self.fc2_weight.t(), beta=scale, alpha=scale))
 
     def _head(self, features: torch.Tensor) -> torch.Tensor:
@@ -145,6 +176,7 @@ def export_policy(checkpoint: Path, out: Path, *, uav: int | None, action_names:
         "software_version": __version__,
         "checkpoint": str(checkpoint),
         "updates": int(state["updates"]),
+        INPUTS_KEY: ["frame", "last_move"] if network.last_move else ["frame"],
     }
     if flight_levels:
         if info["uav"] is None:
@@ -247,6 +279,9 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
         _check_independent(about)
         with _quiet_jit():
             modules = [torch.jit.load(str(source / name), map_location="cpu") for name in manifest["policies"]]
+        if any(getattr(module, "takes_last", False) for module in modules):
+            raise ValueError(f"{source}: its networks also take their UAV's last move, and an ensemble flies "
+                             "frames only")
         return about, modules
     from training.evaluate import snapshot_files
 
@@ -264,6 +299,9 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
     about = {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
              "scenario": config.scenario, "steps": steps, "run": run, "flight_levels": run_flight_levels(source)}
     _check_independent(about)
+    if config.last_move_input:
+        raise ValueError(f"{source}: its networks also take their UAV's last move, and an ensemble flies frames "
+                         "only")
     with _quiet_jit():
         modules = [torch.jit.script(GreedyPolicy(load_policy_network(path, config).eval())) for path in files]
     return about, modules

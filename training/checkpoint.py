@@ -209,7 +209,8 @@ def load_policy_network(path: Path, config: TrainConfig) -> QNetwork:
     """The online network of a learner checkpoint, for acting only: no replay is built or read."""
     state = read_learner_file(path)
     check_compatible(state, config, path)
-    network = QNetwork(config.algo, num_atoms=config.num_atoms, v_min=config.v_min, v_max=config.v_max)
+    network = QNetwork(config.algo, num_atoms=config.num_atoms, v_min=config.v_min, v_max=config.v_max,
+                       last_move=config.last_move_input)
     try:
         network.load_state_dict(state["online"])
     except RuntimeError as exc:

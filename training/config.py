@@ -156,12 +156,18 @@ class TrainConfig:
     greedy move rather than the target network's, so the values are first fitted to the returns of the policy
     the run starts from (a distilled network's scores are logits, not returns); then plain TD. 0: none."""
 
+    last_move_input: bool = False
+    """The network also takes its UAV's move of the previous step (``training.networks.QNetwork``'s
+    ``last_move``), as well as the frame; every flier of it says that move (none at an episode's first step)."""
+
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
         _check_choice("policy", self.policy, POLICIES)
         _check_choice("preset", self.preset, PRESETS)
         _check_choice("augment", self.augment, AUGMENTS)
         _check_choice("update_priority", self.update_priority, UPDATE_PRIORITIES)
+        if not isinstance(self.last_move_input, bool):
+            raise ValueError(f"last_move_input = {self.last_move_input!r} is not allowed: true or false")
         if not isinstance(self.update_stagger, bool):
             raise ValueError(f"update_stagger = {self.update_stagger!r} is not allowed: true or false")
         if not isinstance(self.scenario, str) or not self.scenario:

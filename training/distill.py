@@ -44,7 +44,7 @@ from training.config import AUGMENTS, make_config
 from training.learner import Learner
 from training.levels import UP, check_flight_levels, climb_steps, level_action
 from training.metrics import EpisodeTally, Window
-from training.networks import PACKED_FRAME_BYTES, pack_frames
+from training.networks import LAST_NONE, PACKED_FRAME_BYTES, last_moves, load_weights, pack_frames
 from training.replay import Lz4Frames
 from training.runtime import configure_torch
 from training.teacher import (
@@ -139,6 +139,11 @@ class DistillConfig:
     """Each UAV's network learns from every UAV's stored frames, not only its own. The networks stay one per UAV
     and each flies on its own camera alone; only what they are taught from is pooled (three times the frames with
     three UAVs). False: each from its own (and a run is the run it was)."""
+    last_move: bool = False
+    """Each network also takes its UAV's move of the previous step (the move flown, whoever chose it; none at an
+    episode's first step), stored with every frame: a frame alone cannot tell a slide held along a block from the
+    same slide about to be reversed. A frame-only start (``init_from``) starts it unchanged, and its stored frames,
+    which carry no last move, are taught with none. False: the frame only."""
     init_from: str = ""
     """What starts each UAV's network (a fine-tuning run): a run folder's latest checkpoint (a distillation's
     stored frames too), a snapshot folder or a policy folder (``FOLDER#K``: member K of each ensemble, as
@@ -175,6 +180,8 @@ class DistillConfig:
             raise ValueError(f"noise = {self.noise!r} is out of range: 0 .. 1")
         if not isinstance(self.share_frames, bool):
             raise ValueError(f"share_frames = {self.share_frames!r} is not true or false")
+        if not isinstance(self.last_move, bool):
+            raise ValueError(f"last_move = {self.last_move!r} is not true or false")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -200,14 +207,16 @@ class Distiller:
         self.agents = list(self.env.possible_agents)
         self.train_config = make_config("c51-duel", "cpu", scenario=config.scenario, seed=config.seed,
                                         augment=config.augment if config.augment_pad else "none",
-                                        augment_pad=config.augment_pad)
+                                        augment_pad=config.augment_pad, last_move_input=config.last_move)
         self.learners = [Learner(self.train_config, config.seed + i) for i in range(len(self.agents))]
         self.optimizers = [torch.optim.Adam(ln.online.parameters(), lr=config.learning_rate) for ln in self.learners]
         self.frames = [self._new_store() for _ in self.agents]
         """Each UAV's stored frames (packed), a ring of ``max_frames`` slots, each frame LZ4-compressed (about 1 KB of
         its 21 KB on the cities' frames): an empty slot costs a pointer, so the ring is not grown."""
-        self.labels = [np.zeros(config.max_frames, dtype=np.uint8) for _ in self.agents]
-        """Each UAV's labels: bit ``m`` set where move ``m`` starts a shortest route."""
+        self.labels = [np.zeros(config.max_frames, dtype=self._label_dtype) for _ in self.agents]
+        """Each UAV's labels: bit ``m`` set where move ``m`` starts a shortest route (``GIVE_WAY_FLAG`` where the
+        teacher gave way); with ``last_move``, the UAV's last move plus one in the bits from ``LAST_SHIFT`` (0
+        where none is known: a frame stored without it)."""
         self.count = [0] * len(self.agents)
         self.next = [0] * len(self.agents)
         self.serial = [0] * len(self.agents)
@@ -249,6 +258,10 @@ class Distiller:
         self._load_frames(run_dir, state)
         return self
 
+    @property
+    def _label_dtype(self) -> type:
+        return np.uint16 if self.config.last_move else np.uint8
+
     def _new_store(self) -> Lz4Frames:
         return Lz4Frames(self.config.max_frames, (PACKED_FRAME_BYTES,))
 
@@ -256,7 +269,7 @@ class Distiller:
         """Each UAV's stored frames and labels, as a distillation's saved ``state`` lists them in ``run_dir``."""
         size = self.config.max_frames
         for uav, (segments, end) in enumerate(zip(state["segments"], state["serial"], strict=True)):
-            store, self.labels[uav] = self._new_store(), np.zeros(size, dtype=np.uint8)
+            store, self.labels[uav] = self._new_store(), np.zeros(size, dtype=self._label_dtype)
             self.frames[uav] = store
             covered = end
             segments = [seg for seg in segments if seg[1] > end - size]  # older ones the ring has overwritten
@@ -284,8 +297,8 @@ class Distiller:
 
             start = dataclasses.replace(self.train_config, init_from=str(source))
             for learner, network in zip(self.learners, init_networks(start, len(self.learners)), strict=True):
-                learner.online.load_state_dict(network.state_dict())
-                learner.target.load_state_dict(network.state_dict())
+                load_weights(learner.online, network.state_dict())
+                load_weights(learner.target, network.state_dict())
             return
         config, record = read_run(source)
         if config.algo != self.train_config.algo or config.policy != "ip":
@@ -294,10 +307,13 @@ class Distiller:
         if len(record["learners"]) != len(self.learners):
             raise ValueError(f"init_from = {str(source)!r} has {len(record['learners'])} UAVs' networks, scenario "
                              f"{self.config.scenario!r} has {len(self.learners)} UAVs")
+        if config.last_move_input and not self.config.last_move:
+            raise ValueError(f"init_from = {str(source)!r}: its networks also take their UAV's last move; give "
+                             "--last-move to start from them")
         for learner, name in zip(self.learners, record["learners"], strict=True):
             network = load_policy_network(source / name, config)
-            learner.online.load_state_dict(network.state_dict())
-            learner.target.load_state_dict(network.state_dict())
+            load_weights(learner.online, network.state_dict())
+            load_weights(learner.target, network.state_dict())
         state = record.get("distilled", {}).get("state")
         if state is None:
             return
@@ -351,6 +367,7 @@ class Distiller:
             observations, _ = self.env.reset(seed=episode_seed(self.config.seed, self.episodes))
             self.episodes += 1
             teachers = {a: self._teacher(self.env.positions[i], i) for i, a in enumerate(self.agents)}
+            last: dict[str, int | None] = dict.fromkeys(self.agents)  # each UAV's move flown at the last step
             tally, step = EpisodeTally(), 0
             while self.env.agents:
                 actions = {}
@@ -366,15 +383,17 @@ class Distiller:
                         moves, waits = teacher.decide(self.env.positions[i], self.env.target_xy, others)
                     else:
                         moves, waits = teacher.actions(self.env.positions[i], self.env.target_xy), False
-                    own = self._own_move(i, observations[agent], step, climb)
-                    self._store(i, observations[agent], sum(1 << m for m in moves) | (GIVE_WAY_FLAG if waits else 0))
+                    own = self._own_move(i, observations[agent], step, climb, last[agent])
+                    self._store(i, observations[agent], sum(1 << m for m in moves) | (GIVE_WAY_FLAG if waits else 0),
+                                last[agent])
                     if self.config.encounters and self.rng.random() < self.config.encounters:
-                        self._store_encounter(agent, teacher)
+                        self._store_encounter(agent, teacher, last[agent])
                     agree += own in moves
                     decisions += 1
                     actions[agent] = self._teachers_move(moves) if self.rng.random() < beta else own
                     if hasattr(teacher, "flown"):  # a teacher that holds a slide holds the one flown
                         teacher.flown(actions[agent])
+                last.update(actions)
                 observations, rewards, terms, truncs, infos = self.env.step(actions)
                 step += 1
                 self.env_steps += 1
@@ -391,13 +410,15 @@ class Distiller:
             return SLIDES[int(self.rng.integers(len(SLIDES)))]
         return moves[0]
 
-    def _own_move(self, uav: int, frame: np.ndarray, step: int, climb: int | None) -> int:
-        """The student's move as it flies: its greedy move, kept to its level where it has one."""
+    def _own_move(self, uav: int, frame: np.ndarray, step: int, climb: int | None, last: int | None = None) -> int:
+        """The student's move as it flies: its greedy move (given its ``last`` move, where its network takes
+        it), kept to its level where it has one."""
         with torch.no_grad():
-            q = self.learners[uav].online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+            q = self.learners[uav].online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
+                                                   last_moves([last]))
         return level_action(q, step, climb)
 
-    def _store_encounter(self, agent: str, teacher: GiveWay) -> None:
+    def _store_encounter(self, agent: str, teacher: GiveWay, last: int | None = None) -> None:
         """Store the frame ``agent`` would see with another UAV moved to a random place ahead of its camera,
         labelled by the teacher as if that UAV were there (``encounters``)."""
         i = self.agents.index(agent)
@@ -417,7 +438,7 @@ class Distiller:
         live = (self.agents.index(a) for a in self.env.agents if a != agent)
         in_view = [shown] + [self.env.positions[k] for k in live if k != j]  # j stands at ``shown`` now
         moves = teacher.actions(position, self.env.target_xy, in_view)
-        self._store(i, frame, sum(1 << m for m in moves) | GIVE_WAY_FLAG)  # drawn as often as the waits
+        self._store(i, frame, sum(1 << m for m in moves) | GIVE_WAY_FLAG, last)  # drawn as often as the waits
 
     def _teacher(self, start: np.ndarray, index: int) -> RouteTeacher | StreetTeacher | GiveWay:
         """The teacher of UAV number ``index`` for the episode now begun, from its take-off position."""
@@ -426,11 +447,13 @@ class Distiller:
                             layer_steps=self.config.layer_steps or self.config.flight_levels, index=index,
                             give_way_m=self.config.give_way_m)
 
-    def _store(self, uav: int, frame: np.ndarray, label: int) -> None:
+    def _store(self, uav: int, frame: np.ndarray, label: int, last: int | None = None) -> None:
         """Keep a frame with its label (a bit mask of the teacher's moves, and ``GIVE_WAY_FLAG`` where the
-        teacher gave way)."""
+        teacher gave way) and, with ``last_move``, the UAV's ``last`` move (None: none)."""
         slot = self.next[uav]
         self.frames[uav].put(slot, pack_frames(frame))
+        if self.config.last_move:
+            label = int(label) | ((LAST_NONE if last is None else int(last)) + 1) << LAST_SHIFT
         self.labels[uav][slot] = int(label)
         self.count[uav] = max(self.count[uav], slot + 1)
         self.next[uav] = (slot + 1) % self.config.max_frames
@@ -456,7 +479,8 @@ class Distiller:
                     rows = np.concatenate([rows, waited[self.rng.integers(len(waited), size=extra)]])
                 batch = learner.augmented(frames[rows])  # shifted as the run's train config says
                 allowed = torch.from_numpy((labels[rows, None] >> MOVE_BITS) & 1).bool()
-                loss = set_cross_entropy(net.q_values(batch), allowed)
+                loss = set_cross_entropy(net.q_values(batch, stored_last_moves(labels[rows])
+                                                      if self.config.last_move else None), allowed)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -533,6 +557,15 @@ class Distiller:
 
 MOVE_BITS = np.arange(N_ACTIONS, dtype=np.uint8)
 GIVE_WAY_FLAG = 1 << N_ACTIONS
+LAST_SHIFT = 8
+"""With ``last_move``, a label's bits from here hold the UAV's last move plus one (0: none known)."""
+
+
+def stored_last_moves(labels: np.ndarray) -> torch.Tensor:
+    """The last moves stored in labels (``LAST_SHIFT``), as a last-move network's ``last`` input: none where a
+    frame was stored without one."""
+    code = (labels.astype(np.int64) >> LAST_SHIFT) & 0xF
+    return torch.from_numpy(np.where(code == 0, LAST_NONE, code - 1))
 """The label bit above the moves' that marks a frame where the teacher gave way (``GiveWay``)."""
 ENCOUNTER_REACH = 1.75
 """An encounter frame shows the other UAV up to this many times ``give_way_m`` ahead: about as often beyond the

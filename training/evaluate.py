@@ -16,11 +16,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.levels import policy_takes_last_move
 from training.checkpoint import load_policy_network
 from training.config import TrainConfig
 from training.levels import check_flight_levels, climb_steps, level_action, policy_climb, run_flight_levels
 from training.metrics import EpisodeTally, wilson_interval
-from training.networks import QNetwork
+from training.networks import QNetwork, last_moves
 from training.runtime import configure_torch
 from training.trainer import read_run
 from world import UavCityEnv, episode_seed, load_scenario
@@ -103,15 +104,18 @@ def _policy_folder_actors(folder: Path) -> tuple[list[Callable[..., int]], str, 
         except json.JSONDecodeError:
             info = {}
         climb = policy_climb(info, str(folder / name))
-        actors.append(functools.partial(_scripted_action, scripted, climb=climb))
+        actors.append(functools.partial(_scripted_action, scripted, climb=climb,
+                                        takes_last=policy_takes_last_move(info, str(folder / name))))
     return actors, scenario, "policies"
 
 
 def _scripted_action(policy: Any, frame: np.ndarray, values: list | None = None, *, climb: int | None = None,
-                     step: int | None = None) -> int:
-    """As ``greedy_action``, for an exported policy (its Q-values only: no C51 mass is recorded)."""
+                     step: int | None = None, last: int | None = None, takes_last: bool = False) -> int:
+    """As ``greedy_action``, for an exported policy (its Q-values only: no C51 mass is recorded); one that
+    ``takes_last`` is given the UAV's ``last`` move."""
     with torch.no_grad():
-        q = policy.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        batch = torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0)
+        q = policy.q_values_after(batch, last_moves([last])) if takes_last else policy.q_values(batch)
         return _chosen(q, values, climb=climb, step=step)
 
 
@@ -134,12 +138,14 @@ def parse_condition(text: str) -> dict[str, Any]:
 
 
 def greedy_action(network: QNetwork, frame: np.ndarray, values: list | None = None, *, climb: int | None = None,
-                  step: int | None = None) -> int:
+                  step: int | None = None, last: int | None = None) -> int:
     """The action of highest Q (kept to a flight level where ``climb`` is set, at episode step ``step``); with
     ``values``, also appends (Q of it, its lead over the next action, the probability its C51 distribution puts
-    on the top atom of the support, NaN for the other heads)."""
+    on the top atom of the support, NaN for the other heads). ``last``: the UAV's move of the previous step
+    (None: none), for a network that takes it; the others ignore it."""
     with torch.no_grad():
-        out = network(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+        out = network(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
+                      last_moves([last]) if network.last_move else None)
         if not network.distributional:
             return _chosen(out, values, climb=climb, step=step)
         return _chosen(network.expected_q(out), values, lambda action: float(out[0, action, -1].exp()),
@@ -173,7 +179,7 @@ def teacher_actors(env: Any, name: str, close_in_deg: float = 0.0, turn_margin_m
     agents = list(env.possible_agents)
     planned: dict[str, Any] = {}
 
-    def actor(agent: str, frame: np.ndarray, values: list | None = None) -> int:
+    def actor(agent: str, frame: np.ndarray, values: list | None = None, last: int | None = None) -> int:
         index = agents.index(agent)
         position = env.positions[index]
         if env.step_count == 0 or agent not in planned:
@@ -275,7 +281,8 @@ def evaluate(
                 raise ValueError(f"{source} has {len(actors_list)} independent policies but scenario {scenario!r} "
                                  f"has {len(agents)} UAVs")
             # The episode's step, for policies that fly a level (every UAV steps at once, so it is the world's).
-            actors = {agent: lambda frame, actor=actor, env=env: actor(frame, values=values, step=env.step_count)
+            actors = {agent: lambda frame, last=None, actor=actor, env=env: actor(frame, values=values,
+                                                                                   step=env.step_count, last=last)
                       for agent, actor in zip(agents, actors_now, strict=True)}
         labeller = None
         if label_with is not None:
@@ -284,7 +291,7 @@ def evaluate(
             labeller = TeacherLabels(env, label_with, label_layers)
             actors = {agent: labeller.wrap(agent, actor) for agent, actor in actors.items()}
         try:
-            result = run_episodes(env, actors, episodes=episodes, seed=seed)
+            result = run_episodes(env, actors, episodes=episodes, seed=seed, with_last=True)
         finally:
             env.close()
         result.update(condition=label, overrides=dict(condition))
@@ -309,8 +316,10 @@ def evaluate(
     return overall
 
 
-def run_episodes(env: Any, actors: dict[str, Callable[[np.ndarray], int]], *, episodes: int, seed: int) -> dict:
-    """Episodes where each UAV's action is ``actors[uav](frame)``; episode k's world seed as in training.
+def run_episodes(env: Any, actors: dict[str, Callable[..., int]], *, episodes: int, seed: int,
+                 with_last: bool = False) -> dict:
+    """Episodes where each UAV's action is ``actors[uav](frame)`` (``actors[uav](frame, last=move)`` with
+    ``with_last``: the UAV's move of the previous step, None at the first); episode k's world seed as in training.
 
     The summary (``summarise``) plus ``per_episode``: each episode's tally and the city it flew.
     """
@@ -318,8 +327,13 @@ def run_episodes(env: Any, actors: dict[str, Callable[[np.ndarray], int]], *, ep
     for k in range(episodes):
         observations, _ = env.reset(seed=episode_seed(seed, k))
         tally, step = EpisodeTally(), 0
+        last: dict[str, int | None] = dict.fromkeys(env.possible_agents)
         while env.agents:
-            actions = {agent: actors[agent](observations[agent]) for agent in env.agents}
+            if with_last:
+                actions = {agent: actors[agent](observations[agent], last=last[agent]) for agent in env.agents}
+                last.update(actions)
+            else:
+                actions = {agent: actors[agent](observations[agent]) for agent in env.agents}
             observations, rewards, terminations, truncations, infos = env.step(actions)
             step += 1
             tally.add_step(rewards, terminations, truncations, infos, step)

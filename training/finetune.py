@@ -22,10 +22,14 @@ import torch
 
 from training.checkpoint import read_learner_file
 from training.config import TrainConfig
-from training.networks import CHANNELS, QNetwork
+from training.networks import CHANNELS, QNetwork, load_weights
 
 SUPPORT_FIELDS = ("algo", "num_atoms", "v_min", "v_max")
 """What a starting network must share with the run it starts (its head's shape and support)."""
+
+
+_LAST_MOVE_SOURCE = ("init_from = {source!r}: its networks also take their UAV's last move, which swarm train's replay "
+                     "does not keep; start a swarm distill from it instead")
 
 
 def init_networks(config: TrainConfig, num_learners: int) -> list[QNetwork]:
@@ -51,6 +55,8 @@ def init_networks(config: TrainConfig, num_learners: int) -> list[QNetwork]:
                 raise ValueError(f"init_from = {config.init_from!r} is neither a run folder (checkpoint.json), a "
                                  "snapshot folder (learner_<i>.pt) nor a policy folder (manifest.json)")
             saved = json.loads(read_learner_file(files[0])["config"])
+        if saved.get("last_move_input") and not config.last_move_input:
+            raise ValueError(_LAST_MOVE_SOURCE.format(source=config.init_from))
         for name in SUPPORT_FIELDS:
             if saved[name] != getattr(config, name):
                 raise ValueError(f"init_from = {config.init_from!r} has {name} = {saved[name]!r}, this run "
@@ -86,7 +92,7 @@ def _learner_files(files: list[Path], config: TrainConfig) -> list[QNetwork]:
         state = read_learner_file(path)
         network = _network(config)
         try:
-            network.load_state_dict(state["online"])
+            load_weights(network, state["online"])
         except RuntimeError as exc:
             raise ValueError(f"init_from: {path} does not fit a {config.algo} network: {exc}") from None
         networks.append(network)
@@ -107,6 +113,8 @@ def _policy_folder(folder: Path, config: TrainConfig, member: int | None) -> tup
         extra = {"policy.json": ""}
         scripted = torch.jit.load(str(path), _extra_files=extra)
         info = json.loads(extra["policy.json"] or "{}")
+        if "last_move" in info.get("inputs", ()) and not config.last_move_input:
+            raise ValueError(_LAST_MOVE_SOURCE.format(source=config.init_from))
         members = info.get("ensemble") or []
         buffers = scripted.state_dict()
         if members and member is None:
@@ -144,14 +152,17 @@ def _from_exported(buffers: dict[str, torch.Tensor], config: TrainConfig, path: 
         network = _network(config)
         if network.distributional:
             state["support"] = buffers["support"]
-        network.load_state_dict({k: v.contiguous().clone() for k, v in state.items()})
+        if buffers.get("last_move_weight", torch.zeros(0)).numel():  # a frame-only file holds it empty
+            state["last_move_weight"] = buffers["last_move_weight"]
+        load_weights(network, {k: v.contiguous().clone() for k, v in state.items()})
     except (KeyError, RuntimeError) as exc:
         raise ValueError(f"init_from: {path} does not fit a {config.algo} network: {exc}") from None
     return network
 
 
 def _network(config: TrainConfig) -> QNetwork:
-    return QNetwork(config.algo, num_atoms=config.num_atoms, v_min=config.v_min, v_max=config.v_max)
+    return QNetwork(config.algo, num_atoms=config.num_atoms, v_min=config.v_min, v_max=config.v_max,
+                    last_move=config.last_move_input)
 
 
 def start_learners(learners: list, config: TrainConfig, first_uav: int = 0) -> None:

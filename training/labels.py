@@ -41,10 +41,10 @@ class TeacherLabels:
         self.moves: Counter[str] = Counter()
         self.agreeing: Counter[str] = Counter()
 
-    def wrap(self, agent: str, actor: Callable[[np.ndarray], int]) -> Callable[[np.ndarray], int]:
-        """``actor`` for UAV ``agent``, each of its moves labelled on the way."""
+    def wrap(self, agent: str, actor: Callable[..., int]) -> Callable[..., int]:
+        """``actor`` for UAV ``agent``, each of its moves labelled on the way (its ``last`` move handed on)."""
 
-        def act(frame: np.ndarray) -> int:
+        def act(frame: np.ndarray, last: int | None = None) -> int:
             from training.teacher import make_teacher
 
             index = self.agents.index(agent)
@@ -56,7 +56,7 @@ class TeacherLabels:
             teacher = self.teachers[agent]
             said = teacher.actions(position, self.env.target_xy)
             reason = getattr(teacher, "reason", "") or UNSTATED
-            move = actor(frame)
+            move = actor(frame, last=last)
             if hasattr(teacher, "flown"):
                 teacher.flown(move)
             agreed = move in said

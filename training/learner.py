@@ -145,7 +145,8 @@ class Learner:
 
     def _network(self) -> QNetwork:
         c = self.config
-        return QNetwork(c.algo, num_atoms=c.num_atoms, v_min=c.v_min, v_max=c.v_max, generator=self.torch_generator)
+        return QNetwork(c.algo, num_atoms=c.num_atoms, v_min=c.v_min, v_max=c.v_max,
+                        last_move=c.last_move_input, generator=self.torch_generator)
 
     @property
     def epsilon(self) -> float:

@@ -19,6 +19,12 @@ Gathering conv1's patches moves 12-byte pieces (4 pixels x 3 channels) and costs
 replay therefore stores frames *packed* (``pack_frames``): the same 21,168 bytes reordered once, when
 stored, so that the first 19,200 bytes are conv1's patches in the order the torso reads them and the
 rest is the unused border. ``forward`` takes frames either way: (B, 84, 84, 3) or packed (B, 21168).
+
+A network built with ``last_move=True`` also takes the move its UAV made at the previous step (``LAST_NONE``
+at an episode's first step): a learned vector per move added to the first hidden layer's input, zero at the
+start, so that such a network started from a frame-only one's weights scores every frame as that one does.
+A frame alone cannot tell a slide the UAV is holding along a block from the same slide about to be reversed;
+its last move can.
 """
 
 from __future__ import annotations
@@ -38,6 +44,13 @@ HIDDEN = 256
 _USED = 80
 PATCH_BYTES = _USED * _USED * 3
 PACKED_FRAME_BYTES = 84 * 84 * 3
+LAST_NONE = N_ACTIONS
+"""The last-move input at an episode's first step, where the UAV has made no move yet."""
+
+
+def last_moves(moves: list[int | None] | tuple[int | None, ...]) -> torch.Tensor:
+    """The ``last`` input of a last-move network for a batch: each UAV's previous move, None where it made none."""
+    return torch.tensor([LAST_NONE if move is None else int(move) for move in moves], dtype=torch.int64)
 
 
 def pack_frames(frames: np.ndarray) -> np.ndarray:
@@ -89,8 +102,9 @@ class Torso(nn.Module):
         self.fc2_weight = _glorot((HIDDEN, HIDDEN), generator)
         self.fc2_bias = _zeros(HIDDEN)
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 frames (B, 84, 84, 3) or packed frames (B, 21168) -> features (B, 256)."""
+    def forward(self, frames: torch.Tensor, fc1_extra: torch.Tensor | None = None) -> torch.Tensor:
+        """uint8 frames (B, 84, 84, 3) or packed frames (B, 21168) -> features (B, 256); ``fc1_extra`` (B, 256),
+        where given, is added to the first hidden layer's input."""
         batch = frames.shape[0]
         c1, c2, c3 = CHANNELS
         patches = _conv1_patches(frames)
@@ -104,7 +118,10 @@ class Torso(nn.Module):
         h = torch.mm(h, w2).add_(self.conv2_bias).relu_().view(batch, 25 * c2)
         w3 = self.conv3_weight.permute(2, 3, 1, 0).reshape(25 * c2, c3)
         h = torch.addmm(self.conv3_bias, h, w3).relu_()
-        h = torch.tanh(torch.addmm(self.fc1_bias, h, self.fc1_weight.t()))
+        h = torch.addmm(self.fc1_bias, h, self.fc1_weight.t())
+        if fc1_extra is not None:
+            h = h + fc1_extra
+        h = torch.tanh(h)
         return torch.tanh(torch.addmm(self.fc2_bias, h, self.fc2_weight.t()))
 
     def matmul_shapes(self) -> list[tuple[int, int, int]]:
@@ -147,7 +164,8 @@ class QNetwork(nn.Module):
       atoms on [v_min, v_max]; Q is the expectation over the support.
 
     ``forward`` returns Q-values (B, actions) for dqn and duel, and log-probabilities (B, actions, atoms)
-    for c51-duel; ``q_values`` gives Q-values for every head, for acting.
+    for c51-duel; ``q_values`` gives Q-values for every head, for acting. With ``last_move``, both also take
+    ``last`` (B,) int64: each frame's UAV's previous move, ``LAST_NONE`` where it made none.
     """
 
     def __init__(
@@ -158,6 +176,7 @@ class QNetwork(nn.Module):
         num_atoms: int = 51,
         v_min: float = -10.0,
         v_max: float = 10.0,
+        last_move: bool = False,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -174,9 +193,13 @@ class QNetwork(nn.Module):
         self.head_bias = _param((outputs,), generator, fan_in=HIDDEN)
         if self.distributional:
             self.register_buffer("support", torch.linspace(v_min, v_max, num_atoms))
+        self.last_move = bool(last_move)
+        if self.last_move:  # one row per move and one for none; zero: the frame-only network's scores
+            self.last_move_weight = _zeros_matrix((num_actions + 1, HIDDEN))
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        out = torch.addmm(self.head_bias, self.torso(frames), self.head_weight.t())
+    def forward(self, frames: torch.Tensor, last: torch.Tensor | None = None) -> torch.Tensor:
+        out = torch.addmm(self.head_bias, self.torso(frames, self._last_move_term(last, frames.shape[0])),
+                          self.head_weight.t())
         if self.algo == "dqn":
             return out
         atoms = self.num_atoms
@@ -187,10 +210,23 @@ class QNetwork(nn.Module):
             return torch.log_softmax(combined, dim=-1)
         return combined.squeeze(-1)
 
-    def q_values(self, frames: torch.Tensor) -> torch.Tensor:
+    def q_values(self, frames: torch.Tensor, last: torch.Tensor | None = None) -> torch.Tensor:
         """Q-values (B, actions) whatever the head."""
-        out = self(frames)
+        out = self(frames, last)
         return self.expected_q(out) if self.distributional else out
+
+    def _last_move_term(self, last: torch.Tensor | None, batch: int) -> torch.Tensor | None:
+        """The first hidden layer's added input for the moves ``last`` (None for a frame-only network, which
+        ignores them)."""
+        if not self.last_move:
+            return None
+        if last is None:
+            raise ValueError("this network also takes each UAV's last move (last_move=True): give `last`")
+        if last.shape != (batch,) or last.dtype != torch.int64:
+            raise ValueError(f"expected last moves of shape ({batch},) int64, got {last.dtype} {tuple(last.shape)}")
+        if bool(((last < 0) | (last > self.num_actions)).any()):
+            raise ValueError(f"a last move is outside 0..{self.num_actions} ({self.num_actions}: none)")
+        return self.last_move_weight[last]
 
     def expected_q(self, log_probs: torch.Tensor) -> torch.Tensor:
         """Expectation over the support of a C51 output (B, actions, atoms) -> (B, actions)."""
@@ -199,6 +235,15 @@ class QNetwork(nn.Module):
     def matmul_shapes(self) -> list[tuple[int, int, int]]:
         """(rows per frame, inner size, outputs) of every matrix product of one forward pass, per frame."""
         return [*self.torso.matmul_shapes(), (1, HIDDEN, self.head_weight.shape[0])]
+
+
+def load_weights(network: QNetwork, state: dict[str, torch.Tensor]) -> None:
+    """``network.load_state_dict(state)``, where a last-move network may start from a frame-only one's weights:
+    its ``last_move_weight`` then stays zero (the start scores every frame as the frame-only network did). Any
+    other key missing or left over is an error, as with ``load_state_dict``."""
+    if network.last_move and "last_move_weight" not in state:
+        state = {**state, "last_move_weight": torch.zeros_like(network.last_move_weight)}
+    network.load_state_dict(state)
 
 
 def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator | None) -> nn.Parameter:
@@ -217,6 +262,10 @@ def _glorot(shape: tuple[int, int], generator: torch.Generator | None) -> nn.Par
 
 def _zeros(size: int) -> nn.Parameter:
     return nn.Parameter(torch.zeros(size))
+
+
+def _zeros_matrix(shape: tuple[int, int]) -> nn.Parameter:
+    return nn.Parameter(torch.zeros(shape))
 
 
 def _param(shape: tuple[int, ...], generator: torch.Generator | None, fan_in: int) -> nn.Parameter:

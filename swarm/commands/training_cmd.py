@@ -215,6 +215,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="each UAV's network learns from every UAV's stored frames, not only its own (three "
                        "times the frames with three UAVs); the networks stay one per UAV, each flying on its own "
                        "camera alone")
+    teach.add_argument("--last-move", action="store_true",
+                       help="each UAV's network also takes its UAV's move of the previous step (the move flown, none "
+                       "at an episode's first step), stored with every frame: a frame alone cannot tell a slide held "
+                       "along a block from the same slide about to be reversed; every flier of the policies then "
+                       "gives it (swarm eval, export, launch and the onboard loader); a frame-only --init-from "
+                       "starts it unchanged")
     teach.add_argument("--init-from", type=Path, default=None, metavar="SOURCE",
                        help="start each UAV's network from SOURCE instead of at random: a run's latest checkpoint "
                        "(a swarm distill or swarm train run of the same scenario's UAVs), a snapshot folder or a "
@@ -474,7 +480,7 @@ def _distill(args: argparse.Namespace) -> int:
                            turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps,
                            give_way_m=args.give_way, encounters=args.encounters,
                            flight_levels=args.flight_levels, noise=args.noise, share_frames=args.share_frames,
-                           init_from="" if args.init_from is None else str(args.init_from))
+                           last_move=args.last_move, init_from="" if args.init_from is None else str(args.init_from))
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 
