@@ -126,9 +126,6 @@ class Policy:
             from training.learner import Learner, update_offset
 
             tcfg = load_config(cfg.train_config)
-            from training.trainer import check_td_inputs
-
-            check_td_inputs(tcfg)
             configure_torch(tcfg.torch_threads)
             n = cfg.num_uavs if cfg.central else 1
             seed = tcfg.seed if cfg.central else tcfg.seed + cfg.uav

@@ -28,8 +28,8 @@ SUPPORT_FIELDS = ("algo", "num_atoms", "v_min", "v_max")
 """What a starting network must share with the run it starts (its head's shape and support)."""
 
 
-_LAST_MOVE_SOURCE = ("init_from = {source!r}: its networks also take their UAV's last move, which swarm train's replay "
-                     "does not keep; start a swarm distill from it instead")
+_LAST_MOVE_SOURCE = ("init_from = {source!r}: its networks also take their UAV's last move; give --last-move "
+                     "(last_move_input = true) to start from them")
 
 
 def init_networks(config: TrainConfig, num_learners: int) -> list[QNetwork]:
@@ -201,3 +201,21 @@ def source_scenario(source: Path) -> str:
         raise ValueError(f"init_from = {str(source)!r} names no scenario: {exc}") from None
     raise ValueError(f"init_from = {str(source)!r} is neither a run folder (checkpoint.json), a snapshot folder "
                      "(learner_<i>.pt) nor a policy folder (manifest.json)")
+
+
+def source_takes_last_move(source: Path) -> bool:
+    """Whether a starting network's source also takes its UAV's last move (a run started from it then does too)."""
+    source, _ = split_member(str(source))
+    if (source / "manifest.json").is_file():
+        names = json.loads((source / "manifest.json").read_text()).get("policies") or []
+        if not names or not (source / names[0]).is_file():
+            return False
+        extra = {"policy.json": ""}
+        torch.jit.load(str(source / names[0]), _extra_files=extra)
+        return "last_move" in json.loads(extra["policy.json"] or "{}").get("inputs", [])
+    if (source / "checkpoint.json").is_file():
+        from training.trainer import read_run
+
+        return read_run(source)[0].last_move_input
+    files = sorted(source.glob("learner_*.pt"))
+    return bool(files) and bool(json.loads(read_learner_file(files[0])["config"]).get("last_move_input"))

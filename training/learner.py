@@ -47,7 +47,7 @@ import torch.nn.functional as F
 
 from swarm.fabric.actions import N_ACTIONS
 from training.config import TrainConfig
-from training.networks import FRAME_SHAPE, PACKED_FRAME_BYTES, QNetwork, pack_frames, unpack_frames
+from training.networks import FRAME_SHAPE, LAST_NONE, PACKED_FRAME_BYTES, QNetwork, pack_frames, unpack_frames
 from training.projection import project_distribution
 from training.replay import Batch, ReplayBuffer
 from training.schedules import linear_epsilon
@@ -156,10 +156,13 @@ class Learner:
         c = self.config
         return linear_epsilon(env_step, c.epsilon_start, c.epsilon_final, c.epsilon_decay_steps)
 
-    def greedy_action(self, frame: np.ndarray, network: QNetwork | None = None) -> int:
-        """argmax_a Q(frame, a) of ``network`` (default: the online network)."""
+    def greedy_action(self, frame: np.ndarray, network: QNetwork | None = None, last: int = LAST_NONE) -> int:
+        """argmax_a Q(frame, a) of ``network`` (default: the online network); ``last``, the move made before the
+        frame, for a network that takes it."""
+        network = network or self.online
         with torch.no_grad():
-            q = (network or self.online).q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0))
+            q = network.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
+                                 torch.tensor([last], dtype=torch.int64) if network.last_move else None)
         return int(q.argmax(dim=1).item())
 
     def acting_network(self, env_step: int) -> QNetwork:
@@ -171,16 +174,17 @@ class Learner:
             self.last_loss = loss
         return network
 
-    def explore_or_exploit(self, frame: np.ndarray, env_step: int, episode_step: int = 0) -> int:
+    def explore_or_exploit(self, frame: np.ndarray, env_step: int, episode_step: int = 0,
+                           last: int = LAST_NONE) -> int:
         """An epsilon-greedy action at ``env_step``; one uniform draw always, a second only when exploring.
         Within the guided span (``guide_steps``) of the episode, ``episode_step`` steps in, the prior's greedy
-        move instead (after the same draw)."""
+        move instead (after the same draw). ``last``: the move made before ``frame`` (``LAST_NONE``: none)."""
         explore = self.rng.random() < self.epsilon_at(max(env_step, self.clock))
         if self.prior is not None and episode_step < self.guided_span(env_step):
-            return self.greedy_action(frame, self.prior)
+            return self.greedy_action(frame, self.prior, last)
         if explore:
             return int(self.rng.integers(N_ACTIONS))
-        return self.greedy_action(frame, self.acting_network(env_step))
+        return self.greedy_action(frame, self.acting_network(env_step), last)
 
     def advance_clock(self, env_steps_done: int) -> None:
         """Run (or, pipelined, start) the updates and target copies due up to ``env_steps_done`` steps, in order."""
@@ -236,12 +240,15 @@ class Learner:
         discounts = torch.from_numpy(batch.discounts)
         rows = torch.arange(actions.shape[0])
         refit = self.prior is not None and tick < self.config.refit_steps
-        out = self.online(frames)
+        lasts = next_lasts = None
+        if self.online.last_move:  # the moves made before each frame, as the replay keeps them
+            lasts, next_lasts = torch.from_numpy(batch.lasts), torch.from_numpy(batch.next_lasts)
+        out = self.online(frames, lasts)
         if self.online.distributional:
             with torch.no_grad():
-                next_probs = self.target(next_frames).exp()
+                next_probs = self.target(next_frames, next_lasts).exp()
                 if refit:  # the starting policy's next move: its own returns are fitted first
-                    best = self.prior.q_values(next_frames).argmax(dim=1)
+                    best = self.prior.q_values(next_frames, next_lasts).argmax(dim=1)
                 else:
                     best = (next_probs * self.target.support).sum(dim=-1).argmax(dim=1)
                 target = project_distribution(next_probs[rows, best], returns, discounts, self.target.support)
@@ -249,9 +256,9 @@ class Learner:
             q = self.online.expected_q(out)
         else:
             with torch.no_grad():
-                next_q = self.target(next_frames)
+                next_q = self.target(next_frames, next_lasts)
                 if refit:
-                    best = self.prior.q_values(next_frames).argmax(dim=1)
+                    best = self.prior.q_values(next_frames, next_lasts).argmax(dim=1)
                     following = next_q[rows, best]
                 else:
                     following = next_q.max(dim=1).values
@@ -260,7 +267,8 @@ class Learner:
             q = out
         weight = self.prior_weight_at(tick) if self.prior is not None else 0.0
         if weight > 0:
-            loss = loss + weight * margin_loss(q, self.prior.q_values(frames).argmax(dim=1), self.config.prior_margin)
+            loss = loss + weight * margin_loss(q, self.prior.q_values(frames, lasts).argmax(dim=1),
+                                               self.config.prior_margin)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -600,7 +608,7 @@ class UavStream:
             if terminated or truncated:
                 self.in_episode = False
                 return None
-        action = learner.explore_or_exploit(frame, env_step, self.episode_step)
+        action = learner.explore_or_exploit(frame, env_step, self.episode_step, replay.before(stream))
         self.episode_step += 1
         replay.add(stream, pack_frames(frame), action, origin=origin)
         learner.transitions += 1

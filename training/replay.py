@@ -14,8 +14,11 @@ A step flagged both terminated and truncated counts as terminated. A chain can a
 latest action's outcome was lost (a gap in the world's steps, an agent that rejoined), so that action is
 forgotten and its frame becomes the bootstrap frame of the step before, as at a truncation.
 
-Each slot also keeps its ``origin``: (world stream, episode, step) of the observation it holds, where the
-caller gives one (-1 otherwise), so a replay can be checked against a recording of the run.
+Each slot also keeps the move made before its frame (``befores``: the action of the slot its stream wrote just
+before, as the world applied it; ``LAST_NONE`` at a chain's first frame), the input of a network that also takes
+its UAV's last move (``training.networks``), and its ``origin``: (world stream, episode, step) of the
+observation it holds, where the caller gives one (-1 otherwise), so a replay can be checked against a recording
+of the run.
 
 Frames are kept by a frame store (``store``): ``"lz4"`` (the default) keeps each frame compressed on its own
 with LZ4 when it is written, and decompresses only the frames a batch draws, when the batch's frames are
@@ -24,7 +27,7 @@ one array. Both give the same bytes back, so the same draws give the same batche
 takes about 1,500 bytes compressed (``swarm bench learner`` measures it), against 21,168 raw; a frame that
 LZ4 does not make smaller is kept uncompressed.
 
-So memory per transition is one frame (compressed or not) plus 46 bytes of bookkeeping (and, compressed,
+So memory per transition is one frame (compressed or not) plus 47 bytes of bookkeeping (and, compressed,
 about 41 bytes of Python object per frame), and one more frame per truncated episode.
 """
 
@@ -35,6 +38,8 @@ from collections.abc import Callable, Sequence
 
 import lz4.block
 import numpy as np
+
+from training.networks import LAST_NONE
 
 # Slot flags.
 HAS_ACTION = 1  # an action was taken from this frame
@@ -59,6 +64,8 @@ class Batch:
         returns: np.ndarray,
         discounts: np.ndarray,
         next_frames: np.ndarray | Callable[[], np.ndarray],
+        lasts: np.ndarray | None = None,
+        next_lasts: np.ndarray | None = None,
     ) -> None:
         self._frames = frames
         self.actions = actions
@@ -68,6 +75,10 @@ class Batch:
         self.discounts = discounts
         """float32 (B,): gamma^k where the target bootstraps after k steps, 0 where the episode terminated."""
         self._next_frames = next_frames
+        self.lasts = lasts
+        """int64 (B,): the move made before each of ``frames`` (``LAST_NONE``: none), where the replay keeps it."""
+        self.next_lasts = next_lasts
+        """int64 (B,): the move made before each of ``next_frames``."""
 
     @property
     def frames(self) -> np.ndarray:
@@ -228,6 +239,8 @@ class ReplayBuffer:
         self.frames: RawFrames | Lz4Frames = FRAME_STORES[store](capacity, self.frame_shape)
         """The frame store: ``frames[slots]`` is a copy of those slots' frames."""
         self.actions = np.zeros(capacity, dtype=np.uint8)
+        self.befores = np.full(capacity, LAST_NONE, dtype=np.uint8)
+        """Per slot: the move made before its frame (the action of its stream's previous slot), or ``LAST_NONE``."""
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.flags = np.zeros(capacity, dtype=np.uint8)
         self.serials = np.full(capacity, NO_SERIAL, dtype=np.int64)
@@ -242,7 +255,7 @@ class ReplayBuffer:
     @property
     def nbytes(self) -> int:
         """Bytes held by the buffer's arrays and its frame store."""
-        arrays = (self.actions, self.rewards, self.flags, self.serials, self.next_serials, self.origins)
+        arrays = (self.actions, self.befores, self.rewards, self.flags, self.serials, self.next_serials, self.origins)
         return self.frames.nbytes + sum(a.nbytes for a in arrays)
 
     def __len__(self) -> int:
@@ -287,6 +300,17 @@ class ReplayBuffer:
         if terminated:
             self.last_serial[stream] = NO_SERIAL
 
+    def before(self, stream: int) -> int:
+        """The move made before the frame ``stream`` writes next: the action of its latest frame (as the world
+        applied it, once its outcome is in), or ``LAST_NONE`` where its chain starts there."""
+        serial = self.last_serial[stream]
+        if serial == NO_SERIAL:
+            return LAST_NONE
+        slot = serial % self.capacity
+        if self.serials[slot] != serial or not self.flags[slot] & HAS_ACTION:
+            return LAST_NONE
+        return int(self.actions[slot])
+
     def pending(self, stream: int) -> tuple[tuple[int, int, int], int] | None:
         """(origin, action) of ``stream``'s latest frame when an action was taken from it and awaits its outcome."""
         serial = self.last_serial[stream]
@@ -319,9 +343,11 @@ class ReplayBuffer:
     def _write(self, stream: int, frame: np.ndarray) -> int:
         if frame.shape != self.frame_shape or frame.dtype != np.uint8:
             raise ValueError(f"expected a uint8 frame of shape {self.frame_shape}, got {frame.dtype} {frame.shape}")
+        before = self.before(stream)
         serial = self.write_count
         slot = serial % self.capacity
         self.frames.put(slot, frame)
+        self.befores[slot] = before
         self.flags[slot] = 0
         self.rewards[slot] = 0.0
         self.serials[slot] = serial
@@ -393,6 +419,8 @@ class ReplayBuffer:
             returns=returns,
             discounts=discounts,
             next_frames=self.frames.take(bootstrap),
+            lasts=self.befores[slots].astype(np.int64),
+            next_lasts=self.befores[bootstrap].astype(np.int64),
         )
 
     def can_sample(self) -> bool:
@@ -410,6 +438,7 @@ class ReplayBuffer:
             "write_count": self.write_count,
             "last_serial": list(self.last_serial),
             "actions": self.actions.copy(),
+            "befores": self.befores.copy(),
             "rewards": self.rewards.copy(),
             "flags": self.flags.copy(),
             "serials": self.serials.copy(),
@@ -425,8 +454,9 @@ class ReplayBuffer:
         self.last_serial = [int(s) for s in state["last_serial"]]
         for key in ("actions", "rewards", "flags", "serials", "next_serials"):
             getattr(self, key)[...] = np.asarray(state[key])
-        # Checkpoints written before origins were kept have none.
+        # Checkpoints written before origins (or the moves before each frame) were kept have none.
         self.origins[...] = np.asarray(state["origins"]) if "origins" in state else -1
+        self.befores[...] = np.asarray(state["befores"]) if "befores" in state else LAST_NONE
 
     def live_serials(self) -> tuple[int, int]:
         """The serial range [first, end) of the frames stored now."""

@@ -57,17 +57,9 @@ Feed = Mapping[str, tuple[np.ndarray, float, bool, bool, bool]]
 """Per UAV: its next UavStream.step arguments but env_step (frame, reward, terminated, truncated, first)."""
 
 
-def check_td_inputs(config: TrainConfig) -> None:
-    """Refuse, in one line, a network that TD learning cannot feed: the replay keeps no transition's last move."""
-    if config.last_move_input:
-        raise ValueError("last_move_input = true: a network that also takes its UAV's last move is taught by "
-                         "swarm distill only (swarm train's replay keeps no transition's last move)")
-
-
 def build_learners(config: TrainConfig, num_uavs: int) -> list[Learner]:
     """IP: one learner per UAV, learner i seeded ``seed + i`` (its updates offset by ``update_offset``). SP: one
     learner with a stream per UAV."""
-    check_td_inputs(config)
     if config.policy == "ip":
         return [Learner(config, config.seed + i, offset=update_offset(config, i)) for i in range(num_uavs)]
     return [Learner(config, config.seed, num_streams=num_uavs)]

@@ -46,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="learner i updates at the steps t where t + i is a multiple of train_every (changes "
                        "the run; default: every learner at the same steps)")
     train.add_argument("--resume", type=Path, metavar="RUN", help="continue the run in this folder")
+    train.add_argument("--last-move", action="store_true",
+                       help="each network also takes its UAV's move of the previous step, as the replay keeps it "
+                       "(the default where --init-from's networks take it)")
     tune = train.add_argument_group(
         "fine-tuning", "start from trained or distilled networks and learn on from the scenario's reward (the "
         "options after --init-from follow the starting network, kept frozen beside the learner)")
@@ -316,6 +319,13 @@ def _train(args: argparse.Namespace) -> int:
 
         if args.config is None or "scenario" not in read_toml_values(args.config):
             given["scenario"] = source_scenario(args.init_from)  # a fine-tune flies its source's scenario
+    if args.resume is None and args.init_from is not None and not args.last_move:
+        from training.finetune import source_takes_last_move
+
+        if source_takes_last_move(args.init_from):
+            given["last_move_input"] = True  # and takes the input its source's networks take
+    if args.last_move:
+        given["last_move_input"] = True
     if args.resume is not None:
         if args.out is not None and args.out != args.resume:
             raise ValueError("give either --out (a new run) or --resume (an existing one), not both")

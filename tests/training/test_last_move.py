@@ -17,14 +17,15 @@ from deploy.export import export_policy, read_policy_info
 from swarm.cli import main
 from swarm.fabric.actions import ACTION_NAMES, N_ACTIONS
 from swarm.launcher import LaunchConfig, Launcher
-from training.checkpoint import save_learner
+from training.checkpoint import load_learner, save_learner
 from training.config import make_config
 from training.distill import DistillConfig, Distiller, set_cross_entropy, stored_last_moves
-from training.evaluate import greedy_action, run_episodes
-from training.finetune import init_networks
+from training.evaluate import greedy_action, load_policies, run_episodes
+from training.finetune import init_networks, start_learners
 from training.learner import Learner
 from training.networks import LAST_NONE, QNetwork, last_moves, load_weights
-from training.trainer import build_learners
+from training.replay import ReplayBuffer
+from training.trainer import read_run
 from world import make_env
 
 RNG_FRAMES = np.random.default_rng(5).integers(0, 256, size=(16, 84, 84, 3), dtype=np.uint8)
@@ -87,9 +88,9 @@ def test_the_last_move_is_learnt_where_the_frame_cannot_tell():
 
 def counting_learner(seed: int = 0) -> Learner:
     """A last-move DQN learner whose greedy move is the move after its last one (``up`` after none): its moves
-    show whether each flier gives it its last move."""
+    show whether each flier gives it its last move. It never explores."""
     config = make_config("dqn", "cpu", scenario="tiny", buffer_size=64, batch_size=8, learning_starts=10,
-                         last_move_input=True)
+                         last_move_input=True, epsilon_start=0.0, epsilon_final=0.0)
     learner = Learner(config, seed=seed)
     network = learner.online
     with torch.no_grad():
@@ -112,6 +113,13 @@ def test_every_flier_gives_a_last_move_policy_its_last_move(tmp_path):
     network = learner.online
     frame = RNG_FRAMES[0]
     assert [greedy_action(network, frame, last=last) for last in (None, 0, 3, 6)] == [0, 1, 4, 0]
+
+    # A training stream acts on the move the replay keeps before the frame (the world's applied one).
+    stream = learner.streams[0]
+    moves = [stream.step(frame, 0.0, False, False, True, 0)]
+    moves += [stream.step(frame, 0.0, False, False, False, k) for k in range(1, 4)]
+    moves += [stream.step(frame, 0.0, False, False, False, 4, applied=6)]
+    assert moves == [0, 1, 2, 3, 0]
 
     # swarm eval's episodes.
     env = make_env("tiny", max_steps=12)
@@ -194,24 +202,76 @@ def test_distill_with_last_move_stores_the_move_flown_before_each_frame(tmp_path
     assert resumed.learners[0].online.last_move
 
 
-def test_a_last_move_source_is_refused_where_it_cannot_fly_in_one_line(tmp_path, capsys):
-    config = DistillConfig(scenario="tiny-wall", teacher="route", iterations=1, episodes_per_iteration=1,
-                           updates_per_iteration=2, last_move=True, augment="none")
-    Distiller(config, tmp_path / "run", announce=lambda line: None).run()
-    # swarm train: its replay keeps no transition's last move.
-    start = make_config("c51-duel", "cpu", scenario="tiny-wall", init_from=str(tmp_path / "run"))
-    with pytest.raises(ValueError, match="replay does not keep") as refused:
+def test_the_replay_keeps_the_move_made_before_every_frame_as_the_world_applied_it():
+    replay = ReplayBuffer(16, gamma=0.9, n_step=2, frame_shape=(2, 2, 1))
+    frame = np.zeros((2, 2, 1), np.uint8)
+    replay.begin_episode(0)
+    assert replay.before(0) == LAST_NONE
+    replay.add(0, frame, 3)
+    assert replay.before(0) == 3
+    replay.record_outcome(0, 1.0, False, False, applied=6)  # the world hovered it: the move made was 6
+    assert replay.before(0) == 6
+    replay.add(0, frame, 2)
+    replay.record_outcome(0, 1.0, False, True)
+    replay.add_final_frame(0, frame)
+    replay.begin_episode(0)
+    replay.add(0, frame, 4)
+    assert replay.befores[:4].tolist() == [LAST_NONE, 6, 2, LAST_NONE]
+    batch = replay.sample(16, np.random.default_rng(0))
+    # The whole transitions are slots 0 and 1, both bootstrapping from the final frame, seen after move 2.
+    pairs = set(zip(batch.lasts.tolist(), batch.next_lasts.tolist(), strict=True))
+    assert pairs == {(LAST_NONE, 2), (6, 2)}
+
+
+@pytest.fixture(scope="module")
+def last_move_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("last-move") / "run"
+    config = DistillConfig(scenario="tiny-wall", teacher="route", iterations=1, episodes_per_iteration=2,
+                           updates_per_iteration=30, last_move=True, augment="none")
+    Distiller(config, folder, announce=lambda line: None).run()
+    return folder
+
+
+def test_swarm_train_fine_tunes_a_last_move_network_from_the_replay(last_move_run, tmp_path):
+    # --init-from a last-move source: the run takes the input too, and starts from exactly its networks.
+    small = tmp_path / "small.toml"
+    small.write_text("learning_starts = 20\ntrain_every = 2\nbatch_size = 8\nbuffer_size = 500\n")
+    assert main(["train", "--init-from", str(last_move_run), "--steps", "60", "--epsilon-start", "0.3",
+                 "--config", str(small), "--out", str(tmp_path / "ft"), "--no-progress", "--log-every", "30",
+                 "--prior-weight", "0.5", "--refit-steps", "30", "--guide-steps", "3"]) == 0
+    config, record = read_run(tmp_path / "ft")
+    assert config.last_move_input
+    source = load_policies(last_move_run)[0][0]
+    trainer_start = Learner(config, config.seed)
+    start_learners([trainer_start], config, 0)
+    frame = make_env("tiny-wall").reset(seed=0)[0]["uav_0"]
+    for last in (None, 2, 5):
+        code = LAST_NONE if last is None else last
+        assert trainer_start.greedy_action(frame, last=code) == greedy_action(source, frame, last=last)
+    # What it learnt from: every stored frame's move before it is its chain's previous action.
+    learner = Learner(config, config.seed)
+    load_learner(learner, tmp_path / "ft" / record["learners"][0], tmp_path / "ft")
+    replay = learner.replay
+    for slot in range(len(replay)):
+        following = replay.next_serials[slot]
+        if following >= 0:
+            assert replay.befores[following % replay.capacity] == replay.actions[slot]
+    assert learner.updates > 0
+
+
+def test_a_last_move_source_is_refused_where_it_cannot_fly_in_one_line(last_move_run, tmp_path, capsys):
+    # A run told it takes none, from networks that take one.
+    start = make_config("c51-duel", "cpu", scenario="tiny-wall", init_from=str(last_move_run))
+    with pytest.raises(ValueError, match="give --last-move") as refused:
         init_networks(start, 1)
     assert "\n" not in str(refused.value)
-    with pytest.raises(ValueError, match="swarm distill only"):
-        build_learners(start.replace(init_from="", last_move_input=True), 1)
     # A frame-only distillation does not start from it.
     frame_only = DistillConfig(scenario="tiny-wall", teacher="route", iterations=1, episodes_per_iteration=1,
-                               updates_per_iteration=2, augment="none", init_from=str(tmp_path / "run"))
+                               updates_per_iteration=2, augment="none", init_from=str(last_move_run))
     with pytest.raises(ValueError, match="give --last-move"):
         Distiller(frame_only, tmp_path / "frame-only", announce=lambda line: None)
     # An ensemble flies frames only.
-    assert main(["export", str(tmp_path / "run"), str(tmp_path / "run"), "--all", str(tmp_path / "ens")]) != 0
+    assert main(["export", str(last_move_run), str(last_move_run), "--all", str(tmp_path / "ens")]) != 0
     assert "an ensemble flies frames only" in capsys.readouterr().err
 
 
