@@ -430,7 +430,7 @@ class ReplayBuffer:
         return bool(self.n_step_targets(np.arange(len(self)))[0].any())
 
     def state_dict(self) -> dict[str, np.ndarray | int | list[int]]:
-        """Everything but the frames (saved apart, see ``frames_in``); about 22 bytes per slot."""
+        """Everything but the frames (saved apart, see ``frames_in``); about 23 bytes per slot."""
         return {
             "capacity": self.capacity,
             "n_step": self.n_step,

@@ -136,11 +136,12 @@ def test_memory_per_transition_is_one_frame_plus_bookkeeping():
     per_transition = replay.nbytes / replay.capacity
     assert replay.frames.nbytes == 50_000 * frame_bytes
     assert per_transition <= 1.1 * frame_bytes
-    assert per_transition == frame_bytes + 22 + 24  # 24: the (stream, episode, step) origin of each frame
+    # 24: the (stream, episode, step) origin of each frame; 1: the move made before it
+    assert per_transition == frame_bytes + 22 + 24 + 1
     # The compressed store, empty, holds its bookkeeping and one pointer a slot (rendered frames:
     # tests/training/test_replay_store.py).
     empty = ReplayBuffer(50_000, gamma=0.995, n_step=3)
-    assert empty.nbytes / empty.capacity == 22 + 24 + 8
+    assert empty.nbytes / empty.capacity == 22 + 24 + 1 + 8
 
 
 def test_next_frame_is_not_a_second_copy():

@@ -58,7 +58,7 @@ def test_rendered_frames_cost_at_most_the_bound_per_transition(rendered):
             replay.add(0, frame, 0)
             replay.record_outcome(0, 0.0, False, False)
     per_transition = packed.nbytes / len(packed)
-    assert raw.nbytes / len(raw) == PACKED_FRAME_BYTES + 46
+    assert raw.nbytes / len(raw) == PACKED_FRAME_BYTES + 47
     assert per_transition <= BYTES_PER_TRANSITION_BOUND, per_transition
     # Every frame of every city compresses, not just on average.
     assert max(len(blob) for blob in packed.frames.blobs) < PACKED_FRAME_BYTES // 3
