@@ -23,11 +23,10 @@ from typing import Any, Optional
 import torch
 from torch import nn
 
-from agents.levels import INPUTS_KEY
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
-from training.levels import LEVEL_KEY, RULE_KEY, check_flight_levels, climb_steps, run_flight_levels
+from training.levels import INPUTS_KEY, LEVEL_KEY, RULE_KEY, check_flight_levels, climb_steps, run_flight_levels
 from training.networks import CHANNELS, FRAME_SHAPE, QNetwork
 
 POLICY_FORMAT = "uav-swarm-policy"

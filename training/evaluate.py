@@ -16,10 +16,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.levels import policy_takes_last_move
 from training.checkpoint import load_policy_network
 from training.config import TrainConfig
-from training.levels import check_flight_levels, climb_steps, level_action, policy_climb, run_flight_levels
+from training.levels import (
+    check_flight_levels,
+    climb_steps,
+    level_action,
+    policy_climb,
+    policy_takes_last_move,
+    run_flight_levels,
+)
 from training.metrics import EpisodeTally, wilson_interval
 from training.networks import QNetwork, last_moves
 from training.runtime import configure_torch

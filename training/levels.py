@@ -120,4 +120,27 @@ def run_flight_levels(source: Path) -> int:
 
 
 __all__ = ["MAX_FLIGHT_LEVELS", "LEVEL_KEY", "RULE_KEY", "RULES", "VERTICAL", "check_climb", "check_flight_levels",
-           "climb_steps", "level_action", "policy_climb", "run_flight_levels"]
+           "climb_steps", "level_action", "policy_climb", "run_flight_levels", "INPUTS_KEY", "INPUTS",
+           "policy_takes_last_move"]
+
+
+INPUTS_KEY = "inputs"
+"""The key of a policy file's metadata that names what its network takes: ``frame`` (the camera's frame), and
+``last_move`` (its UAV's move of the previous step, none at an episode's first step). A file without the key
+takes the frame alone."""
+INPUTS = ("frame", "last_move")
+
+
+def policy_takes_last_move(info: object, where: str) -> bool:
+    """Whether a policy file's metadata ``info`` says its network also takes its UAV's last move, or a one-line
+    error naming ``where`` for an input this flier does not give. The onboard flier reads the key with its own
+    copy (``agents.levels``), which imports no training code."""
+    info = info if isinstance(info, dict) else {}
+    inputs = info.get(INPUTS_KEY, ["frame"])
+    if not isinstance(inputs, list) or "frame" not in inputs:
+        raise ValueError(f"{where}: {INPUTS_KEY} = {inputs!r} is not a list of inputs that holds 'frame'")
+    unknown = [name for name in inputs if name not in INPUTS]
+    if unknown:
+        raise ValueError(f"{where} needs the input {unknown[0]!r}, which this flier does not give (it gives "
+                         f"{' and '.join(repr(name) for name in INPUTS)})")
+    return "last_move" in inputs

@@ -276,6 +276,8 @@ def test_a_last_move_source_is_refused_where_it_cannot_fly_in_one_line(last_move
 
 
 def test_a_policy_file_names_its_inputs_and_an_unknown_one_is_refused_in_one_line():
+    from training.levels import policy_takes_last_move
+
     assert onboard.policy_takes_last_move({}, "old.pt") is False
     assert onboard.policy_takes_last_move({"inputs": ["frame"]}, "a.pt") is False
     assert onboard.policy_takes_last_move({"inputs": ["frame", "last_move"]}, "b.pt") is True
@@ -284,4 +286,15 @@ def test_a_policy_file_names_its_inputs_and_an_unknown_one_is_refused_in_one_lin
         with pytest.raises(ValueError, match=message) as refused:
             onboard.policy_takes_last_move(info, "c.pt")
         assert "\n" not in str(refused.value)
+    # The onboard reader and the training copy read every file alike.
+    cases = [{}, {"inputs": ["frame"]}, {"inputs": ["frame", "last_move"]}, {"inputs": ["frame", "depth"]},
+             {"inputs": "frame"}, {"inputs": []}, "not a dict"]
+    for info in cases:
+        outcomes = []
+        for read in (policy_takes_last_move, onboard.policy_takes_last_move):
+            try:
+                outcomes.append(read(info, "policy.pt"))
+            except ValueError as exc:
+                outcomes.append(str(exc))
+        assert outcomes[0] == outcomes[1], info
     assert last_moves([None, 2]).tolist() == [LAST_NONE, 2]
