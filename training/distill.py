@@ -144,6 +144,11 @@ class DistillConfig:
     episode's first step), stored with every frame: a frame alone cannot tell a slide held along a block from the
     same slide about to be reversed. A frame-only start (``init_from``) starts it unchanged, and its stored frames,
     which carry no last move, are taught with none. False: the frame only."""
+    last_move_dropout: float = 0.0
+    """With ``last_move``: the chance that a training frame's last move is given as none. A network given its
+    last move can lean on it where the frame shows what to do (on the teacher's flights the next move is most
+    often the last one again), and then goes on as it went where the frame says otherwise; given none as often,
+    it must read the frame (the past-motion dropout of imitation learning). 0: the move as stored always."""
     init_from: str = ""
     """What starts each UAV's network (a fine-tuning run): a run folder's latest checkpoint (a distillation's
     stored frames too), a snapshot folder or a policy folder (``FOLDER#K``: member K of each ensemble, as
@@ -182,6 +187,12 @@ class DistillConfig:
             raise ValueError(f"share_frames = {self.share_frames!r} is not true or false")
         if not isinstance(self.last_move, bool):
             raise ValueError(f"last_move = {self.last_move!r} is not true or false")
+        if isinstance(self.last_move_dropout, bool) or not isinstance(self.last_move_dropout, (int, float)) or not (
+                0.0 <= self.last_move_dropout <= 1.0):
+            raise ValueError(f"last_move_dropout = {self.last_move_dropout!r} is out of range: 0 .. 1")
+        if self.last_move_dropout and not self.last_move:
+            raise ValueError(f"last_move_dropout = {self.last_move_dropout!r} needs last_move: a frame-only network "
+                             "takes no move to drop")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment = {self.augment!r} is unknown: one of {', '.join(AUGMENTS)} is allowed")
         if not (isinstance(self.augment_pad, int) and 0 <= self.augment_pad <= 16):
@@ -479,14 +490,23 @@ class Distiller:
                     rows = np.concatenate([rows, waited[self.rng.integers(len(waited), size=extra)]])
                 batch = learner.augmented(frames[rows])  # shifted as the run's train config says
                 allowed = torch.from_numpy((labels[rows, None] >> MOVE_BITS) & 1).bool()
-                loss = set_cross_entropy(net.q_values(batch, stored_last_moves(labels[rows])
-                                                      if self.config.last_move else None), allowed)
+                loss = set_cross_entropy(net.q_values(batch, self._last_moves_taught(labels[rows])), allowed)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
                 losses.append(float(loss.item()))
             learner.target.load_state_dict(net.state_dict())
         return float(np.mean(losses[-50:])) if losses else float("nan")
+
+    def _last_moves_taught(self, labels: np.ndarray) -> torch.Tensor | None:
+        """A batch's last-move input: the moves its labels store, each given as none with chance
+        ``last_move_dropout``; None for a frame-only network."""
+        if not self.config.last_move:
+            return None
+        moves = stored_last_moves(labels)
+        if self.config.last_move_dropout:
+            moves[torch.from_numpy(self.rng.random(len(moves)) < self.config.last_move_dropout)] = LAST_NONE
+        return moves
 
     def _taught_from(self, uav: int) -> tuple[Any, np.ndarray]:
         """What UAV ``uav``'s network learns from: stored frames (packed) to index with rows, and their labels. Its

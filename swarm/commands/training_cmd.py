@@ -224,6 +224,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        "along a block from the same slide about to be reversed; every flier of the policies then "
                        "gives it (swarm eval, export, launch and the onboard loader); a frame-only --init-from "
                        "starts it unchanged")
+    teach.add_argument("--last-move-dropout", type=float, default=0.0, metavar="P",
+                       help="with --last-move: give a training frame's last move as none with chance P, so that the "
+                       "network reads the frame rather than go on as it went where the frame shows what to do "
+                       "(0 .. 1, default 0)")
     teach.add_argument("--init-from", type=Path, default=None, metavar="SOURCE",
                        help="start each UAV's network from SOURCE instead of at random: a run's latest checkpoint "
                        "(a swarm distill or swarm train run of the same scenario's UAVs), a snapshot folder or a "
@@ -490,7 +494,8 @@ def _distill(args: argparse.Namespace) -> int:
                            turn_margin_m=args.turn_margin_m, layer_steps=args.layer_steps,
                            give_way_m=args.give_way, encounters=args.encounters,
                            flight_levels=args.flight_levels, noise=args.noise, share_frames=args.share_frames,
-                           last_move=args.last_move, init_from="" if args.init_from is None else str(args.init_from))
+                           last_move=args.last_move, last_move_dropout=args.last_move_dropout,
+                           init_from="" if args.init_from is None else str(args.init_from))
     print(json.dumps(distill(config, args.out), sort_keys=True))
     return 0
 

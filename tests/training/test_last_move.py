@@ -298,3 +298,18 @@ def test_a_policy_file_names_its_inputs_and_an_unknown_one_is_refused_in_one_lin
                 outcomes.append(str(exc))
         assert outcomes[0] == outcomes[1], info
     assert last_moves([None, 2]).tolist() == [LAST_NONE, 2]
+
+
+def test_last_move_dropout_gives_the_move_as_none_with_its_chance(tmp_path):
+    from training.distill import LAST_SHIFT
+
+    labels = np.full(4000, (2 + 1) << LAST_SHIFT | 1, dtype=np.uint16)  # move 0 labelled, move 2 made before
+    for dropout, low, high in ((0.0, 0, 0), (0.5, 0.45, 0.55), (1.0, 1, 1)):
+        config = DistillConfig(scenario="tiny-wall", teacher="route", last_move=True, last_move_dropout=dropout)
+        moves = Distiller(config, tmp_path / f"d{dropout}", announce=lambda line: None)._last_moves_taught(labels)
+        dropped = float((moves == LAST_NONE).float().mean())
+        assert low <= dropped <= high and set(moves.tolist()) <= {2, LAST_NONE}
+    with pytest.raises(ValueError, match="needs last_move"):
+        DistillConfig(scenario="tiny-wall", teacher="route", last_move_dropout=0.5)
+    with pytest.raises(ValueError, match="out of range"):
+        DistillConfig(scenario="tiny-wall", teacher="route", last_move=True, last_move_dropout=1.5)
