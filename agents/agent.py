@@ -321,7 +321,7 @@ def load_greedy_policy(path: Path) -> Callable[..., int]:
             frames = torch.from_numpy(np.ascontiguousarray(frame))
             with torch.no_grad():
                 if takes_last:
-                    return scripted.q_values_after(frames, last_input(last, len(info["action_names"])))
+                    return scripted.q_values_after(frames, last_input(last, int(scripted.num_actions)))
                 return scripted.q_values(frames)
 
         if climb is None:
