@@ -424,9 +424,10 @@ class Distiller:
     def _own_move(self, uav: int, frame: np.ndarray, step: int, climb: int | None, last: int | None = None) -> int:
         """The student's move as it flies: its greedy move (given its ``last`` move, where its network takes
         it), kept to its level where it has one."""
+        network = self.learners[uav].online
         with torch.no_grad():
-            q = self.learners[uav].online.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
-                                                   last_moves([last]))
+            q = network.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
+                                 last_moves([last]) if network.last_move else None)
         return level_action(q, step, climb)
 
     def _store_encounter(self, agent: str, teacher: GiveWay, last: int | None = None) -> None:

@@ -47,7 +47,15 @@ import torch.nn.functional as F
 
 from swarm.fabric.actions import N_ACTIONS
 from training.config import TrainConfig
-from training.networks import FRAME_SHAPE, LAST_NONE, PACKED_FRAME_BYTES, QNetwork, pack_frames, unpack_frames
+from training.networks import (
+    FRAME_SHAPE,
+    LAST_NONE,
+    PACKED_FRAME_BYTES,
+    QNetwork,
+    last_moves,
+    pack_frames,
+    unpack_frames,
+)
 from training.projection import project_distribution
 from training.replay import Batch, ReplayBuffer
 from training.schedules import linear_epsilon
@@ -162,7 +170,7 @@ class Learner:
         network = network or self.online
         with torch.no_grad():
             q = network.q_values(torch.from_numpy(np.ascontiguousarray(frame)).unsqueeze(0),
-                                 torch.tensor([last], dtype=torch.int64) if network.last_move else None)
+                                 last_moves([last]) if network.last_move else None)
         return int(q.argmax(dim=1).item())
 
     def acting_network(self, env_step: int) -> QNetwork:

@@ -195,7 +195,7 @@ class QNetwork(nn.Module):
             self.register_buffer("support", torch.linspace(v_min, v_max, num_atoms))
         self.last_move = bool(last_move)
         if self.last_move:  # one row per move and one for none; zero: the frame-only network's scores
-            self.last_move_weight = _zeros_matrix((num_actions + 1, HIDDEN))
+            self.last_move_weight = _zeros((num_actions + 1, HIDDEN))
 
     def forward(self, frames: torch.Tensor, last: torch.Tensor | None = None) -> torch.Tensor:
         out = torch.addmm(self.head_bias, self.torso(frames, self._last_move_term(last, frames.shape[0])),
@@ -260,12 +260,8 @@ def _glorot(shape: tuple[int, int], generator: torch.Generator | None) -> nn.Par
     return _uniform(shape, math.sqrt(6.0 / (shape[0] + shape[1])), generator)
 
 
-def _zeros(size: int) -> nn.Parameter:
+def _zeros(size: int | tuple[int, ...]) -> nn.Parameter:
     return nn.Parameter(torch.zeros(size))
-
-
-def _zeros_matrix(shape: tuple[int, int]) -> nn.Parameter:
-    return nn.Parameter(torch.zeros(shape))
 
 
 def _param(shape: tuple[int, ...], generator: torch.Generator | None, fan_in: int) -> nn.Parameter:
