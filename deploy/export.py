@@ -26,7 +26,15 @@ from torch import nn
 from swarm import __version__
 from training.checkpoint import atomic_write, load_policy_network, read_learner_file
 from training.config import TrainConfig
-from training.levels import INPUTS_KEY, LEVEL_KEY, RULE_KEY, check_flight_levels, climb_steps, run_flight_levels
+from training.levels import (
+    INPUTS_KEY,
+    LEVEL_KEY,
+    RULE_KEY,
+    check_flight_levels,
+    climb_steps,
+    policy_takes_last_move,
+    run_flight_levels,
+)
 from training.networks import CHANNELS, FRAME_SHAPE, QNetwork
 
 POLICY_FORMAT = "uav-swarm-policy"
@@ -247,10 +255,14 @@ class EnsemblePolicy(nn.Module):
     of the members' probabilities for each move. One member's score ranks the actions as its Q-values do.
     """
 
-    def __init__(self, members: Sequence[nn.Module]) -> None:
+    __constants__ = ["takes_last"]
+
+    def __init__(self, members: Sequence[nn.Module], num_actions: int | None = None) -> None:
         super().__init__()
         self.members = nn.ModuleList(members)
         self.size = len(members)
+        self.num_actions = int(members[0].num_actions if num_actions is None else num_actions)
+        self.takes_last = False
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.q_values(frames).argmax(dim=-1)
@@ -261,6 +273,37 @@ class EnsemblePolicy(nn.Module):
         total = torch.zeros(1)
         for member in self.members:
             total = total + torch.softmax(member.q_values(frames), dim=-1)
+        return torch.log(total / self.size)
+
+
+class LastMoveEnsemblePolicy(nn.Module):
+    """``EnsemblePolicy`` of members of which at least one also takes its UAV's last move: flown, as such a
+    ``GreedyPolicy`` is, with ``q_values_after(frames, last)``, every member given the same move (a frame-only
+    member ignores it); ``forward`` and ``q_values``, which have no move to go on, refuse."""
+
+    __constants__ = ["takes_last"]
+
+    def __init__(self, members: Sequence[nn.Module], num_actions: int | None = None) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.size = len(members)
+        self.num_actions = int(members[0].num_actions if num_actions is None else num_actions)
+        self.takes_last = True
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.q_values(frames).argmax(dim=-1)
+
+    @torch.jit.export
+    def q_values(self, frames: torch.Tensor) -> torch.Tensor:
+        raise ValueError("this policy also takes its UAV's last move: fly it with q_values_after(frames, last)")
+
+    @torch.jit.export
+    def q_values_after(self, frames: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        """Ensemble scores, as ``EnsemblePolicy.q_values``, of frames whose UAV's move of the previous step was
+        ``last`` (int64, () or (N,); ``num_actions`` where it made none)."""
+        total = torch.zeros(1)
+        for member in self.members:
+            total = total + torch.softmax(member.q_values_after(frames, last), dim=-1)
         return torch.log(total / self.size)
 
 
@@ -278,9 +321,8 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
         _check_independent(about)
         with _quiet_jit():
             modules = [torch.jit.load(str(source / name), map_location="cpu") for name in manifest["policies"]]
-        if any(getattr(module, "takes_last", False) for module in modules):
-            raise ValueError(f"{source}: its networks also take their UAV's last move, and an ensemble flies "
-                             "frames only")
+        about["takes_last"] = any(policy_takes_last_move(read_policy_info(source / name), str(source / name))
+                                  for name in manifest["policies"])
         return about, modules
     from training.evaluate import snapshot_files
 
@@ -298,9 +340,7 @@ def member_policies(source: Path) -> tuple[dict[str, Any], list[torch.jit.Script
     about = {"source": str(source), "kind": kind, "algo": config.algo, "policy": config.policy,
              "scenario": config.scenario, "steps": steps, "run": run, "flight_levels": run_flight_levels(source)}
     _check_independent(about)
-    if config.last_move_input:
-        raise ValueError(f"{source}: its networks also take their UAV's last move, and an ensemble flies frames "
-                         "only")
+    about["takes_last"] = bool(config.last_move_input)
     with _quiet_jit():
         modules = [torch.jit.script(GreedyPolicy(load_policy_network(path, config).eval())) for path in files]
     return about, modules
@@ -331,6 +371,13 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
         if len(modules) != len(members[0][1]):
             raise ValueError(f"{about['source']} has {len(modules)} UAVs' policies, {first['source']} "
                              f"{len(members[0][1])}")
+    takes_last = any(about["takes_last"] for about, _ in members)
+    if takes_last:  # every member is then flown with its move: a file written before members took one lacks it
+        for about, modules in members:
+            if not all(hasattr(module, "q_values_after") for module in modules):
+                raise ValueError(f"{about['source']}: its files predate policies that take a last move (no "
+                                 "q_values_after), and this ensemble's other members take one: export it again")
+    ensemble = LastMoveEnsemblePolicy if takes_last else EnsemblePolicy
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = []
@@ -347,11 +394,13 @@ def export_ensemble(sources: Sequence[Path], out_dir: Path, *, action_names: Seq
             "software_version": __version__,
             "ensemble": [about["source"] for about, _ in members],
         }
+        if takes_last:
+            info[INPUTS_KEY] = ["frame", "last_move"]
         if first["flight_levels"]:
             info[LEVEL_KEY] = climb_steps(first["flight_levels"], uav)
         info[RULE_KEY] = "flight-level" if first["flight_levels"] else "none"
         with _quiet_jit():
-            scripted = torch.jit.script(EnsemblePolicy([modules[uav] for _, modules in members]))
+            scripted = torch.jit.script(ensemble([modules[uav] for _, modules in members], len(action_names)))
             archive = io.BytesIO()
             torch.jit.save(scripted, archive, _extra_files={METADATA_FILE: json.dumps(info, sort_keys=True)})
         name, data = f"uav{uav}.pt", archive.getvalue()

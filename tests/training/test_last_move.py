@@ -270,9 +270,72 @@ def test_a_last_move_source_is_refused_where_it_cannot_fly_in_one_line(last_move
                                updates_per_iteration=2, augment="none", init_from=str(last_move_run))
     with pytest.raises(ValueError, match="give --last-move"):
         Distiller(frame_only, tmp_path / "frame-only", announce=lambda line: None)
-    # An ensemble flies frames only.
-    assert main(["export", str(last_move_run), str(last_move_run), "--all", str(tmp_path / "ens")]) != 0
-    assert "an ensemble flies frames only" in capsys.readouterr().err
+    # An ensemble member whose file cannot be given a move, beside members that take one.
+    old = tmp_path / "old"
+    old.mkdir()
+    frame_only = torch.jit.script(FrameOnlyFile())
+    torch.jit.save(frame_only, str(old / "uav0.pt"), _extra_files={"policy.json": json.dumps(
+        {"format": "uav-swarm-policy", "inputs": ["frame"]})})
+    (old / "manifest.json").write_text(json.dumps({"algo": "c51-duel", "policy": "ip", "scenario": "tiny-wall",
+                                                   "steps": 1, "run": "old", "policies": ["uav0.pt"]}))
+    assert main(["export", str(last_move_run), str(old), "--all", str(tmp_path / "ens")]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "predate policies that take a last move" in err and "\n" not in err
+
+
+class FrameOnlyFile(torch.nn.Module):
+    """A policy file as written before policies took a last move: q_values, no q_values_after."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.num_actions = N_ACTIONS
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.q_values(frames).argmax(dim=-1)
+
+    @torch.jit.export
+    def q_values(self, frames: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(self.num_actions)
+
+
+def test_an_ensemble_of_last_move_members_flies_the_mean_of_their_probabilities_after_the_move(
+        last_move_run, tmp_path):
+    # A second last-move student (another seed) and a frame-only one, of the same scenario.
+    other = tmp_path / "other"
+    Distiller(DistillConfig(scenario="tiny-wall", teacher="route", iterations=1, episodes_per_iteration=2,
+                            updates_per_iteration=30, last_move=True, augment="none", seed=1), other,
+              announce=lambda line: None).run()
+    frame_only = tmp_path / "frame-only"
+    Distiller(DistillConfig(scenario="tiny-wall", teacher="route", iterations=1, episodes_per_iteration=2,
+                            updates_per_iteration=30, augment="none", seed=2), frame_only,
+              announce=lambda line: None).run()
+    members = [load_policies(run)[0][0] for run in (last_move_run, other, frame_only)]
+    assert [m.last_move for m in members] == [True, True, False]
+    out = tmp_path / "ensemble"
+    assert main(["export", str(last_move_run), str(other), str(frame_only), "--all", str(out)]) == 0
+    assert read_policy_info(out / "uav0.pt")["inputs"] == ["frame", "last_move"]
+    scripted = torch.jit.load(str(out / "uav0.pt"))
+    batch = frames_tensor()[:6]
+    with torch.no_grad():
+        for move in (LAST_NONE, 1, 4):
+            last = torch.full((len(batch),), move)
+            mean = sum(torch.softmax(m.q_values(batch, last if m.last_move else None), dim=-1) for m in members) / 3
+            assert torch.allclose(scripted.q_values_after(batch, last), mean.log(), atol=1e-6)
+        # The move changes the ensemble's scores (its last-move members read it).
+        assert not torch.allclose(scripted.q_values_after(batch, torch.full((6,), 0)),
+                                  scripted.q_values_after(batch, torch.full((6,), 5)))
+    with pytest.raises(Exception, match="q_values_after"):
+        scripted.q_values(batch)
+    # The onboard loader gives it the move: the argmax of those scores, none at the first step.
+    act = load_greedy_policy(out / "uav0.pt")
+    frame = RNG_FRAMES[0]
+    for step, last in enumerate((None, 0, 3, 6)):
+        code = LAST_NONE if last is None else last
+        mean = sum(torch.softmax(m.q_values(torch.from_numpy(frame)[None], torch.tensor([code]) if m.last_move
+                                            else None), dim=-1) for m in members)
+        assert act(frame, step=step, last=last) == int(mean.argmax())
+    # swarm eval flies the folder, every UAV given its own last move.
+    assert main(["eval", str(out), "--episodes", "2", "--max-steps", "40", "--json"]) == 0
 
 
 def test_a_policy_file_names_its_inputs_and_an_unknown_one_is_refused_in_one_line():
