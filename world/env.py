@@ -73,6 +73,10 @@ class UavCityEnv(ParallelEnv):
         self.path_lengths = np.zeros(config.n_uavs)
         self.step_count = 0
         self.episode = -1
+        self._alone: dict[tuple[int, bytes, bytes], Any] = {}
+        """Static contacts `move_alone` found this step, by (UAV, start, move): the step takes them as found."""
+        self._ahead: np.ndarray | None = None
+        """The target's position at the next step, once asked for."""
 
     @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo requires
     def observation_space(self, agent: str) -> spaces.Box:
@@ -118,6 +122,7 @@ class UavCityEnv(ParallelEnv):
             self.positions = np.array(self.config.starts, dtype=np.float64)
             self.positions[:, :2] += jitter
         self._target.reset(self._rng)
+        self._alone, self._ahead = {}, None
         self.agents = list(self.possible_agents)
         self.step_count = 0
         self.episode += 1
@@ -176,7 +181,10 @@ class UavCityEnv(ParallelEnv):
     ) -> tuple[list[str], dict, dict, dict, dict]:
         idx = [self._index[a] for a in live]
         starts = self.positions[idx]
-        ends, contacts, travelled = resolve_moves(starts, deltas, live, self.city, self.config.uav_radius_m)
+        static = {k: self._alone[key] for k in range(len(live))
+                  if (key := (idx[k], starts[k].tobytes(), deltas[k].tobytes())) in self._alone}
+        self._alone, self._ahead = {}, None
+        ends, contacts, travelled = resolve_moves(starts, deltas, live, self.city, self.config.uav_radius_m, static)
         self._target.advance()
         target_xy = self._target.position_xy
         self.step_count += 1
@@ -238,6 +246,9 @@ class UavCityEnv(ParallelEnv):
         start = self.positions[[i]]
         delta = self._deltas[[check_action(action, agent)]]
         ends, contacts, _ = resolve_moves(start, delta, [agent], self.city, self.config.uav_radius_m)
+        # The step that follows moves this UAV along this very segment unless its action or start differs: it
+        # takes this static contact instead of computing it again.
+        self._alone[(i, start[0].tobytes(), delta[0].tobytes())] = contacts[0]
         target_xy = self.target_ahead()
         positions = self.positions.copy()
         positions[i] = ends[0]
@@ -249,9 +260,11 @@ class UavCityEnv(ParallelEnv):
 
     def target_ahead(self) -> np.ndarray:
         """Where the target will be at the next step."""
-        ahead = copy.copy(self._target)
-        ahead.advance()
-        return ahead.position_xy
+        if self._ahead is None:
+            ahead = copy.copy(self._target)
+            ahead.advance()
+            self._ahead = ahead.position_xy
+        return self._ahead.copy()
 
     def observe_ahead(self, agent: str, position: np.ndarray, ended: bool) -> np.ndarray:
         """The frame ``agent`` sees at the next step from ``position``, rendered now: the beacon and the agent's own

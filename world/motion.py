@@ -180,15 +180,19 @@ def _earliest_pair_contact(
 
 
 def resolve_moves(
-    positions: np.ndarray, deltas: np.ndarray, names: list[str], city: City, radius: float
+    positions: np.ndarray, deltas: np.ndarray, names: list[str], city: City, radius: float,
+    static: dict[int, Contact | None] | None = None,
 ) -> tuple[np.ndarray, list[Contact | None], np.ndarray]:
     """Move every UAV along its segment at once.
 
     Returns the end positions, each UAV's contact (None if it flew the whole segment freely) and the
-    fraction of its segment each one travelled.
+    fraction of its segment each one travelled. ``static``: the UAVs (by row) whose `first_static_contact` on
+    these very segments is known already, with it.
     """
     n = len(positions)
-    contacts: list[Contact | None] = [first_static_contact(positions[i], deltas[i], city, radius) for i in range(n)]
+    known = static or {}
+    contacts: list[Contact | None] = [known[i] if i in known else first_static_contact(positions[i], deltas[i], city,
+                                                                                         radius) for i in range(n)]
     stop = np.array([c.t if c is not None else 1.0 for c in contacts])
     for _ in range(4 * n * n + 1):
         earliest: tuple[float, int, int] | None = None

@@ -321,3 +321,44 @@ def test_the_action_box_hands_each_action_on_once_and_applies_that_one():
 
     assert box.wait((0, 3), lambda: {0, 1}, 5.0, arrived) == {0: 2, 1: 4}
     assert calls == [{0: 2}, {1: 4}]
+
+
+def test_a_step_takes_a_move_alone_s_contact_only_for_that_very_move():
+    """`move_alone` keeps its static contact for the step; a step whose action or start differs computes its own,
+    so a world asked about moves it then does not make steps as one that was never asked."""
+    asked, plain = make_env("s1", **CLOSE), make_env("s1", **CLOSE)
+    rng = np.random.default_rng(3)
+    contacts = 0
+    try:
+        for env in (asked, plain):
+            env.reset(seed=episode_seed(5, 0))
+        for _ in range(150):
+            actions = biased_actions(rng, plain.agents)
+            for agent in asked.agents:  # some asked about the move they make, some about another
+                other = int(rng.integers(N_ACTIONS)) if rng.random() < 0.5 else actions[agent]
+                asked.move_alone(agent, other)
+            if rng.random() < 0.2:  # moved from outside after the question (a restore, a teleport)
+                for env in (asked, plain):
+                    env.positions[0, 2] += 0.25
+            expected = plain.advance(actions)
+            assert asked.advance(actions) == expected
+            assert asked.positions.tobytes() == plain.positions.tobytes()
+            contacts += sum("collided_with" in info for info in expected[4].values())
+            if not plain.agents:
+                for env in (asked, plain):
+                    env.reset()
+        assert contacts >= 3, contacts
+        # Asked from one place, then put at the city's edge: the same move from there leaves the city.
+        for env in (asked, plain):
+            env.reset(seed=episode_seed(5, 1))
+        east = ACTION_NAMES.index("front")
+        free = asked.move_alone("uav_0", east)
+        assert not free[2]
+        for env in (asked, plain):
+            env.positions[0, 0] = env.city.size_m[0] - 0.5
+        expected = plain.advance({agent: east for agent in plain.agents})
+        assert expected[4]["uav_0"]["outcome"] == "out_of_bounds"
+        assert asked.advance({agent: east for agent in asked.agents}) == expected
+    finally:
+        asked.close()
+        plain.close()
