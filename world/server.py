@@ -411,6 +411,9 @@ class WorldServer:
         self._republish: set[int] = set()
         self._trace = None
         self._obs_pubs: list[Any] = []
+        self._matching: list[bool | None] = []
+        """Whether each UAV's observation key has a subscriber, as its publisher's matching listener last said."""
+        self._matching_listeners: list[Any] = []
         self._telemetry: dict[int, dict[str, Any]] = {}
         self._telemetry_lock = threading.Lock()
         self._workers = None
@@ -438,8 +441,26 @@ class WorldServer:
         publisher with no known subscriber drops what it puts.
         """
         with self._present_lock:
-            tokens = set(self._present)
-        return {i for i in tokens if i < len(self._obs_pubs) and self._obs_pubs[i].matching_status.matching}
+            return {i for i in self._present if i < len(self._matching) and self._matching[i]}
+
+    def _watch_matching(self, pubs: list[Any]) -> None:
+        """Keep `_matching` up to date from each observation publisher's matching listener (called on every
+        change), rather than asking the publisher at every `present`; a change wakes the lockstep wait."""
+        with self._present_lock:
+            self._matching = [None] * len(pubs)
+
+        def changed(i: int, status: Any) -> None:
+            with self._present_lock:
+                self._matching[i] = bool(status.matching)
+            self.box.wake()
+
+        self._matching_listeners = [pub.declare_matching_listener(lambda status, i=i: changed(i, status))
+                                    for i, pub in enumerate(pubs)]
+        for i, pub in enumerate(pubs):
+            now = bool(pub.matching_status.matching)
+            with self._present_lock:
+                if self._matching[i] is None:  # else the listener has said since, and said it later than this
+                    self._matching[i] = now
 
     def _on_presence(self, uav: int, alive: bool) -> None:
         with self._present_lock:
@@ -505,6 +526,7 @@ class WorldServer:
             reliable = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
             obs_pubs = [session.declare_publisher(keyspace.obs_key(cfg.run, i), **reliable) for i in range(n)]
             self._obs_pubs = obs_pubs
+            self._watch_matching(obs_pubs)
             world_pubs = {
                 t: session.declare_publisher(keyspace.world_key(cfg.run, t), **reliable) for t in keyspace.WORLD_TOPICS
             }
