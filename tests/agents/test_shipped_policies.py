@@ -64,6 +64,28 @@ def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_ran
     assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
 
 
+def test_the_last_move_generalist_flies_held_out_plans_far_better_than_random():
+    shipped = manifest("generalist-lastmove")
+    assert (shipped["algo"], shipped["policy"], shipped["scenario"]) == ("c51-duel", "ip", "mix-cam150")
+    held_out = shipped["evaluation"]["held_out"]
+    assert set(held_out) == {"family", "plans", "real"}  # as measured, 200 episodes a set
+    assert all(result["episodes"] >= 200 for result in held_out.values())
+    env = make_env("plans-held-out-cam150", max_steps=300)
+    try:
+        # Each UAV keeps to its flight level and is given its own last move (the files' "inputs").
+        fliers = [load_greedy_policy(path) for path in policy_files("generalist-lastmove")]
+        trained = {agent: lambda frame, last=None, act=act: act(frame, step=env.step_count, last=last)
+                   for agent, act in zip(env.possible_agents, fliers, strict=True)}
+        flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17, with_last=True)
+        rng = np.random.default_rng(0)
+        random = {agent: (lambda frame: int(rng.integers(len(ACTION_NAMES)))) for agent in env.possible_agents}
+        chance = run_episodes(env, random, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
+    finally:
+        env.close()
+    arrived = flown["outcomes"].get("arrived", 0)
+    assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
+
+
 def test_flying_policies_with_another_camera_than_they_were_trained_with_is_warned_of(tmp_path, capsys):
     from agents.policies import HERE
     from swarm.cli import main
