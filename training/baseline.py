@@ -17,13 +17,15 @@ from pathlib import Path
 FLIERS = {
     "s1-policies": {"source": "agents/policies/s1", "camera": 90, "overrides": {"max_steps": 300}},
     "generalist": {"source": "agents/policies/generalist"},
+    "generalist-lastmove": {"source": "agents/policies/generalist-lastmove"},
     "street-teacher": {"teacher": "street", "close_in_deg": 45.0, "turn_margin_m": 1.5, "layer_steps": 1},
     "route-teacher": {"teacher": "route"},
 }
 """What flies: the paper's learner as shipped for s1 (its own 90-degree camera; 300 steps an episode, as in
-``docs/generalization.md``: a policy that remembers one city often hovers elsewhere), the shipped generalist, and the
-two privileged teachers (the street teacher with the settings the generalist was distilled with: close-in 45
-degrees, turn margin 1.5 m, one vertical step between layers)."""
+``docs/generalization.md``: a policy that remembers one city often hovers elsewhere), the shipped generalists (the
+last-move one given each UAV's last move by ``swarm eval``), and the two privileged teachers (the street teacher
+with the settings the generalist was distilled with: close-in 45 degrees, turn margin 1.5 m, one vertical step
+between layers)."""
 SETS = {
     "family": "s1-held-out-cam150",
     "plans": "plans-held-out-cam150",
