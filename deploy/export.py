@@ -276,22 +276,14 @@ class EnsemblePolicy(nn.Module):
         return torch.log(total / self.size)
 
 
-class LastMoveEnsemblePolicy(nn.Module):
+class LastMoveEnsemblePolicy(EnsemblePolicy):
     """``EnsemblePolicy`` of members of which at least one also takes its UAV's last move: flown, as such a
     ``GreedyPolicy`` is, with ``q_values_after(frames, last)``, every member given the same move (a frame-only
     member ignores it); ``forward`` and ``q_values``, which have no move to go on, refuse."""
 
-    __constants__ = ["takes_last"]
-
     def __init__(self, members: Sequence[nn.Module], num_actions: int | None = None) -> None:
-        super().__init__()
-        self.members = nn.ModuleList(members)
-        self.size = len(members)
-        self.num_actions = int(members[0].num_actions if num_actions is None else num_actions)
+        super().__init__(members, num_actions)
         self.takes_last = True
-
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.q_values(frames).argmax(dim=-1)
 
     @torch.jit.export
     def q_values(self, frames: torch.Tensor) -> torch.Tensor:

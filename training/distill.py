@@ -174,22 +174,16 @@ class DistillConfig:
         if self.flight_levels and self.teacher not in LAYERED:
             raise ValueError(f"flight_levels = {self.flight_levels!r} needs teacher = {LAYERED_NAMES}, not "
                              f"{self.teacher!r}")
-        if isinstance(self.encounters, bool) or not isinstance(self.encounters, (int, float)) or not (
-                0.0 <= self.encounters <= 1.0):
-            raise ValueError(f"encounters = {self.encounters!r} is out of range: 0 .. 1")
+        _check_fraction("encounters", self.encounters)
         if self.encounters and not self.give_way_m:
             raise ValueError(f"encounters = {self.encounters!r} needs give_way_m above 0: without it, no frame "
                              "is labelled as giving way")
-        if isinstance(self.noise, bool) or not isinstance(self.noise, (int, float)) or not (
-                0.0 <= self.noise <= 1.0):
-            raise ValueError(f"noise = {self.noise!r} is out of range: 0 .. 1")
+        _check_fraction("noise", self.noise)
         if not isinstance(self.share_frames, bool):
             raise ValueError(f"share_frames = {self.share_frames!r} is not true or false")
         if not isinstance(self.last_move, bool):
             raise ValueError(f"last_move = {self.last_move!r} is not true or false")
-        if isinstance(self.last_move_dropout, bool) or not isinstance(self.last_move_dropout, (int, float)) or not (
-                0.0 <= self.last_move_dropout <= 1.0):
-            raise ValueError(f"last_move_dropout = {self.last_move_dropout!r} is out of range: 0 .. 1")
+        _check_fraction("last_move_dropout", self.last_move_dropout)
         if self.last_move_dropout and not self.last_move:
             raise ValueError(f"last_move_dropout = {self.last_move_dropout!r} needs last_move: a frame-only network "
                              "takes no move to drop")
@@ -574,6 +568,12 @@ class Distiller:
                 segments.remove(seg)
                 overwritten.extend(seg[2:])
         return overwritten
+
+
+def _check_fraction(name: str, value: Any) -> None:
+    """A setting that is a chance or a share: a number (not a bool) in 0 .. 1."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} = {value!r} is out of range: 0 .. 1")
 
 
 MOVE_BITS = np.arange(N_ACTIONS, dtype=np.uint8)

@@ -48,20 +48,27 @@ def test_the_generalist_policies_fly_cities_never_trained_on_far_better_than_ran
     assert (shipped["algo"], shipped["policy"], shipped["scenario"]) == ("c51-duel", "ip", "s1-wide-fresh-cam150")
     held_out = shipped["evaluation"]["conditions"][0]
     assert held_out["overrides"]["city_seeds"] == "0-999" and held_out["episodes"] >= 200  # as measured
-    env = make_env("s1-held-out-cam150", max_steps=300)
+    # Each UAV keeps to its flight level (the manifest's flight_levels), from the episode's step.
+    flown, chance = fly_against_random("generalist", "s1-held-out-cam150", with_last=False)
+    arrived = flown["outcomes"].get("arrived", 0)
+    assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
+
+
+def fly_against_random(folder: str, scenario: str, *, with_last: bool) -> tuple[dict, dict]:
+    """A shipped folder's policies and random ones on the same 300-step episodes of ``scenario``: each UAV kept to
+    its flight level from the episode's step, and given its last move ``with_last``."""
+    env = make_env(scenario, max_steps=300)
     try:
-        # Each UAV keeps to its flight level (the manifest's flight_levels), from the episode's step.
-        fliers = [load_greedy_policy(path) for path in policy_files("generalist")]
-        trained = {agent: lambda frame, act=act: act(frame, step=env.step_count)
+        fliers = [load_greedy_policy(path) for path in policy_files(folder)]
+        trained = {agent: lambda frame, last=None, act=act: act(frame, step=env.step_count, last=last)
                    for agent, act in zip(env.possible_agents, fliers, strict=True)}
-        flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
+        flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17, with_last=with_last)
         rng = np.random.default_rng(0)
         random = {agent: (lambda frame: int(rng.integers(len(ACTION_NAMES)))) for agent in env.possible_agents}
         chance = run_episodes(env, random, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
     finally:
         env.close()
-    arrived = flown["outcomes"].get("arrived", 0)
-    assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
+    return flown, chance
 
 
 def test_the_last_move_generalist_flies_held_out_plans_far_better_than_random():
@@ -70,18 +77,8 @@ def test_the_last_move_generalist_flies_held_out_plans_far_better_than_random():
     held_out = shipped["evaluation"]["held_out"]
     assert set(held_out) == {"family", "plans", "real"}  # as measured, 200 episodes a set
     assert all(result["episodes"] >= 200 for result in held_out.values())
-    env = make_env("plans-held-out-cam150", max_steps=300)
-    try:
-        # Each UAV keeps to its flight level and is given its own last move (the files' "inputs").
-        fliers = [load_greedy_policy(path) for path in policy_files("generalist-lastmove")]
-        trained = {agent: lambda frame, last=None, act=act: act(frame, step=env.step_count, last=last)
-                   for agent, act in zip(env.possible_agents, fliers, strict=True)}
-        flown = run_episodes(env, trained, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17, with_last=True)
-        rng = np.random.default_rng(0)
-        random = {agent: (lambda frame: int(rng.integers(len(ACTION_NAMES)))) for agent in env.possible_agents}
-        chance = run_episodes(env, random, episodes=EPISODES, seed=DEFAULT_EVAL_SEED + 17)
-    finally:
-        env.close()
+    # Each UAV keeps to its flight level and is given its own last move (the files' "inputs").
+    flown, chance = fly_against_random("generalist-lastmove", "plans-held-out-cam150", with_last=True)
     arrived = flown["outcomes"].get("arrived", 0)
     assert arrived - chance["outcomes"].get("arrived", 0) >= 3 * EPISODES // 2, (flown, chance)  # half the flights
 
